@@ -1,0 +1,91 @@
+# Two commands do all the set-up on a fresh machine with Python 3.11:
+#   make demo   - environments, dependencies, and the sample job in the VSE
+#   make test   - the whole suite: core/ once, Blender side on bpy 5.0 and 4.5 LTS
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+PYTHON ?= python3.11
+
+CORE  := .venv-core
+BPY50 := .venv-bpy50
+BPY45 := .venv-bpy45
+PINS   = $(PYTHON) tools/pins.py
+
+EXT_ID      := angie
+EXT_VERSION := $(shell sed -n 's/^version *= *"\(.*\)"/\1/p' blender_manifest.toml 2>/dev/null)
+EXT_ZIP     := dist/$(EXT_ID)-$(EXT_VERSION).zip
+
+SAMPLE_MODEL := samples/models/angie-tiny.safetensors
+AUDIO ?= samples/speech.wav
+IMAGE ?= samples/speaker.png
+OUT   ?= out/demo
+MODEL ?= $(SAMPLE_MODEL)
+FPS   ?= 25
+FORMAT ?= png
+RENDER ?= 0
+BLENDER ?=
+
+.PHONY: all env demo test test-core test-blender test-fuzz extension generate sample-model bench lint clean
+
+all: test
+
+# --- environments (a stamp per venv, redone only when the pins change) -------------
+$(CORE)/.stamp: pyproject.toml tools/pins.py
+	@test -x $(CORE)/bin/python || $(PYTHON) -m venv $(CORE)
+	$(CORE)/bin/pip install -q --disable-pip-version-check --only-binary av -r <($(PINS) core test fuzz)
+	@touch $@
+
+$(BPY50)/.stamp: pyproject.toml tools/pins.py
+	@test -x $(BPY50)/bin/python || $(PYTHON) -m venv $(BPY50)
+	$(BPY50)/bin/pip install -q --disable-pip-version-check -r <($(PINS) bpy50)
+	@touch $@
+
+$(BPY45)/.stamp: pyproject.toml tools/pins.py
+	@test -x $(BPY45)/bin/python || $(PYTHON) -m venv $(BPY45)
+	$(BPY45)/bin/pip install -q --disable-pip-version-check -r <($(PINS) bpy45)
+	@touch $@
+
+env: $(CORE)/.stamp $(BPY50)/.stamp $(BPY45)/.stamp
+
+# --- the extension zip, built by Blender's own builder --------------------------------
+EXT_SOURCES := $(shell git ls-files -co --exclude-standard -- blender_manifest.toml __init__.py addon operators core samples pyproject.toml tools/pins.py LICENSE 2>/dev/null)
+$(EXT_ZIP): $(BPY50)/.stamp $(EXT_SOURCES)
+	$(BPY50)/bin/python tools/build_extension.py --output-dir dist
+
+extension: $(EXT_ZIP)
+
+# --- tests ------------------------------------------------------------------------------
+test: test-core test-blender test-fuzz
+
+test-core: $(CORE)/.stamp
+	$(CORE)/bin/python -m pytest -q tests/core
+
+test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
+	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
+	  $(BPY50)/bin/python -m pytest -q tests/blender
+	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
+	  $(BPY45)/bin/python -m pytest -q tests/blender
+
+test-fuzz: $(CORE)/.stamp
+	@if [ -d tests/fuzz ]; then $(CORE)/bin/python tests/fuzz/run_all.py --seconds 20; fi
+
+lint: $(CORE)/.stamp
+	$(CORE)/bin/ruff check .
+
+# --- the job --------------------------------------------------------------------------
+generate: $(EXT_ZIP) $(CORE)/.stamp
+	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
+	BLENDER="$(BLENDER)" $(BPY50)/bin/python tools/generate.py --audio "$(AUDIO)" --image "$(IMAGE)" \
+	  --out "$(OUT)" --model "$(MODEL)" --fps "$(FPS)" --format "$(FORMAT)" --render "$(RENDER)"
+
+demo: env
+	$(MAKE) --no-print-directory generate RENDER=1
+
+# --- training and measuring ---------------------------------------------------------------
+sample-model: $(CORE)/.stamp
+	$(CORE)/bin/python tools/make_sample_model.py
+
+bench: $(CORE)/.stamp
+	$(CORE)/bin/python -m core bench --config tiny --json out/bench-tiny.json
+
+clean:
+	rm -rf dist build out

@@ -1,0 +1,6 @@
+"""`python -m core ...`: the command line of the ANGIE library."""
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,80 @@
+"""Command line: `python -m core {infer,synth,prepare,train,eval,bench,info,env,init-model}`.
+
+Each subcommand lives in its module as `main(argv) -> int`; this file only dispatches
+and turns errors into one line (exit 2 for bad input, 1 for an internal error, 130
+for a cancelled job).  Modules are imported lazily so `--help` is fast.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import sys
+import traceback
+
+from .errors import AngieCancelled, AngieInputError
+
+COMMANDS = {
+    "infer": ("core.pipeline", "generate a gesture video from speech and one image"),
+    "synth": ("core.synth", "render the synthetic speaker benchmark"),
+    "prepare": ("core.data", "prepare a dataset of talking-speaker videos"),
+    "train": ("core.train", "train a stage (motion, vq, gpt) or --all"),
+    "eval": ("core.evaluate", "FGD, BC and Diversity of a model on a dataset"),
+    "bench": ("core.bench", "speed and memory benchmark"),
+    "info": ("core.checkpoint", "show what a model file holds"),
+    "env": ("core.envinfo", "which torch, which device, where it lives"),
+    "init-model": ("core.models.angie", "write a randomly initialised model (for tests)"),
+}
+
+
+def usage() -> str:
+    lines = ["usage: python -m core COMMAND [options]", "", "commands:"]
+    lines += [f"  {name:<11} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "python -m core COMMAND --help for the options of one command"]
+    return "\n".join(lines)
+
+
+def _json_mode(argv) -> bool:
+    return "json" in argv and "--progress" in argv
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"angie: unknown command '{name}'\n\n{usage()}", file=sys.stderr)
+        return 2
+    as_json = _json_mode(rest)
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        return int(module.main(rest) or 0)
+    except AngieInputError as e:
+        _report("error", str(e), as_json)
+        return 2
+    except (AngieCancelled, KeyboardInterrupt):
+        _report("cancelled", "cancelled; the previous result is untouched", as_json)
+        return 130
+    except MemoryError:
+        _report("error", "out of memory; try a shorter audio file, a smaller batch (--batch-size) "
+                "or the CPU device", as_json)
+        return 1
+    except Exception as e:  # noqa: BLE001 - the last line of defence of a command line tool
+        traceback.print_exc(file=sys.stderr)
+        _report("error", f"internal error ({type(e).__name__}: {e}); please report it with the "
+                "traceback above", as_json)
+        return 1
+
+
+def _report(event: str, message: str, as_json: bool) -> None:
+    message = " ".join(str(message).split())  # always one line
+    if as_json:
+        print(json.dumps({"event": event, "message": message}), flush=True)
+    print(f"angie: {message}" if event != "error" else f"angie: error: {message}",
+          file=sys.stderr, flush=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,223 @@
+"""Configuration of every ANGIE network: one dataclass per model, two presets.
+
+`paper` holds every number the paper and its supplement give (256 x 256, 25 fps,
+K = 20 regions, codebooks of M = 512 entries of dimension l = 512, clips of T = 96
+frames, GPT 12 layers x 768 wide x 12 heads).  `tiny` is small enough to train on a
+2-core CPU and is the preset of the shipped sample model.
+
+No torch here: the Blender side reads configs too.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+from .errors import AngieInputError
+
+
+@dataclass(frozen=True)
+class AudioConfig:
+    """Audio features (supplement G)."""
+    sample_rate: int = 16000
+    fps: int = 25                   # the model's native video rate
+    # MFCC: 25 ms window, 10 ms step, 13 cepstra (first dropped -> 12), 26 filters, FFT 512
+    mfcc_win_ms: float = 25.0
+    mfcc_step_ms: float = 10.0
+    n_cepstra: int = 13
+    n_filters: int = 26
+    n_fft: int = 512
+    mfcc_window: int = 28           # sliding window of MFCC frames per video frame
+    # onset features: librosa, hop 512, tempogram window 384, lag 1
+    onset_hop: int = 512
+    tempogram_win: int = 384
+    onset_lag: int = 1
+    n_chroma: int = 12
+    n_tempo_bins: int = 28
+
+    @property
+    def n_mfcc(self) -> int:
+        return self.n_cepstra - 1
+
+    @property
+    def onset_dim(self) -> int:
+        """chroma_cqt (12) + tempogram (384) + onset strength (1) + onset beat (1)
+        + onset tempo (28 soft bins) = 426 in the paper preset."""
+        return self.n_chroma + self.tempogram_win + 1 + 1 + self.n_tempo_bins
+
+
+@dataclass(frozen=True)
+class RegionPredictorConfig:
+    """MRAA region predictor: U-Net (5 down, 5 up), 7x7 conv to K heatmaps."""
+    num_regions: int = 20
+    block_expansion: int = 32
+    max_features: int = 1024
+    num_blocks: int = 5
+    scale_factor: float = 0.25      # input is downscaled (256 -> 64) with anti-aliasing
+    temperature: float = 0.1        # softmax temperature over pixels
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Pixel-wise flow predictor (same U-Net style); no background motion."""
+    block_expansion: int = 64
+    max_features: int = 1024
+    num_blocks: int = 5
+    scale_factor: float = 0.25      # flow at 1/4 resolution
+    region_var: float = 0.01        # variance of the Gaussian used when covariances are off
+
+
+@dataclass(frozen=True)
+class GeneratorConfig:
+    """Johnson-style generator: 7x7 conv, 2 down, 6 residual, 2 up, skips."""
+    block_expansion: int = 64
+    max_features: int = 512
+    num_down_blocks: int = 2
+    num_bottleneck_blocks: int = 6
+    skips: bool = True
+
+
+@dataclass(frozen=True)
+class VQConfig:
+    """VQ-Motion Extractor: per stream (d_mu, d_L) a conv1d encoder (3 x k3 s2 p1,
+    downsampling 8), a codebook of M entries of dimension l, a decoder (3 x upsample 2
+    + conv k3 s1 p1)."""
+    codebook_size: int = 512        # M
+    code_dim: int = 512             # l
+    hidden: int = 512
+    beta: float = 0.1               # commitment weight (beta1 = beta2)
+    downsample: int = 8
+
+
+@dataclass(frozen=True)
+class GPTConfig:
+    """Co-Speech GPT (cross-conditional, Bailando style)."""
+    n_layer: int = 12
+    n_embd: int = 768
+    n_head: int = 12
+    dropout: float = 0.1
+    block_size: int = 12            # T' codes per clip (T = 96 / 8)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Motion refinement: Table 1 audio encoder (128-d per frame) + BiLSTM -> residuals."""
+    conv_channels: tuple = (64, 128, 256, 256, 512)
+    fc_dims: tuple = (2048, 256, 128)
+    lstm_hidden: int = 128
+    lstm_layers: int = 1
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "paper"
+    image_size: int = 256
+    clip_frames: int = 96           # T
+    clip_stride: int = 32
+    audio: AudioConfig = field(default_factory=AudioConfig)
+    region: RegionPredictorConfig = field(default_factory=RegionPredictorConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    generator: GeneratorConfig = field(default_factory=GeneratorConfig)
+    vq: VQConfig = field(default_factory=VQConfig)
+    gpt: GPTConfig = field(default_factory=GPTConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+
+    @property
+    def num_regions(self) -> int:
+        return self.region.num_regions
+
+    @property
+    def codes_per_clip(self) -> int:
+        return self.clip_frames // self.vq.downsample
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ModelConfig":
+        subs = {f.name: f.type for f in dataclasses.fields(cls)}
+        kw = {}
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise AngieInputError(f"config has unknown keys {sorted(unknown)}; "
+                                  "use a config written by this version of the add-on")
+        sub_types = {"audio": AudioConfig, "region": RegionPredictorConfig, "flow": FlowConfig,
+                     "generator": GeneratorConfig, "vq": VQConfig, "gpt": GPTConfig,
+                     "refine": RefineConfig}
+        for k, v in d.items():
+            if k in sub_types:
+                t = sub_types[k]
+                fnames = {f.name for f in dataclasses.fields(t)}
+                bad = set(v) - fnames
+                if bad:
+                    raise AngieInputError(f"config section '{k}' has unknown keys {sorted(bad)}")
+                v = {kk: (tuple(vv) if isinstance(vv, list) else vv) for kk, vv in v.items()}
+                kw[k] = t(**v)
+            else:
+                kw[k] = v
+        del subs
+        cfg = cls(**kw)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_json(cls, s: str) -> "ModelConfig":
+        return cls.from_dict(json.loads(s))
+
+    def validate(self) -> None:
+        if self.clip_frames % self.vq.downsample:
+            raise AngieInputError(f"clip_frames {self.clip_frames} must be a multiple of "
+                                  f"the VQ downsampling {self.vq.downsample}")
+        if self.gpt.n_embd % self.gpt.n_head:
+            raise AngieInputError("gpt.n_embd must be divisible by gpt.n_head")
+        if self.image_size % 4:
+            raise AngieInputError("image_size must be a multiple of 4")
+
+
+def paper() -> ModelConfig:
+    return ModelConfig()
+
+
+def tiny() -> ModelConfig:
+    return ModelConfig(
+        name="tiny",
+        image_size=64,
+        region=RegionPredictorConfig(num_regions=10, block_expansion=16, max_features=128,
+                                     scale_factor=0.5),
+        flow=FlowConfig(block_expansion=16, max_features=128, scale_factor=0.5),
+        generator=GeneratorConfig(block_expansion=16, max_features=128),
+        vq=VQConfig(codebook_size=128, code_dim=64, hidden=64),
+        gpt=GPTConfig(n_layer=4, n_embd=128, n_head=4, dropout=0.1),
+        refine=RefineConfig(conv_channels=(16, 32, 64, 64, 64), fc_dims=(256, 128, 128),
+                            lstm_hidden=64),
+    )
+
+
+PRESETS = {"paper": paper, "tiny": tiny}
+
+
+def preset(name: str) -> ModelConfig:
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise AngieInputError(f"unknown config preset '{name}'; choose one of "
+                              f"{', '.join(PRESETS)}") from None
+
+
+def load_config(name_or_path: str) -> ModelConfig:
+    """A preset name or a JSON file written by ModelConfig.to_json."""
+    if name_or_path in PRESETS:
+        return preset(name_or_path)
+    try:
+        with open(name_or_path, encoding="utf-8") as f:
+            return ModelConfig.from_json(f.read())
+    except OSError as e:
+        raise AngieInputError(f"config '{name_or_path}' is neither a preset "
+                              f"({', '.join(PRESETS)}) nor a readable JSON file: {e.strerror}") from None
+    except json.JSONDecodeError as e:
+        raise AngieInputError(f"config file '{name_or_path}' is not valid JSON ({e.msg}, "
+                              f"line {e.lineno})") from None

@@ -1,0 +1,34 @@
+"""`python -m core env`: which torch, which device, where it lives."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+
+def describe() -> dict:
+    import torch
+    cuda = bool(torch.cuda.is_available())
+    return {
+        "torch": torch.__version__,
+        "cuda": cuda,
+        "device": torch.cuda.get_device_name(0) if cuda else "cpu",
+        "threads": torch.get_num_threads(),
+        "python": sys.version.split()[0],
+        "executable": sys.executable,
+        "location": os.path.dirname(torch.__file__),
+    }
+
+
+def main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="python -m core env", description=__doc__)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    a = p.parse_args(argv)
+    info = describe()
+    if a.json:
+        print(json.dumps(info))
+    else:
+        for k, v in info.items():
+            print(f"{k:>10}: {v}")
+    return 0
