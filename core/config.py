@@ -138,7 +138,6 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        subs = {f.name: f.type for f in dataclasses.fields(cls)}
         kw = {}
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
@@ -159,7 +158,6 @@ class ModelConfig:
                 kw[k] = t(**v)
             else:
                 kw[k] = v
-        del subs
         cfg = cls(**kw)
         cfg.validate()
         return cfg

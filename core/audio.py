@@ -1,0 +1,586 @@
+"""Audio loading and the two audio features of ANGIE (supplement G).
+
+No torch and no bpy here: numpy in, numpy out.
+
+Loading
+-------
+`load_audio(path)` decodes any common container (WAV 8/16/24/32-bit int or float,
+FLAC, OGG, MP3 through libsndfile; anything else, e.g. M4A/AAC or Opus, through PyAV)
+to float32 mono at 16 kHz: channels are averaged, the rate is converted with soxr
+(`soxr_hq`).  Every unusable input raises `AngieInputError` with one line naming the
+file and what to do.  Non-finite samples (NaN/inf in a float WAV) are replaced by 0.
+
+Video frames
+------------
+Video frame n shows time n / fps; `n_video_frames(d, fps)` = max(1, ceil(d * fps))
+frames cover d seconds of audio (fractional rates such as 24000/1001 work).
+
+MFCC, (N, 28, 12)
+-----------------
+12 cepstra per 10 ms step: 25 ms Hann window (400 samples) zero-padded to an FFT of
+512, power spectrum, 26 mel filters (librosa/Slaney), 10*log10(max(mel, 1e-10)) in
+dB with a FIXED reference (1.0) and no clip-relative top-dB floor, DCT-II
+(orthonormal), 13 cepstra with c0 dropped.  This equals
+``librosa.feature.mfcc(S=librosa.power_to_db(mel, top_db=None), n_mfcc=13)[1:]`` with
+``melspectrogram(n_fft=512, win_length=400, hop_length=160, n_mels=26, center=True)``,
+computed in blocks so an hour of audio needs little memory.  MFCC frame i is centred
+at i * 10 ms.  Digital silence gives exactly 0 in every kept cepstrum.
+For video frame n (t = n / fps), its window is the 28 MFCC frames with indices
+round(t * 100) - 14 ... round(t * 100) + 13 (index 14 of the window is centred on t),
+repeated at the edges of the clip.
+
+Onset feature, (N, 426)
+-----------------------
+librosa at 16 kHz, hop 512 (31.25 onset frames per second), lag 1, tempogram window
+384.  One onset-strength envelope (librosa.onset.onset_strength: 128-band mel of an
+FFT of 2048, dB with the clip's maximum as reference and an 80 dB floor, first
+difference with lag 1, half-wave rectified, mean over bands) drives everything but
+the chromagram.  Channels, in this order:
+
+====== ===== ==============================================================
+offset width channel
+====== ===== ==============================================================
+0      12    constant-Q chromagram: librosa.feature.chroma_cqt(hop 512,
+             tuning 0), each frame scaled to max 1
+12     384   tempogram: librosa.feature.tempogram(onset envelope,
+             win_length 384), each frame scaled to max 1
+396    1     onset strength: the envelope divided by a robust per-clip
+             scale (99th percentile, or the maximum where that is 0),
+             clipped to [0, 4]
+397    1     onset beat: 1 at the video frame nearest to each beat of
+             librosa.beat.beat_track(onset envelope, bpm = librosa's global
+             tempo estimate from the tempogram above), else 0
+398    28    onset tempo: per-frame local tempo of
+             librosa.feature.tempo(tg=the tempogram above, aggregate=None)
+             as a Gaussian soft one-hot (sums to 1, sigma one bin) over 28
+             log-spaced BPM bins from 40 to 320; 0 where the tempogram is 0
+====== ===== ==============================================================
+
+12 + 384 + 1 + 1 + 28 = 426 = `AudioConfig.onset_dim` (the widths follow the
+config: n_chroma, tempogram_win, n_tempo_bins).  Chroma, tempogram and tempo take, for
+video frame n, the onset frame nearest to n / fps.  The onset strength takes the
+maximum over that frame and every onset frame whose nearest video frame is n, and the
+beat channel marks the video frame nearest to each beat time, so neither onset peaks
+nor beats vanish when fps < 31.25.  (librosa's envelope of an impulse peaks about one
+onset frame, 20-30 ms, after it; that convention is kept.)  A clip whose
+peak is below 1e-5 (under one 16-bit step) counts as digital silence and gives an
+all-zero onset feature; no channel can be NaN or inf (every division is guarded).
+
+`detect_beats` and `onset_times` give beat and onset times in seconds from the same
+envelope, for the metrics (onset_detect with librosa's peak picking, its 30 ms
+local-maximum and wait spans raised to one onset frame so that one onset is not
+reported on two neighbouring frames).
+"""
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from .config import AudioConfig
+from .errors import AngieInputError
+
+__all__ = [
+    "AudioFeatures", "audio_duration", "detect_beats", "extract", "load_audio", "mfcc",
+    "mfcc_windows", "n_video_frames", "onset_analysis", "onset_features", "onset_times",
+    "pool_to_codes",
+]
+
+_EPS = 1e-8
+_SILENCE_PEAK = 1e-5          # below one 16-bit quantisation step: digital silence
+_AMIN = 1e-10                  # power floor before the log (librosa's amin)
+_TEMPO_MIN_BPM = 40.0
+_TEMPO_MAX_BPM = 320.0
+_ONSET_STRENGTH_CLIP = 4.0
+# onset envelope spectrogram (librosa.onset.onset_strength defaults)
+_ENV_N_FFT = 2048
+_ENV_N_MELS = 128
+_ENV_TOP_DB = 80.0
+_BLOCK_FRAMES = 2048           # frames per block in the blocked spectrograms
+
+
+# ----------------------------------------------------------------------------- loading
+
+def _one_line(s: object) -> str:
+    return " ".join(str(s).split())
+
+
+def _bad(path: str, what: str, fix: str) -> AngieInputError:
+    return AngieInputError(_one_line(f"audio file '{path}' {what}; {fix}"))
+
+
+_FIX_FORMAT = "choose a WAV, FLAC, OGG, MP3 or M4A file that plays in a media player"
+
+
+def _header_duration(path: str) -> Optional[float]:
+    """Duration in seconds from the header, without decoding; None when unknown."""
+    try:
+        import soundfile as sf
+        info = sf.info(path)
+        if info.samplerate > 0 and info.frames >= 0:
+            return info.frames / float(info.samplerate)
+    except Exception:
+        pass
+    try:
+        import av
+        with av.open(path, mode="r") as c:
+            if not c.streams.audio:
+                return None
+            st = c.streams.audio[0]
+            if st.duration is not None and st.time_base is not None:
+                return float(st.duration * st.time_base)
+            if c.duration is not None:
+                return c.duration / 1_000_000.0
+    except Exception:
+        pass
+    return None
+
+
+def _decode_soundfile(path: str):
+    """(samples (n, ch) float32, rate) or None when libsndfile cannot read the file."""
+    import soundfile as sf
+    try:
+        data, rate = sf.read(path, dtype="float32", always_2d=True)
+    except Exception:
+        return None
+    return data, int(rate)
+
+
+def _decode_av(path: str):
+    """(mono samples (n,) float32, rate) through PyAV/FFmpeg; raises AngieInputError."""
+    try:
+        import av
+    except ImportError:  # pragma: no cover - av is a dependency
+        raise _bad(path, "cannot be read (not WAV/FLAC/OGG/MP3 and PyAV is not installed)",
+                   "convert it to WAV or install the add-on's dependencies") from None
+    chunks = []
+    rate = None
+    try:
+        container = av.open(path, mode="r")
+    except Exception:
+        raise _bad(path, "is not a readable audio file (unknown format or corrupt)",
+                   _FIX_FORMAT) from None
+    try:
+        if not container.streams.audio:
+            raise _bad(path, "has no audio stream", "choose a file that contains sound")
+        stream = container.streams.audio[0]
+        resampler = av.AudioResampler(format="fltp")     # keep layout and rate
+        try:
+            for frame in container.decode(stream):
+                for f in resampler.resample(frame):
+                    a = f.to_ndarray()
+                    rate = rate or f.sample_rate
+                    chunks.append(np.asarray(a, np.float32).reshape(a.shape[0], -1).mean(0))
+            for f in resampler.resample(None):
+                a = f.to_ndarray()
+                chunks.append(np.asarray(a, np.float32).reshape(a.shape[0], -1).mean(0))
+        except AngieInputError:
+            raise
+        except Exception:
+            if not chunks:      # nothing decodable; a damaged tail keeps what came before
+                raise _bad(path, "is corrupt or truncated and could not be decoded",
+                           _FIX_FORMAT) from None
+    finally:
+        container.close()
+    if not chunks or rate is None:
+        return np.zeros(0, np.float32), int(rate or 0)
+    return np.concatenate(chunks).astype(np.float32, copy=False), int(rate)
+
+
+def load_audio(path, sr: int = 16000, max_seconds: Optional[float] = None) -> np.ndarray:
+    """Decode `path` to a float32 mono wave at `sr` Hz, shape (n,).
+
+    Stereo and multichannel audio is averaged over channels; any sample rate is
+    resampled with soxr.  `max_seconds` rejects longer files (checked from the header
+    before decoding when the header tells the length, else after decoding)."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise _bad(path, "does not exist", "check the path or choose another audio file")
+    if os.path.isdir(path):
+        raise _bad(path, "is a folder, not an audio file", "choose an audio file inside it")
+    if not os.access(path, os.R_OK):
+        raise _bad(path, "cannot be read (permission denied)",
+                   "check the file's permissions")
+    if os.path.getsize(path) == 0:
+        raise _bad(path, "is empty (0 bytes)", "choose an audio file that contains sound")
+
+    def too_long(seconds: float) -> AngieInputError:
+        return _bad(path, f"is {seconds:.1f} s long, more than the limit of "
+                          f"{float(max_seconds):.1f} s",
+                    "trim the audio or raise the length limit")
+
+    if max_seconds is not None:
+        d = _header_duration(path)
+        if d is not None and d > max_seconds:
+            raise too_long(d)
+
+    got = _decode_soundfile(path)
+    if got is not None:
+        data, rate = got
+        wave = data.mean(axis=1, dtype=np.float64).astype(np.float32) if data.shape[1] > 1 \
+            else data[:, 0]
+    else:
+        wave, rate = _decode_av(path)
+
+    if wave.size == 0:
+        raise _bad(path, "contains no samples", "choose an audio file that contains sound")
+    if rate <= 0:
+        raise _bad(path, "has an invalid sample rate", _FIX_FORMAT)
+    if max_seconds is not None and wave.size / rate > max_seconds:
+        raise too_long(wave.size / rate)
+    wave = np.nan_to_num(np.ascontiguousarray(wave, np.float32), nan=0.0, posinf=0.0,
+                         neginf=0.0)
+    if rate != sr:
+        import librosa
+        wave = librosa.resample(wave, orig_sr=rate, target_sr=sr, res_type="soxr_hq")
+        wave = np.ascontiguousarray(wave, np.float32)
+        if wave.size == 0:
+            raise _bad(path, "contains no samples", "choose an audio file that contains sound")
+    return wave
+
+
+def audio_duration(wave: np.ndarray, sr: int = 16000) -> float:
+    """Length of `wave` in seconds."""
+    return len(wave) / float(sr)
+
+
+def n_video_frames(duration_s: float, fps) -> int:
+    """Number of video frames (frame n shows n / fps) that cover `duration_s` seconds."""
+    fps = float(fps)
+    if not fps > 0 or not math.isfinite(fps):
+        raise AngieInputError(f"frame rate {fps} is not positive; use e.g. 25")
+    return max(1, int(math.ceil(float(duration_s) * fps - 1e-6)))
+
+
+def _check_frames(n_frames: int, fps) -> float:
+    fps = float(fps)
+    if not fps > 0 or not math.isfinite(fps):
+        raise AngieInputError(f"frame rate {fps} is not positive; use e.g. 25")
+    if int(n_frames) < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    return fps
+
+
+def _nearest(times: np.ndarray, rate: float, n: int) -> np.ndarray:
+    """Index of the frame (rate per second, n frames) nearest to each time, clipped."""
+    idx = np.floor(np.asarray(times, np.float64) * rate + 0.5).astype(np.int64)
+    return np.clip(idx, 0, max(n - 1, 0))
+
+
+# ----------------------------------------------------------------------------- MFCC
+
+def _as_wave(wave) -> np.ndarray:
+    w = np.asarray(wave, dtype=np.float32).reshape(-1)
+    if w.size == 0:
+        w = np.zeros(1, np.float32)
+    return np.nan_to_num(w, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _power_blocks(wave: np.ndarray, n_fft: int, hop: int, win_length: int):
+    """Yield (start_frame, power spectrogram block (n_fft//2+1, frames)) of a centred,
+    zero-padded STFT with a periodic Hann window (librosa.stft framing)."""
+    import scipy.fft
+    import scipy.signal
+    pad = n_fft // 2
+    y = np.pad(wave.astype(np.float32, copy=False), (pad, pad))
+    n_frames = 1 + (len(y) - n_fft) // hop
+    win = scipy.signal.get_window("hann", win_length, fftbins=True).astype(np.float32)
+    lp = (n_fft - win_length) // 2
+    window = np.zeros(n_fft, np.float32)
+    window[lp:lp + win_length] = win
+    frames = np.lib.stride_tricks.sliding_window_view(y, n_fft)[::hop]   # a view
+    for a in range(0, n_frames, _BLOCK_FRAMES):
+        blk = frames[a:a + _BLOCK_FRAMES] * window
+        spec = scipy.fft.rfft(blk, axis=1)                 # complex64 for float32
+        yield a, (spec.real ** 2 + spec.imag ** 2).astype(np.float32).T
+
+
+def _mfcc_params(cfg: AudioConfig):
+    sr = cfg.sample_rate
+    win = int(round(sr * cfg.mfcc_win_ms / 1000.0))
+    hop = int(round(sr * cfg.mfcc_step_ms / 1000.0))
+    return win, hop
+
+
+def mfcc(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
+    """MFCC frames (1 + len // hop, n_cepstra - 1) float32; frame i centred at i * step."""
+    import librosa
+    import scipy.fft
+    w = _as_wave(wave)
+    win, hop = _mfcc_params(cfg)
+    n_fft = max(cfg.n_fft, win)
+    fb = librosa.filters.mel(sr=cfg.sample_rate, n_fft=n_fft, n_mels=cfg.n_filters
+                             ).astype(np.float32)
+    n_total = 1 + len(w) // hop
+    out = np.empty((n_total, cfg.n_cepstra - 1), np.float32)
+    for a, p in _power_blocks(w, n_fft, hop, win):
+        mel_db = 10.0 * np.log10(np.maximum(fb @ p, _AMIN))
+        c = scipy.fft.dct(mel_db, type=2, norm="ortho", axis=0)[1:cfg.n_cepstra]
+        out[a:a + c.shape[1]] = c.T
+    return out
+
+
+def mfcc_windows(wave: np.ndarray, n_frames: int, fps=25, cfg: AudioConfig = AudioConfig(),
+                 _mfcc: Optional[np.ndarray] = None) -> np.ndarray:
+    """(n_frames, 28, 12) float32: per video frame, the MFCC frames centred on n / fps."""
+    fps = _check_frames(n_frames, fps)
+    m = mfcc(wave, cfg) if _mfcc is None else _mfcc
+    _, hop = _mfcc_params(cfg)
+    rate = cfg.sample_rate / float(hop)                  # 100 MFCC frames per second
+    t = np.arange(int(n_frames), dtype=np.float64) / fps
+    centre = np.floor(t * rate + 0.5).astype(np.int64)
+    W = cfg.mfcc_window
+    idx = centre[:, None] + (np.arange(W) - W // 2)[None, :]
+    idx = np.clip(idx, 0, m.shape[0] - 1)
+    return np.ascontiguousarray(m[idx], np.float32)
+
+
+# ----------------------------------------------------------------------------- onset
+
+def _onset_envelope(w: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """librosa.onset.onset_strength(y, sr, hop_length, lag) computed in blocks
+    (same numbers, bounded memory)."""
+    import librosa
+    sr, hop = cfg.sample_rate, cfg.onset_hop
+    fb = librosa.filters.mel(sr=sr, n_fft=_ENV_N_FFT, n_mels=_ENV_N_MELS).astype(np.float32)
+    n_total = 1 + len(w) // hop
+    s_db = np.empty((_ENV_N_MELS, n_total), np.float32)
+    peak = 0.0
+    for a, p in _power_blocks(w, _ENV_N_FFT, hop, _ENV_N_FFT):
+        mel = fb @ p
+        peak = max(peak, float(mel.max(initial=0.0)))
+        s_db[:, a:a + mel.shape[1]] = 10.0 * np.log10(np.maximum(mel, _AMIN))
+    # power_to_db(ref=np.max, top_db=80): the reference and the floor are per clip
+    s_db -= np.float32(10.0 * np.log10(max(peak, _AMIN)))
+    np.maximum(s_db, s_db.max(initial=-np.inf) - _ENV_TOP_DB, out=s_db)
+    env = librosa.onset.onset_strength(S=s_db, sr=sr, hop_length=hop, lag=cfg.onset_lag,
+                                       n_fft=_ENV_N_FFT)
+    return np.nan_to_num(np.asarray(env, np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _tempogram(env: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """librosa.feature.tempogram(onset_envelope=env, win_length=cfg.tempogram_win)
+    (centred, per-frame max-normalised), computed in column blocks: same numbers,
+    bounded memory."""
+    import librosa
+    win = cfg.tempogram_win
+    n = env.shape[0]
+    half = win // 2
+    padded = np.pad(env, (half, half), mode="linear_ramp", end_values=(0, 0))
+    out = np.empty((win, n), np.float32)
+    for a in range(0, n, _BLOCK_FRAMES * 4):
+        b = min(n, a + _BLOCK_FRAMES * 4)
+        out[:, a:b] = librosa.feature.tempogram(
+            onset_envelope=padded[a:b - 1 + win], sr=cfg.sample_rate,
+            hop_length=cfg.onset_hop, win_length=win, center=False)
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _local_tempo(env: np.ndarray, tg: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """librosa.feature.tempo(tg=tg, aggregate=None) in column blocks: (L,) BPM."""
+    import librosa
+    n = tg.shape[1]
+    out = np.empty(n, np.float64)
+    for a in range(0, n, _BLOCK_FRAMES * 4):
+        b = min(n, a + _BLOCK_FRAMES * 4)
+        out[a:b] = np.asarray(librosa.feature.tempo(
+            onset_envelope=env, sr=cfg.sample_rate, hop_length=cfg.onset_hop,
+            tg=tg[:, a:b], aggregate=None, max_tempo=_TEMPO_MAX_BPM), np.float64).reshape(-1)
+    return out
+
+
+def _fit(a: np.ndarray, n: int) -> np.ndarray:
+    """Trim or edge-pad the last axis of `a` to n."""
+    if a.shape[-1] >= n:
+        return a[..., :n]
+    if a.shape[-1] == 0:
+        return np.zeros(a.shape[:-1] + (n,), a.dtype)
+    pad = [(0, 0)] * (a.ndim - 1) + [(0, n - a.shape[-1])]
+    return np.pad(a, pad, mode="edge")
+
+
+def _is_silent(w: np.ndarray) -> bool:
+    return not bool(np.any(np.abs(w) > _SILENCE_PEAK))
+
+
+def _tempo_bins(cfg: AudioConfig) -> np.ndarray:
+    return np.geomspace(_TEMPO_MIN_BPM, _TEMPO_MAX_BPM, cfg.n_tempo_bins)
+
+
+def _soft_one_hot(bpm: np.ndarray, valid: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """(n,) BPM -> (n, n_tempo_bins) Gaussian soft one-hot in log2 BPM, rows sum to 1."""
+    nb = cfg.n_tempo_bins
+    centres = np.log2(_tempo_bins(cfg))
+    sigma = (centres[-1] - centres[0]) / max(nb - 1, 1) if nb > 1 else 1.0
+    b = np.clip(np.nan_to_num(np.asarray(bpm, np.float64), nan=_TEMPO_MIN_BPM,
+                              posinf=_TEMPO_MAX_BPM, neginf=_TEMPO_MIN_BPM),
+                _TEMPO_MIN_BPM, _TEMPO_MAX_BPM)
+    g = np.exp(-0.5 * ((np.log2(b)[:, None] - centres[None, :]) / sigma) ** 2)
+    s = g.sum(axis=1, keepdims=True)
+    g = np.where(s > _EPS, g / np.maximum(s, _EPS), 0.0)
+    g[~np.asarray(valid, bool)] = 0.0
+    return g.astype(np.float32)
+
+
+def onset_analysis(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> dict:
+    """Everything at the onset rate (sr / hop frames per second), each transform once.
+
+    Returns a dict: ``envelope`` (L,) raw onset strength, ``strength`` (L,) normalised,
+    ``chroma`` (n_chroma, L), ``tempogram`` (tempogram_win, L), ``tempo_bpm`` (L,)
+    (0 where undefined), ``tempo_onehot`` (L, n_tempo_bins), ``beat_frames`` (B,) onset
+    frame indices, ``beat_times`` (B,) and ``onset_times`` (O,) in seconds,
+    ``rate`` (onset frames per second)."""
+    import librosa
+    w = _as_wave(wave)
+    sr, hop = cfg.sample_rate, cfg.onset_hop
+    L = 1 + len(w) // hop
+    rate = sr / float(hop)
+    empty = np.zeros(0, np.float64)
+    if _is_silent(w):
+        return dict(envelope=np.zeros(L, np.float32), strength=np.zeros(L, np.float32),
+                    chroma=np.zeros((cfg.n_chroma, L), np.float32),
+                    tempogram=np.zeros((cfg.tempogram_win, L), np.float32),
+                    tempo_bpm=np.zeros(L, np.float32),
+                    tempo_onehot=np.zeros((L, cfg.n_tempo_bins), np.float32),
+                    beat_frames=np.zeros(0, np.int64), beat_times=empty,
+                    onset_times=empty, rate=rate)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = _fit(_onset_envelope(w, cfg), L)
+
+        chroma = librosa.feature.chroma_cqt(y=w, sr=sr, hop_length=hop, tuning=0.0,
+                                            n_chroma=cfg.n_chroma)
+        chroma = _fit(np.nan_to_num(np.asarray(chroma, np.float32)), L)
+
+        if env.any():
+            tg = _tempogram(env, cfg)
+            # the beat tracker's tempo: librosa's global estimate, from the same
+            # 384-frame tempogram instead of a second 8 s one
+            bpm0 = float(np.asarray(librosa.feature.tempo(
+                onset_envelope=env, sr=sr, hop_length=hop, tg=tg, aggregate=np.mean,
+                max_tempo=_TEMPO_MAX_BPM)).reshape(-1)[0])
+            if not (np.isfinite(bpm0) and bpm0 > 0):
+                bpm0 = None
+            _, beats = librosa.beat.beat_track(onset_envelope=env, sr=sr, hop_length=hop,
+                                               bpm=bpm0, units="frames")
+            # librosa's peak-picking defaults in frames, but at least one frame of
+            # local-maximum context and wait (at 31.25 Hz its 30 ms round down to 0,
+            # which reports one onset twice on neighbouring frames)
+            onsets = librosa.onset.onset_detect(
+                onset_envelope=env, sr=sr, hop_length=hop, units="time",
+                pre_max=max(1, int(0.03 * rate)), post_max=1, pre_avg=int(0.10 * rate),
+                post_avg=int(0.10 * rate) + 1, wait=max(1, int(0.03 * rate)), delta=0.07)
+        else:
+            tg = np.zeros((cfg.tempogram_win, L), np.float32)
+            beats = np.zeros(0, np.int64)
+            onsets = empty
+        tg = _fit(tg, L)
+        valid = tg.max(axis=0) > _EPS
+        if valid.any():
+            bpm = _local_tempo(env, tg, cfg)
+        else:
+            bpm = np.zeros(L)
+    bpm = np.where(valid & np.isfinite(bpm), bpm, 0.0)
+
+    scale = float(np.percentile(env, 99.0)) if env.size else 0.0
+    if not scale > _EPS:
+        scale = float(env.max(initial=0.0))
+    strength = (np.clip(env / scale, 0.0, _ONSET_STRENGTH_CLIP) if scale > _EPS
+                else np.zeros_like(env))
+
+    beats = np.asarray(beats, np.int64).reshape(-1)
+    beats = beats[(beats >= 0) & (beats < L)]
+    return dict(envelope=env, strength=strength.astype(np.float32), chroma=chroma,
+                tempogram=tg, tempo_bpm=bpm.astype(np.float32),
+                tempo_onehot=_soft_one_hot(bpm, valid, cfg),
+                beat_frames=beats, beat_times=beats * (hop / float(sr)),
+                onset_times=np.asarray(onsets, np.float64).reshape(-1), rate=rate)
+
+
+def _onset_matrix(an: dict, n_frames: int, fps: float, cfg: AudioConfig) -> np.ndarray:
+    L = an["envelope"].shape[0]
+    n = int(n_frames)
+    idx = _nearest(np.arange(n, dtype=np.float64) / fps, an["rate"], L)
+    beat = np.zeros(n, np.float32)
+    bt = an["beat_times"]
+    if bt.size:
+        bt = bt[bt * fps < n]                # beats after the last covered frame are dropped
+        beat[_nearest(bt, fps, n)] = 1.0
+    # onset strength is impulsive: each video frame takes the maximum over the onset
+    # frames nearest to it (and its own nearest onset frame), so that no peak is lost
+    # when fps < the onset rate
+    strength = an["strength"][idx].copy()
+    owner = _nearest(np.arange(L, dtype=np.float64) / an["rate"], fps, n)
+    keep = np.arange(L) / an["rate"] * fps < n - 0.5
+    np.maximum.at(strength, owner[keep], an["strength"][keep])
+    out = np.concatenate([
+        an["chroma"].T[idx],
+        an["tempogram"].T[idx],
+        strength[:, None],
+        beat[:, None],
+        an["tempo_onehot"][idx],
+    ], axis=1).astype(np.float32)
+    assert out.shape[1] == cfg.onset_dim, (out.shape, cfg.onset_dim)
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def onset_features(wave: np.ndarray, n_frames: int, fps=25,
+                   cfg: AudioConfig = AudioConfig()) -> np.ndarray:
+    """(n_frames, cfg.onset_dim) float32 onset feature aligned to video frames."""
+    fps = _check_frames(n_frames, fps)
+    return _onset_matrix(onset_analysis(wave, cfg), n_frames, fps, cfg)
+
+
+def detect_beats(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
+    """Beat times in seconds (librosa.beat.beat_track on the onset envelope)."""
+    return onset_analysis(wave, cfg)["beat_times"]
+
+
+def onset_times(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
+    """Onset times in seconds (librosa.onset.onset_detect on the onset envelope)."""
+    return onset_analysis(wave, cfg)["onset_times"]
+
+
+# ----------------------------------------------------------------------------- codes
+
+def pool_to_codes(features: np.ndarray, frames_per_code: int = 8) -> np.ndarray:
+    """Mean over consecutive groups of `frames_per_code` frames along axis 0:
+    (n, ...) -> (ceil(n / frames_per_code), ...); the last group is edge-padded."""
+    f = np.asarray(features)
+    k = int(frames_per_code)
+    if k < 1:
+        raise ValueError("frames_per_code must be >= 1")
+    n = f.shape[0]
+    if n == 0:
+        return np.zeros((0,) + f.shape[1:], np.float32)
+    g = -(-n // k)
+    if g * k != n:
+        f = np.concatenate([f, np.repeat(f[-1:], g * k - n, axis=0)], axis=0)
+    return f.reshape((g, k) + f.shape[1:]).mean(axis=1, dtype=np.float64).astype(np.float32)
+
+
+@dataclass
+class AudioFeatures:
+    """Both features of one clip, aligned to its video frames."""
+    mfcc: np.ndarray        # (n_frames, 28, 12) float32
+    onset: np.ndarray       # (n_frames, onset_dim) float32
+    fps: float = 25.0
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.onset.shape[0])
+
+
+def extract(wave: np.ndarray, n_frames: Optional[int] = None, fps=25,
+            cfg: AudioConfig = AudioConfig()) -> AudioFeatures:
+    """MFCC windows and onset feature for `n_frames` video frames (default: the
+    frames that cover the wave)."""
+    if n_frames is None:
+        n_frames = n_video_frames(audio_duration(wave, cfg.sample_rate), fps)
+    fps = _check_frames(n_frames, fps)
+    return AudioFeatures(mfcc=mfcc_windows(wave, n_frames, fps, cfg),
+                         onset=onset_features(wave, n_frames, fps, cfg), fps=fps)

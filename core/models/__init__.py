@@ -1,0 +1,1 @@
+"""ANGIE networks (torch): image models after MRAA, motion models after the paper."""

@@ -1,0 +1,93 @@
+"""MRAA pixel-wise flow predictor without background motion (ANGIE drops it:
+the background motion is the identity).
+
+At resolution scale_factor * H: per region k a sparse motion
+    z -> A_k (z - mu_drv_k) + mu_src_k,  A_k = A_src_k A_drv_k^-1 * sign(A[0, 0])
+(MRAA's sign fix, removing the +-U ambiguity of the SVD affines) plus the identity
+for the background; the hourglass sees, per motion, a heatmap channel
+(Gaussian(driving) - Gaussian(source) with the covariances; 0 for the background)
+and the source warped by that motion, (K + 1) * (1 + 3) channels in all.  It outputs
+a softmax mask over the K + 1 motions, the dense flow sum_k mask_k * motion_k
+(B, h, w, 2), a sampling grid in `regions.make_grid` coordinates for
+grid_sample(align_corners=False), and an occlusion map sigmoid(.) (B, 1, h, w).
+
+Work that depends only on the source (downscaling, source affines and Gaussians) is
+done once by `prepare_source`; `forward_prepared` then runs per batch of driving
+frames.  A prepared source of batch 1 is broadcast against B driving frames.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..config import ModelConfig
+from .. import regions as R
+from .hourglass import AntiAliasInterpolation2d, Hourglass
+
+
+def _expand(t: torch.Tensor, b: int) -> torch.Tensor:
+    if t.shape[0] == b:
+        return t
+    if t.shape[0] != 1:
+        raise ValueError(f"prepared source batch {t.shape[0]} vs driving batch {b}")
+    return t.expand(b, *t.shape[1:])
+
+
+class FlowPredictor(nn.Module):
+    def __init__(self, cfg: ModelConfig, num_channels: int = 3):
+        super().__init__()
+        fc = cfg.flow
+        self.num_regions = cfg.num_regions
+        self.num_channels = num_channels
+        self.down = AntiAliasInterpolation2d(num_channels, fc.scale_factor)
+        self.hourglass = Hourglass(fc.block_expansion,
+                                   in_features=(self.num_regions + 1) * (num_channels + 1),
+                                   num_blocks=fc.num_blocks, max_features=fc.max_features)
+        self.mask = nn.Conv2d(self.hourglass.out_filters, self.num_regions + 1, kernel_size=7, padding=3)
+        self.occlusion = nn.Conv2d(self.hourglass.out_filters, 1, kernel_size=7, padding=3)
+
+    def prepare_source(self, source_image: torch.Tensor, source_regions: dict) -> dict:
+        """Everything that depends only on the source: dict(image (B, 3, h, w), mu,
+        affine (B, K, 2, 2), gaussian (B, K, h, w))."""
+        img = self.down(source_image)
+        h, w = img.shape[2:]
+        mu, cov = source_regions["mu"], source_regions["cov"]
+        return {"image": img, "mu": mu, "affine": R.cov_to_affine(cov),
+                "gaussian": R.gaussian_heatmap(mu, cov, h, w)}
+
+    def sparse_motions(self, prep: dict, driving_regions: dict) -> torch.Tensor:
+        """(B, K + 1, h, w, 2): index 0 the identity (background), 1.. the regions."""
+        mu_d, cov_d = driving_regions["mu"], driving_regions["cov"]
+        b = mu_d.shape[0]
+        h, w = prep["image"].shape[2:]
+        grid = R.make_grid(h, w, mu_d.device, mu_d.dtype)
+        a = torch.matmul(_expand(prep["affine"], b), R.inv2x2(R.cov_to_affine(cov_d)))
+        a = a * torch.where(a[..., :1, :1] >= 0, 1.0, -1.0).to(a.dtype)
+        t = _expand(prep["mu"], b) - torch.einsum("bkij,bkj->bki", a, mu_d)
+        motions = torch.einsum("bkij,hwj->bkhwi", a, grid) + t[:, :, None, None, :]
+        bg = grid.expand(b, 1, h, w, 2)
+        return torch.cat([bg, motions], dim=1)
+
+    def forward_prepared(self, prep: dict, driving_regions: dict) -> dict:
+        """-> dict(flow (B, h, w, 2), mask (B, K + 1, h, w), occlusion (B, 1, h, w))."""
+        mu_d, cov_d = driving_regions["mu"], driving_regions["cov"]
+        b, k = mu_d.shape[:2]
+        src = _expand(prep["image"], b)
+        c, h, w = src.shape[1:]
+        heat = R.gaussian_heatmap(mu_d, cov_d, h, w) - _expand(prep["gaussian"], b)
+        heat = torch.cat([torch.zeros_like(heat[:, :1]), heat], dim=1)            # (B, K+1, h, w)
+        motions = self.sparse_motions(prep, driving_regions)                        # (B, K+1, h, w, 2)
+        rep = src.unsqueeze(1).expand(b, k + 1, c, h, w).reshape(b * (k + 1), c, h, w)
+        deformed = F.grid_sample(rep, motions.reshape(b * (k + 1), h, w, 2), mode="bilinear",
+                                 padding_mode="zeros", align_corners=R.ALIGN_CORNERS)
+        deformed = deformed.view(b, k + 1, c, h, w)
+        x = torch.cat([heat.unsqueeze(2), deformed], dim=2).view(b, (k + 1) * (c + 1), h, w)
+        feat = self.hourglass(x)
+        mask = F.softmax(self.mask(feat), dim=1)
+        flow = torch.einsum("bkhw,bkhwi->bhwi", mask, motions)
+        occlusion = torch.sigmoid(self.occlusion(feat))
+        return {"flow": flow, "mask": mask, "occlusion": occlusion}
+
+    def forward(self, source_image: torch.Tensor, driving_regions: dict, source_regions: dict) -> dict:
+        return self.forward_prepared(self.prepare_source(source_image, source_regions), driving_regions)

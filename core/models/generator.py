@@ -1,0 +1,96 @@
+"""Johnson-style generator with warped skips (MRAA's Generator without its own
+flow predictor: the flow and occlusion come from `FlowPredictor`).
+
+Encoder: 7x7 conv-BN-ReLU (block_expansion channels), `num_down_blocks` down blocks
+conv3x3-BN-ReLU-AvgPool2 doubling the channels (capped at max_features).
+Decoder: the deepest feature warped by the flow and multiplied by the occlusion map,
+`num_bottleneck_blocks` residual blocks, `num_down_blocks` up blocks
+Upsample2-conv3x3-BN-ReLU, 7x7 conv + sigmoid to RGB.
+
+Skips (cfg.generator.skips), merged the MRAA way: before each up block and before
+the last conv, the encoder feature of that size is warped by the flow (resized to
+that size) and blended with the decoder feature by the occlusion map o (resized):
+    out = o * warp(skip) + (1 - o) * out,
+and the RGB output is blended the same way with the warped source image.  Occlusion
+1 everywhere therefore makes the output the warped source.
+
+`encode(source)` runs once per job; `decode(encoded, flow, occlusion)` per batch of
+frames, where a batch-1 `encoded` is broadcast against B flows.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..config import ModelConfig
+from .. import regions as R
+from .hourglass import DownBlock2d, ResBlock2d, SameBlock2d, UpBlock2d
+
+
+class Generator(nn.Module):
+    def __init__(self, cfg: ModelConfig, num_channels: int = 3):
+        super().__init__()
+        gc = cfg.generator
+        be, mf, nd = gc.block_expansion, gc.max_features, gc.num_down_blocks
+        self.skips = gc.skips
+        self.first = SameBlock2d(num_channels, be, kernel_size=7)
+        self.down_blocks = nn.ModuleList(
+            DownBlock2d(min(mf, be * 2 ** i), min(mf, be * 2 ** (i + 1))) for i in range(nd))
+        deep = min(mf, be * 2 ** nd)
+        self.bottleneck = nn.Sequential(*(ResBlock2d(deep) for _ in range(gc.num_bottleneck_blocks)))
+        self.up_blocks = nn.ModuleList(
+            UpBlock2d(min(mf, be * 2 ** (nd - i)), min(mf, be * 2 ** (nd - i - 1))) for i in range(nd))
+        self.final = nn.Conv2d(be, num_channels, kernel_size=7, padding=3)
+
+    def encode(self, source: torch.Tensor) -> list:
+        """source (B, 3, H, W) -> [source, f0 (H), f1 (H/2), ..., f_n (H / 2**n)];
+        element 0 is the image itself (for the final skip)."""
+        out = self.first(source)
+        feats = [source, out]
+        for block in self.down_blocks:
+            out = block(out)
+            feats.append(out)
+        return feats
+
+    def decode(self, encoded: list, flow: torch.Tensor, occlusion: torch.Tensor | None) -> torch.Tensor:
+        """encoded from `encode` (batch 1 or B), flow (B, h, w, 2), occlusion (B, 1, h, w)
+        or None -> (B, 3, H, W) in [0, 1]."""
+        flows, occs = {}, {}
+
+        def at(size):
+            if size not in flows:
+                flows[size] = R.resize_flow(flow, *size)
+                if occlusion is not None:
+                    o = occlusion
+                    if tuple(o.shape[2:]) != size:
+                        o = F.interpolate(o, size=size, mode="bilinear", align_corners=R.ALIGN_CORNERS)
+                    occs[size] = o
+            return flows[size], occs.get(size)
+
+        def apply(skip, previous):
+            f, o = at(tuple(skip.shape[2:]))
+            warped = R.warp(skip, f)
+            if o is None:
+                return warped
+            if previous is None:
+                return warped * o
+            return warped * o + previous * (1.0 - o)
+
+        out = apply(encoded[-1], None)
+        out = self.bottleneck(out)
+        n = len(self.up_blocks)
+        for i, block in enumerate(self.up_blocks):
+            if self.skips:
+                out = apply(encoded[-(i + 1)], out)
+            out = block(out)
+        if self.skips:
+            out = apply(encoded[-(n + 1)], out)
+        out = torch.sigmoid(self.final(out))
+        if self.skips:
+            out = apply(encoded[0], out)
+        return out
+
+    def forward(self, source: torch.Tensor, flow: torch.Tensor,
+                occlusion: torch.Tensor | None) -> torch.Tensor:
+        return self.decode(self.encode(source), flow, occlusion)

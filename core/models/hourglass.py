@@ -1,0 +1,157 @@
+"""Building blocks shared by the image models (after MRAA / FOMM).
+
+`Hourglass` is the U-Net of the region and flow predictors: `num_blocks` encoder
+blocks conv3x3-BN-ReLU-AvgPool2 and as many decoder blocks Upsample2-conv3x3-BN-ReLU,
+each decoder output concatenated with the encoder feature of the same size; block i
+has min(max_features, block_expansion * 2**(i+1)) channels.  The output keeps the
+input size and has `out_filters` = block_expansion + in_features channels (the last
+concatenation is with the input itself).  Input sides must be multiples of
+2**num_blocks.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..regions import ALIGN_CORNERS
+
+
+class DownBlock2d(nn.Module):
+    """conv3x3 - BN - ReLU - AvgPool2."""
+
+    def __init__(self, in_features: int, out_features: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_features, out_features, kernel_size=3, padding=1)
+        self.norm = nn.BatchNorm2d(out_features, affine=True)
+
+    def forward(self, x):
+        return F.avg_pool2d(F.relu(self.norm(self.conv(x))), kernel_size=2)
+
+
+class UpBlock2d(nn.Module):
+    """Upsample2 (nearest) - conv3x3 - BN - ReLU."""
+
+    def __init__(self, in_features: int, out_features: int):
+        super().__init__()
+        self.conv = nn.Conv2d(in_features, out_features, kernel_size=3, padding=1)
+        self.norm = nn.BatchNorm2d(out_features, affine=True)
+
+    def forward(self, x):
+        x = F.interpolate(x, scale_factor=2, mode="nearest")
+        return F.relu(self.norm(self.conv(x)))
+
+
+class SameBlock2d(nn.Module):
+    """conv (same size) - BN - ReLU."""
+
+    def __init__(self, in_features: int, out_features: int, kernel_size: int = 3):
+        super().__init__()
+        self.conv = nn.Conv2d(in_features, out_features, kernel_size, padding=kernel_size // 2)
+        self.norm = nn.BatchNorm2d(out_features, affine=True)
+
+    def forward(self, x):
+        return F.relu(self.norm(self.conv(x)))
+
+
+class ResBlock2d(nn.Module):
+    """Pre-activation residual block: x + conv(ReLU(BN(conv(ReLU(BN(x))))))."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.norm1 = nn.BatchNorm2d(features, affine=True)
+        self.conv1 = nn.Conv2d(features, features, kernel_size=3, padding=1)
+        self.norm2 = nn.BatchNorm2d(features, affine=True)
+        self.conv2 = nn.Conv2d(features, features, kernel_size=3, padding=1)
+
+    def forward(self, x):
+        out = self.conv1(F.relu(self.norm1(x)))
+        out = self.conv2(F.relu(self.norm2(out)))
+        return x + out
+
+
+class Encoder(nn.Module):
+    def __init__(self, block_expansion: int, in_features: int, num_blocks: int, max_features: int):
+        super().__init__()
+        blocks = []
+        for i in range(num_blocks):
+            cin = in_features if i == 0 else min(max_features, block_expansion * 2 ** i)
+            blocks.append(DownBlock2d(cin, min(max_features, block_expansion * 2 ** (i + 1))))
+        self.down_blocks = nn.ModuleList(blocks)
+
+    def forward(self, x):
+        outs = [x]
+        for block in self.down_blocks:
+            outs.append(block(outs[-1]))
+        return outs
+
+
+class Decoder(nn.Module):
+    def __init__(self, block_expansion: int, in_features: int, num_blocks: int, max_features: int):
+        super().__init__()
+        blocks = []
+        for i in reversed(range(num_blocks)):
+            cin = (1 if i == num_blocks - 1 else 2) * min(max_features, block_expansion * 2 ** (i + 1))
+            blocks.append(UpBlock2d(cin, min(max_features, block_expansion * 2 ** i)))
+        self.up_blocks = nn.ModuleList(blocks)
+        self.out_filters = block_expansion + in_features
+
+    def forward(self, feats):
+        feats = list(feats)
+        out = feats.pop()
+        for block in self.up_blocks:
+            out = torch.cat([block(out), feats.pop()], dim=1)
+        return out
+
+
+class Hourglass(nn.Module):
+    """U-Net: (B, in_features, H, W) -> (B, out_filters, H, W)."""
+
+    def __init__(self, block_expansion: int, in_features: int, num_blocks: int = 5,
+                 max_features: int = 1024):
+        super().__init__()
+        self.num_blocks = num_blocks
+        self.encoder = Encoder(block_expansion, in_features, num_blocks, max_features)
+        self.decoder = Decoder(block_expansion, in_features, num_blocks, max_features)
+        self.out_filters = self.decoder.out_filters
+
+    def forward(self, x):
+        return self.decoder(self.encoder(x))
+
+
+class AntiAliasInterpolation2d(nn.Module):
+    """Downscale by `scale` with anti-aliasing (MRAA's AntiAliasInterpolation2d):
+    a fixed Gaussian blur, sigma = (1/scale - 1)/2, then bilinear resampling to the
+    output pixel centres (align_corners=False, so the output grid is the
+    `make_grid` grid of the smaller size).  Borders are replicated, not zero padded.
+    The kernel is derived from `scale` and is not saved in state dicts."""
+
+    def __init__(self, channels: int, scale: float):
+        super().__init__()
+        self.scale = float(scale)
+        self.channels = channels
+        if self.scale == 1.0:
+            self.register_buffer("weight", torch.ones(channels, 1, 1, 1), persistent=False)
+            self.pad = 0
+            return
+        sigma = (1.0 / self.scale - 1.0) / 2.0
+        size = 2 * round(sigma * 4) + 1
+        t = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
+        g = torch.exp(-t ** 2 / (2 * sigma ** 2))
+        k = g[:, None] * g[None, :]
+        k = k / k.sum()
+        self.register_buffer("weight", k.expand(channels, 1, size, size).clone(), persistent=False)
+        self.pad = size // 2
+
+    def out_size(self, h: int, w: int) -> tuple[int, int]:
+        return int(math.floor(h * self.scale)), int(math.floor(w * self.scale))
+
+    def forward(self, x):
+        if self.scale == 1.0:
+            return x
+        h, w = self.out_size(*x.shape[2:])
+        out = F.pad(x, (self.pad,) * 4, mode="replicate")
+        out = F.conv2d(out, self.weight.to(x.dtype), groups=self.channels)
+        return F.interpolate(out, size=(h, w), mode="bilinear", align_corners=ALIGN_CORNERS)

@@ -1,0 +1,108 @@
+"""Motion refinement (main paper section 3.4, supplement C and Table 1).
+
+The refiner adds the subtle rhythmic movement the quantized codes cannot carry: from the
+MFCC window of each video frame (28 MFCC frames x 12 cepstra) it predicts a per-frame
+residual of mu (2) and of the Cholesky factor Lp (3) for each of the K regions.
+
+    AudioEncoder   the supplement's Table 1, per frame: 1 x 28 x 12 -> 128
+    BiLSTM         over the frames of the sequence (the main paper)
+    Linear         2 * lstm_hidden -> K * 5, reshaped to (B, T, K, 5) = (mu 2, Lp 3)
+
+Table 1 lists ReLU only with the linear layers; we put one after every convolution as
+well (a conv stack without non-linearities would collapse into one linear map).  The
+channel counts and linear widths come from RefineConfig (paper: (64, 128, 256, 256,
+512) and (2048, 256, 128)); the flatten size is computed from them and the input size.
+The last layer starts small, so a fresh refiner adds almost nothing to the motion.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..config import ModelConfig, RefineConfig
+
+
+def _pool_out(n: int, k: int, s: int) -> int:
+    return (n - k) // s + 1
+
+
+class AudioEncoder(nn.Module):
+    """Table 1: MFCC window (N, 1, window, n_mfcc) -> feature (N, fc_dims[-1])."""
+
+    def __init__(self, rcfg: RefineConfig, window: int = 28, n_mfcc: int = 12):
+        super().__init__()
+        c1, c2, c3, c4, c5 = rcfg.conv_channels
+        self.window, self.n_mfcc = window, n_mfcc
+        self.conv = nn.Sequential(
+            nn.Conv2d(1, c1, 3, 1, 1), nn.ReLU(),
+            nn.Conv2d(c1, c2, 3, 1, 1), nn.ReLU(),
+            nn.MaxPool2d(3, (1, 2)),
+            nn.Conv2d(c2, c3, 3, 1, 1), nn.ReLU(),
+            nn.Conv2d(c3, c4, 3, 1, 1), nn.ReLU(),
+            nn.Conv2d(c4, c5, 3, 1, 1), nn.ReLU(),
+            nn.MaxPool2d(3, (2, 2)),
+        )
+        h = _pool_out(_pool_out(window, 3, 1), 3, 2)
+        w = _pool_out(_pool_out(n_mfcc, 3, 2), 3, 2)
+        if h < 1 or w < 1:
+            raise ValueError(f"MFCC window {window} x {n_mfcc} is too small for the audio encoder")
+        self.flat_dim = c5 * h * w          # 512 * 12 * 2 = 12288 in the paper preset
+        layers, d = [], self.flat_dim
+        for d_out in rcfg.fc_dims:
+            layers += [nn.Linear(d, d_out), nn.ReLU()]
+            d = d_out
+        self.fc = nn.Sequential(*layers)
+        self.out_dim = d
+        # He initialisation for the ReLU stack: PyTorch's default shrinks the signal
+        # layer after layer, and the 128-d feature would start near zero
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Linear)):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(self.conv(x).flatten(1))
+
+
+class MotionRefiner(nn.Module):
+    """MFCC windows (B, T, window, n_mfcc) -> residuals (B, T, K, 5) = (d mu 2, d Lp 3)."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        r = cfg.refine
+        self.K = cfg.num_regions
+        self.window, self.n_mfcc = cfg.audio.mfcc_window, cfg.audio.n_mfcc
+        self.encoder = AudioEncoder(r, self.window, self.n_mfcc)
+        self.lstm = nn.LSTM(self.encoder.out_dim, r.lstm_hidden, num_layers=r.lstm_layers,
+                            batch_first=True, bidirectional=True)
+        self.out = nn.Linear(2 * r.lstm_hidden, self.K * 5)
+        nn.init.normal_(self.out.weight, std=1e-3)
+        nn.init.zeros_(self.out.bias)
+        # per-cepstrum standardisation of the MFCC input, measured on the training data
+        # by the trainer (set_normalisation) and saved with the weights
+        self.register_buffer("mfcc_mean", torch.zeros(self.n_mfcc))
+        self.register_buffer("mfcc_std", torch.ones(self.n_mfcc))
+
+    @torch.no_grad()
+    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.mfcc_mean.copy_(torch.as_tensor(mean, dtype=self.mfcc_mean.dtype))
+        self.mfcc_std.copy_(torch.as_tensor(std, dtype=self.mfcc_std.dtype).clamp_min(1e-6))
+
+    def forward(self, mfcc: torch.Tensor) -> torch.Tensor:
+        if mfcc.dim() != 4 or mfcc.shape[2:] != (self.window, self.n_mfcc):
+            raise ValueError(f"mfcc must be (B, T, {self.window}, {self.n_mfcc}), got {tuple(mfcc.shape)}")
+        B, T = mfcc.shape[:2]
+        mfcc = (mfcc - self.mfcc_mean) / self.mfcc_std
+        f = self.encoder(mfcc.reshape(B * T, 1, self.window, self.n_mfcc)).view(B, T, -1)
+        h, _ = self.lstm(f)
+        return self.out(h).view(B, T, self.K, 5)
+
+    def loss(self, mfcc: torch.Tensor, target_residual: torch.Tensor) -> torch.Tensor:
+        """L1 between the predicted and the target residuals (B, T, K, 5)."""
+        return F.l1_loss(self.forward(mfcc), target_residual)
+
+    @staticmethod
+    def split(residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., K, 5) -> (mu residual (..., K, 2), Lp residual (..., K, 3))."""
+        return residual[..., :2], residual[..., 2:]

@@ -1,0 +1,244 @@
+"""VQ-Motion Extractor (main paper section 3.2, supplement C).
+
+Two independent streams, one for the position-irrelevant shift d_mu (2K channels) and
+one for the Cholesky-factor change d_L (3K channels); tensors are channels-first
+(B, C, T) as conv1d wants them (docs/ARCHITECTURE.md).  Each stream is
+
+    encoder   3 x Conv1d(k3, s2, p1), ReLU between      C -> hidden -> hidden -> l
+    quantizer nearest of M codebook entries of size l, straight-through gradient
+    decoder   3 x (Upsample x2, Conv1d(k3, s1, p1)), ReLU between   l -> hidden -> hidden -> C
+
+so a clip of T = 96 frames becomes T' = 12 codes per stream.
+
+Loss per stream (PAPER_FACTS, "VQ loss"), summed over the two streams:
+
+    L1(recon, target) + MSE(z_q, sg[z_e]) + beta * MSE(z_e, sg[z_q]),   beta = cfg.vq.beta
+
+The paper writes the two codebook terms with bars; we use the squared L2 (mean squared
+error) of the original VQ-VAE (van den Oord et al. 2017) for both: the squared
+distance is what the nearest-neighbour lookup minimises, so the codebook term moves each
+entry towards the mean of the encoder outputs assigned to it.  The codebook is learnt by
+this explicit term (no EMA codebook), as in the paper.
+
+Addition the paper does not mention: dead-code reset.  Each Quantizer counts how often
+each entry is assigned (`hits` since the last reset, and `usage`, an exponential moving
+average of per-batch counts, for monitoring); both are registered buffers, so they are
+saved with the weights.  The trainer calls `reset_dead_codes` every N steps, which
+re-initialises the entries that were assigned fewer than `threshold` times since the
+previous call to random encoder outputs of the current batch (Bailando and Jukebox do
+the same).  Without it, a codebook initialised far from the encoder outputs collapses to
+a handful of used entries.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..config import ModelConfig
+
+
+class Quantizer(nn.Module):
+    """M codebook entries of dimension l; nearest-neighbour lookup, straight-through."""
+
+    def __init__(self, M: int, l: int, usage_decay: float = 0.99):
+        super().__init__()
+        self.M, self.l = M, l
+        self.usage_decay = usage_decay
+        self.codebook = nn.Parameter(torch.empty(M, l).uniform_(-1.0 / M, 1.0 / M))
+        self.register_buffer("usage", torch.zeros(M))   # EMA of assignments per batch
+        self.register_buffer("hits", torch.zeros(M))    # assignments since the last reset
+
+    @staticmethod
+    def flatten(z_e: torch.Tensor) -> torch.Tensor:
+        """(B, l, T') -> (B * T', l)."""
+        return z_e.transpose(1, 2).reshape(-1, z_e.shape[1])
+
+    def lookup(self, z_e: torch.Tensor) -> torch.Tensor:
+        """Encoder outputs (B, l, T') -> codes (B, T') long, the nearest entries."""
+        B, l, T = z_e.shape
+        flat = self.flatten(z_e)
+        cb = self.codebook
+        d = (flat.pow(2).sum(1, keepdim=True) - 2.0 * flat @ cb.t() + cb.pow(2).sum(1)[None, :])
+        return d.argmin(dim=1).view(B, T)
+
+    def embed(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes (B, T') -> entries (B, l, T')."""
+        return F.embedding(codes, self.codebook).transpose(1, 2)
+
+    def forward(self, z_e: torch.Tensor):
+        """-> codes (B, T'), z_q (B, l, T') with straight-through gradient to z_e,
+        codebook loss MSE(z_q, sg[z_e]), commitment loss MSE(z_e, sg[z_q])."""
+        codes = self.lookup(z_e)
+        z_q = self.embed(codes)
+        codebook_loss = F.mse_loss(z_q, z_e.detach())
+        commit_loss = F.mse_loss(z_e, z_q.detach())
+        z_q_st = z_e + (z_q - z_e).detach()
+        if self.training:
+            with torch.no_grad():
+                counts = torch.bincount(codes.reshape(-1), minlength=self.M).to(self.hits.dtype)
+                self.hits.add_(counts)
+                self.usage.mul_(self.usage_decay).add_(counts, alpha=1.0 - self.usage_decay)
+        return codes, z_q_st, codebook_loss, commit_loss
+
+    @staticmethod
+    def perplexity(codes: torch.Tensor, M: int) -> torch.Tensor:
+        """exp(entropy) of the code histogram: 1 when one entry is used, M when all equally."""
+        p = torch.bincount(codes.reshape(-1), minlength=M).float()
+        p = p / p.sum().clamp_min(1.0)
+        return torch.exp(-(p * torch.log(p.clamp_min(1e-10))).sum())
+
+    @torch.no_grad()
+    def reset_dead_codes(self, z_e_flat: torch.Tensor, threshold: float = 1.0,
+                         generator: torch.Generator | None = None) -> int:
+        """Re-initialise the entries assigned fewer than `threshold` times since the last
+        call to random rows of `z_e_flat` (N, l), encoder outputs of the current batch.
+        Live entries are untouched.  Starts a new counting window; returns how many
+        entries were reset."""
+        N = z_e_flat.shape[0]
+        if N == 0:
+            return 0
+        dead = self.hits < threshold
+        n_dead = int(dead.sum())
+        if n_dead:
+            z = z_e_flat.detach().to(self.codebook.dtype)
+            gdev = generator.device if generator is not None else "cpu"
+            if N >= n_dead:
+                idx = torch.randperm(N, generator=generator, device=gdev)[:n_dead]
+            else:
+                idx = torch.randint(0, N, (n_dead,), generator=generator, device=gdev)
+            self.codebook.data[dead] = z[idx.to(z.device)]
+            self.usage[dead] = 0.0
+        self.hits.zero_()
+        return n_dead
+
+
+def _encoder(c_in: int, hidden: int, code_dim: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv1d(c_in, hidden, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Conv1d(hidden, hidden, 3, stride=2, padding=1), nn.ReLU(),
+        nn.Conv1d(hidden, code_dim, 3, stride=2, padding=1),
+    )
+
+
+def _decoder(code_dim: int, hidden: int, c_out: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv1d(code_dim, hidden, 3, 1, 1), nn.ReLU(),
+        nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv1d(hidden, hidden, 3, 1, 1), nn.ReLU(),
+        nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv1d(hidden, c_out, 3, 1, 1),
+    )
+
+
+class VQMotion(nn.Module):
+    """The two-stream VQ-VAE over (d_mu (B, 2K, T), d_L (B, 3K, T)); T a multiple of 8."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        v = cfg.vq
+        if v.downsample != 8:
+            raise ValueError(f"VQMotion has three stride-2 convolutions (downsampling 8), "
+                             f"config asks for {v.downsample}")
+        self.cfg = cfg
+        self.K = cfg.num_regions
+        self.M = v.codebook_size
+        self.beta = v.beta
+        self.downsample = 8
+        self.channels = {"mu": 2 * self.K, "L": 3 * self.K}
+        self.enc_mu = _encoder(2 * self.K, v.hidden, v.code_dim)
+        self.enc_L = _encoder(3 * self.K, v.hidden, v.code_dim)
+        self.quant_mu = Quantizer(v.codebook_size, v.code_dim)
+        self.quant_L = Quantizer(v.codebook_size, v.code_dim)
+        self.dec_mu = _decoder(v.code_dim, v.hidden, 2 * self.K)
+        self.dec_L = _decoder(v.code_dim, v.hidden, 3 * self.K)
+
+    def _check(self, d_mu: torch.Tensor, d_L: torch.Tensor) -> None:
+        if d_mu.dim() != 3 or d_mu.shape[1] != 2 * self.K:
+            raise ValueError(f"d_mu must be (B, {2 * self.K}, T), got {tuple(d_mu.shape)}")
+        if d_L.dim() != 3 or d_L.shape[1] != 3 * self.K:
+            raise ValueError(f"d_L must be (B, {3 * self.K}, T), got {tuple(d_L.shape)}")
+        if d_mu.shape[2] != d_L.shape[2] or d_mu.shape[2] % self.downsample:
+            raise ValueError(f"d_mu and d_L need the same T, a multiple of {self.downsample}; "
+                             f"got {d_mu.shape[2]} and {d_L.shape[2]}")
+
+    # --- the three stages ---------------------------------------------------------------
+    def encode(self, d_mu: torch.Tensor, d_L: torch.Tensor):
+        """-> (z_e_mu, z_e_L), each (B, l, T / 8)."""
+        return self.enc_mu(d_mu), self.enc_L(d_L)
+
+    def quantize(self, z_e_mu: torch.Tensor, z_e_L: torch.Tensor):
+        """-> (codes_mu, codes_L, z_q_mu, z_q_L): codes (B, T') long, z_q (B, l, T') with
+        the straight-through gradient (forward value = codebook entries)."""
+        codes_mu, z_q_mu, _, _ = self.quant_mu(z_e_mu)
+        codes_L, z_q_L, _, _ = self.quant_L(z_e_L)
+        return codes_mu, codes_L, z_q_mu, z_q_L
+
+    def decode(self, z_q_mu: torch.Tensor, z_q_L: torch.Tensor):
+        """(B, l, T') each -> (d_mu (B, 2K, 8T'), d_L (B, 3K, 8T'))."""
+        return self.dec_mu(z_q_mu), self.dec_L(z_q_L)
+
+    def decode_codes(self, codes_mu: torch.Tensor, codes_L: torch.Tensor):
+        """Codes (B, T') each -> (d_mu (B, 2K, 8T'), d_L (B, 3K, 8T'))."""
+        return self.decode(self.quant_mu.embed(codes_mu), self.quant_L.embed(codes_L))
+
+    @torch.no_grad()
+    def encode_codes(self, d_mu: torch.Tensor, d_L: torch.Tensor):
+        """Motion -> (codes_mu, codes_L) (B, T'), without touching the usage counters:
+        the GPT's training targets."""
+        self._check(d_mu, d_L)
+        z_mu, z_L = self.encode(d_mu, d_L)
+        return self.quant_mu.lookup(z_mu), self.quant_L.lookup(z_L)
+
+    # --- training -------------------------------------------------------------------------
+    def forward(self, d_mu: torch.Tensor, d_L: torch.Tensor) -> dict:
+        """-> dict(recon_mu, recon_L, codes_mu, codes_L, loss, parts); `parts` holds the
+        detached terms (recon/codebook/commit per stream) and the code perplexities."""
+        self._check(d_mu, d_L)
+        z_e_mu, z_e_L = self.encode(d_mu, d_L)
+        codes_mu, z_q_mu, cb_mu, cm_mu = self.quant_mu(z_e_mu)
+        codes_L, z_q_L, cb_L, cm_L = self.quant_L(z_e_L)
+        recon_mu, recon_L = self.decode(z_q_mu, z_q_L)
+        rec_mu = F.l1_loss(recon_mu, d_mu)
+        rec_L = F.l1_loss(recon_L, d_L)
+        loss = (rec_mu + cb_mu + self.beta * cm_mu) + (rec_L + cb_L + self.beta * cm_L)
+        parts = {
+            "recon_mu": rec_mu.detach(), "codebook_mu": cb_mu.detach(), "commit_mu": cm_mu.detach(),
+            "recon_L": rec_L.detach(), "codebook_L": cb_L.detach(), "commit_L": cm_L.detach(),
+            "perplexity_mu": Quantizer.perplexity(codes_mu, self.M),
+            "perplexity_L": Quantizer.perplexity(codes_L, self.M),
+        }
+        return {"recon_mu": recon_mu, "recon_L": recon_L, "codes_mu": codes_mu,
+                "codes_L": codes_L, "loss": loss, "parts": parts}
+
+    def loss(self, d_mu: torch.Tensor, d_L: torch.Tensor) -> torch.Tensor:
+        return self.forward(d_mu, d_L)["loss"]
+
+    @torch.no_grad()
+    def reset_dead_codes(self, d_mu: torch.Tensor, d_L: torch.Tensor, threshold: float = 1.0,
+                         generator: torch.Generator | None = None) -> tuple[int, int]:
+        """Dead-code reset of both codebooks from the encoder outputs of this batch (see
+        the module docstring); returns the number of entries reset per stream."""
+        self._check(d_mu, d_L)
+        z_mu, z_L = self.encode(d_mu, d_L)
+        n_mu = self.quant_mu.reset_dead_codes(Quantizer.flatten(z_mu), threshold, generator)
+        n_L = self.quant_L.reset_dead_codes(Quantizer.flatten(z_L), threshold, generator)
+        return n_mu, n_L
+
+    # --- generation -------------------------------------------------------------------------
+    @torch.no_grad()
+    def rest_codes(self, T: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The codes the encoder assigns to the first T frames (default cfg.clip_frames) of
+        an all-zero input (no motion): (code_mu, code_L), each (ceil(T / 8),) long.
+
+        The zero clip is at least cfg.clip_frames long, so code 0 sees the encoder's zero
+        padding on its left only, as the first code of every training clip does;
+        `rest_codes(1)[k][0]` is the first code of a generated sequence."""
+        T = self.cfg.clip_frames if T is None else int(T)
+        if T <= 0:
+            raise ValueError(f"T must be positive, got {T}")
+        n = -(-T // self.downsample)
+        frames = max(n, -(-self.cfg.clip_frames // self.downsample)) * self.downsample
+        p = self.quant_mu.codebook
+        zero_mu = torch.zeros(1, 2 * self.K, frames, device=p.device, dtype=p.dtype)
+        zero_L = torch.zeros(1, 3 * self.K, frames, device=p.device, dtype=p.dtype)
+        z_mu, z_L = self.encode(zero_mu, zero_L)
+        return self.quant_mu.lookup(z_mu)[0, :n], self.quant_L.lookup(z_L)[0, :n]

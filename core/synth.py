@@ -1,0 +1,864 @@
+"""Synthetic talking speakers whose gestures are caused by their audio.
+
+A benchmark that can be made, learnt and measured on a 2-core CPU: every clip is a
+speech-like audio track and a video of an articulated upper body whose motion is a
+function of that audio's event timeline.
+
+Audio (16 kHz mono): phrases of syllables (about 4-6 per second) separated by pauses
+of 0.3-1.2 s of silence.  A syllable is a voiced harmonic tone shaped by a vowel's
+formants (sometimes preceded by a short noise burst, a plosive), or, for a few
+unstressed ones, an amplitude-modulated noise band (a fricative).  Pitch falls along
+each phrase (declination) and rises and falls on accents; stressed syllables are
+louder, longer and higher, and their onsets are the beats.  Each phrase has its own
+loudness.
+
+Video: a front view of head, neck, torso, upper arms, forearms and hands drawn with
+anti-aliased signed distance fields over a static procedural background.  Each beat
+triggers a gesture stroke of the speaker's style: a fast attack (raised cosine,
+`attack` seconds) whose apex lands exactly on the beat time, then a smooth decay
+((1 + u/tau) exp(-u/tau)); its amplitude is the beat syllable's loudness.  A gate closes
+within `release` seconds after a phrase ends, so in pauses the arms are at rest and only
+a slight breathing moves the shoulders (a fraction of a pixel).  The head nods down on
+each beat and tilts towards the gesturing arm; the mouth opens with the syllable
+envelope.  Nothing moves that the audio did not cause, except the breathing.
+
+Everything is a function of (style, seed, seconds, fps, size) through numpy Generators:
+the same arguments give byte-identical audio and frames.
+
+Python API: `render_clip(style, seed, seconds, fps, size) -> (audio, frames, meta)`,
+`SPEAKERS` (style dicts), `speaker_style(i)` (SPEAKERS[i], procedural beyond).
+Command line: `python -m core synth --out DIR --speakers N --minutes M --seed S`
+writes `DIR/speaker_<i>/clip_<j>/{frames/000001.png..., audio.wav, meta.json}` and
+`DIR/manifest.json`.  The environment variable ANGIE_SYNTH_WORKERS sets the number of
+worker processes (default: min(2, CPUs)).
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import shutil
+import sys
+import time
+
+import numpy as np
+
+from .errors import AngieInputError
+
+SAMPLE_RATE = 16000
+FORMAT = "angie-synth"
+VERSION = 1
+
+JOINTS = ("head_dx", "head_dy", "head_roll", "torso_lean", "breath",
+          "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "mouth")
+_J = {n: i for i, n in enumerate(JOINTS)}
+
+# Angles (radians).  An arm segment's absolute angle is measured from straight down,
+# positive away from the body's midline; the shoulder joint is the upper arm's absolute
+# angle, the elbow the forearm's angle relative to the upper arm, the wrist the hand's
+# relative to the forearm.  The speaker's right arm is on the image's left.
+REST = {"shoulder": 0.18, "elbow": -1.35, "wrist": -0.15}
+
+# Joint changes (shoulder, elbow, wrist) of a stroke of amplitude 1.
+STROKES = {
+    "up": (0.45, -1.75, -0.40),      # hand rises in front of the chest
+    "sweep": (0.45, 1.55, 0.35),     # forearm swings outwards, palm opening
+    "flick": (0.15, -0.90, -0.90),   # small forearm lift with a wrist flick
+    "raise": (0.80, -0.70, 0.20),    # whole arm lifts sideways
+}
+
+# Vowel formants (F1, F2, F3) in Hz for a scale of 1.
+_VOWELS = np.array([[730, 1090, 2440], [530, 1840, 2480], [270, 2290, 3010],
+                    [570, 840, 2410], [300, 870, 2240]], dtype=np.float64)
+
+
+def _style(name, skin, shirt, shirt2, hair, bg1, bg2, pattern, sleeves, body, voice, gesture):
+    return {"name": name,
+            "appearance": {"skin": skin, "shirt": shirt, "shirt_stripe": shirt2, "hair": hair,
+                           "bg": [bg1, bg2], "bg_pattern": pattern, "long_sleeves": sleeves},
+            "body": body, "voice": voice, "gesture": gesture}
+
+
+SPEAKERS = [
+    _style("right_upstrokes",
+           skin=[0.90, 0.72, 0.58], shirt=[0.16, 0.33, 0.64], shirt2=[0.10, 0.22, 0.46],
+           hair=[0.20, 0.12, 0.07], bg1=[0.82, 0.80, 0.70], bg2=[0.60, 0.66, 0.62],
+           pattern="stripes", sleeves=False,
+           body={"x": 0.0, "shoulder_y": -0.12, "head_r": 0.18, "head_aspect": 1.2,
+                 "neck_len": 0.10, "neck_r": 0.065, "shoulder_w": 0.38, "torso_w": 0.44,
+                 "torso_flare": 0.10, "upper_arm": 0.42, "forearm": 0.36, "arm_r": 0.068,
+                 "fore_r": 0.055, "hand_r": 0.06, "hair_back": 1.06, "hair_drop": 0.0},
+           voice={"f0": 115.0, "formant_scale": 1.0, "syll_rate": 4.8, "stress_every": [2, 4],
+                  "phrase_sylls": [5, 12], "pause": [0.3, 1.2]},
+           gesture={"arms": "right", "main_prob": 0.85, "strokes": {"up": 0.8, "flick": 0.2},
+                    "amp": 1.0, "attack": 0.04, "decay": 0.14, "release": 0.25,
+                    "nod": 0.030, "roll": 0.05, "lean": 0.03, "breath": 0.004,
+                    "breath_period": 4.0}),
+    _style("both_sweeps",
+           skin=[0.56, 0.38, 0.27], shirt=[0.72, 0.20, 0.18], shirt2=[0.55, 0.13, 0.12],
+           hair=[0.08, 0.06, 0.06], bg1=[0.35, 0.50, 0.58], bg2=[0.80, 0.74, 0.52],
+           pattern="blobs", sleeves=True,
+           body={"x": 0.0, "shoulder_y": -0.06, "head_r": 0.16, "head_aspect": 1.28,
+                 "neck_len": 0.13, "neck_r": 0.055, "shoulder_w": 0.32, "torso_w": 0.37,
+                 "torso_flare": 0.06, "upper_arm": 0.38, "forearm": 0.32, "arm_r": 0.058,
+                 "fore_r": 0.048, "hand_r": 0.052, "hair_back": 1.25, "hair_drop": 0.16},
+           voice={"f0": 205.0, "formant_scale": 1.15, "syll_rate": 4.2, "stress_every": [3, 5],
+                  "phrase_sylls": [6, 14], "pause": [0.3, 1.2]},
+           gesture={"arms": "both", "main_prob": 1.0, "strokes": {"sweep": 1.0},
+                    "amp": 0.85, "attack": 0.04, "decay": 0.20, "release": 0.30,
+                    "nod": 0.020, "roll": 0.0, "lean": 0.0, "breath": 0.004,
+                    "breath_period": 3.4}),
+    _style("left_flicks",
+           skin=[0.78, 0.60, 0.44], shirt=[0.85, 0.70, 0.22], shirt2=[0.70, 0.55, 0.14],
+           hair=[0.45, 0.28, 0.12], bg1=[0.50, 0.42, 0.55], bg2=[0.72, 0.70, 0.78],
+           pattern="tiles", sleeves=False,
+           body={"x": 0.04, "shoulder_y": -0.10, "head_r": 0.19, "head_aspect": 1.12,
+                 "neck_len": 0.08, "neck_r": 0.07, "shoulder_w": 0.40, "torso_w": 0.47,
+                 "torso_flare": 0.12, "upper_arm": 0.40, "forearm": 0.35, "arm_r": 0.072,
+                 "fore_r": 0.058, "hand_r": 0.062, "hair_back": 1.04, "hair_drop": 0.0},
+           voice={"f0": 140.0, "formant_scale": 1.05, "syll_rate": 5.6, "stress_every": [2, 3],
+                  "phrase_sylls": [4, 10], "pause": [0.3, 1.0]},
+           gesture={"arms": "left", "main_prob": 0.8, "strokes": {"flick": 0.7, "up": 0.3},
+                    "amp": 0.8, "attack": 0.032, "decay": 0.10, "release": 0.22,
+                    "nod": 0.035, "roll": 0.06, "lean": 0.02, "breath": 0.004,
+                    "breath_period": 4.5}),
+    _style("alternating_raises",
+           skin=[0.95, 0.80, 0.70], shirt=[0.38, 0.24, 0.52], shirt2=[0.28, 0.16, 0.40],
+           hair=[0.80, 0.66, 0.40], bg1=[0.62, 0.74, 0.60], bg2=[0.40, 0.52, 0.40],
+           pattern="stripes", sleeves=True,
+           body={"x": -0.03, "shoulder_y": -0.08, "head_r": 0.17, "head_aspect": 1.22,
+                 "neck_len": 0.11, "neck_r": 0.06, "shoulder_w": 0.35, "torso_w": 0.41,
+                 "torso_flare": 0.08, "upper_arm": 0.40, "forearm": 0.34, "arm_r": 0.064,
+                 "fore_r": 0.052, "hand_r": 0.056, "hair_back": 1.15, "hair_drop": 0.08},
+           voice={"f0": 170.0, "formant_scale": 1.1, "syll_rate": 4.5, "stress_every": [2, 4],
+                  "phrase_sylls": [5, 11], "pause": [0.4, 1.2]},
+           gesture={"arms": "alternate", "main_prob": 1.0, "strokes": {"raise": 0.6, "up": 0.4},
+                    "amp": 0.95, "attack": 0.04, "decay": 0.17, "release": 0.28,
+                    "nod": 0.025, "roll": 0.04, "lean": 0.025, "breath": 0.004,
+                    "breath_period": 3.8}),
+]
+
+
+def speaker_style(i: int) -> dict:
+    """SPEAKERS[i], or for i beyond the list a procedural variation of one of them
+    (deterministic in i)."""
+    if i < 0:
+        raise AngieInputError(f"speaker index {i} must be >= 0")
+    if i < len(SPEAKERS):
+        return copy.deepcopy(SPEAKERS[i])
+    rng = np.random.default_rng(np.random.SeedSequence([7919, i]))
+    s = copy.deepcopy(SPEAKERS[i % len(SPEAKERS)])
+    s["name"] = f"{s['name']}_var{i}"
+    ap = s["appearance"]
+    for k in ("skin", "shirt", "shirt_stripe", "hair"):
+        ap[k] = [float(np.clip(c + rng.uniform(-0.12, 0.12), 0.03, 0.97)) for c in ap[k]]
+    ap["bg"] = [[float(c) for c in rng.uniform(0.25, 0.9, 3)] for _ in range(2)]
+    ap["bg_pattern"] = ["stripes", "blobs", "tiles"][int(rng.integers(3))]
+    ap["long_sleeves"] = bool(rng.integers(2))
+    b = s["body"]
+    for k in ("head_r", "neck_len", "shoulder_w", "torso_w", "upper_arm", "forearm"):
+        b[k] = float(b[k] * rng.uniform(0.92, 1.08))
+    b["x"] = float(rng.uniform(-0.06, 0.06))
+    v = s["voice"]
+    v["f0"] = float(rng.uniform(100, 230))
+    v["syll_rate"] = float(rng.uniform(4.0, 6.0))
+    g = s["gesture"]
+    g["arms"] = ["right", "left", "both", "alternate"][int(rng.integers(4))]
+    g["main_prob"] = 1.0 if g["arms"] in ("both", "alternate") else float(rng.uniform(0.7, 0.9))
+    g["amp"] = float(rng.uniform(0.7, 1.0))
+    g["decay"] = float(rng.uniform(0.10, 0.22))
+    return s
+
+
+_STYLE_BY_INDEX = speaker_style
+
+
+# --------------------------------------------------------------------------- timeline
+
+def _timeline(style: dict, rng: np.random.Generator, seconds: float) -> dict:
+    """Phrases of syllables and pauses; every number the audio and motion need."""
+    v = style["voice"]
+    rate = float(v["syll_rate"])
+    se_lo, se_hi = v["stress_every"]
+    ps_lo, ps_hi = v["phrase_sylls"]
+    pa_lo, pa_hi = v["pause"]
+    syl = []          # dicts
+    phrases = []
+    pauses = []
+    t = float(rng.uniform(0.3, 0.7))
+    pauses.append([0.0, t])
+    end_limit = seconds - 0.15
+    done = False
+    while not done:
+        n = int(rng.integers(ps_lo, ps_hi + 1))
+        gain = float(rng.uniform(0.55, 1.0))
+        f0_offset = float(rng.uniform(0.94, 1.06))
+        next_stress = int(rng.integers(0, 2))
+        start = t
+        cur = []
+        for k in range(n):
+            stressed = k == next_stress
+            if stressed:
+                next_stress += int(rng.integers(se_lo, se_hi + 1))
+            dur = float(rng.uniform(0.75, 1.25)) / rate * (1.35 if stressed else 1.0)
+            emph = float(rng.uniform(0.85, 1.15)) if stressed else float(rng.uniform(0.35, 0.55))
+            unvoiced = (not stressed) and rng.random() < 0.12
+            burst = rng.random() < (0.3 if stressed else 0.45)
+            cur.append({"onset": t, "dur": dur, "stressed": bool(stressed),
+                        "amp": gain * emph, "unvoiced": bool(unvoiced), "burst": bool(burst),
+                        "vowel": int(rng.integers(len(_VOWELS))),
+                        "accent": float(rng.uniform(0.18, 0.30)) if stressed
+                        else float(rng.uniform(-0.03, 0.03))})
+            t += dur
+            if t > end_limit:
+                cur.pop()
+                t -= dur
+                done = True
+                break
+        if not cur:
+            break
+        pend = cur[-1]["onset"] + cur[-1]["dur"]
+        for s in cur:       # declination along the phrase
+            for key, tt in (("f0_a", s["onset"]), ("f0_b", s["onset"] + s["dur"])):
+                s[key] = v["f0"] * f0_offset * (1.08 - 0.18 * (tt - start) / max(pend - start, 1e-3))
+        syl.extend(cur)
+        phrases.append([start, pend])
+        t = pend
+        if done:
+            break
+        pause = float(rng.uniform(pa_lo, pa_hi))
+        if t + pause > end_limit:
+            break
+        pauses.append([t, t + pause])
+        t += pause
+    if phrases:
+        last = phrases[-1][1]
+        if seconds - last > 1e-6:
+            pauses.append([last, float(seconds)])
+    else:
+        pauses = [[0.0, float(seconds)]]
+    beats = [s for s in syl if s["stressed"]]
+    return {"syllables": syl, "phrases": phrases, "pauses": pauses,
+            "beats": [b["onset"] for b in beats], "beat_amps": [b["amp"] for b in beats]}
+
+
+# --------------------------------------------------------------------------- audio
+
+def _raised(x):
+    return 0.5 - 0.5 * np.cos(np.pi * np.clip(x, 0.0, 1.0))
+
+
+def _synth_audio(style: dict, tl: dict, n_samples: int, rng: np.random.Generator):
+    """(audio float32 (n,), articulation envelope float64 (n,) for the mouth)."""
+    sr = SAMPLE_RATE
+    v = style["voice"]
+    fs = float(v["formant_scale"])
+    out = np.zeros(n_samples, np.float64)
+    art = np.zeros(n_samples, np.float64)
+    g_form = np.array([1.0, 0.55, 0.25])
+    bw = np.array([90.0, 110.0, 150.0]) * fs
+    for s in tl["syllables"]:
+        n0 = int(round(s["onset"] * sr))
+        N = min(int(round(s["dur"] * sr)), n_samples - n0)
+        if N <= 8:
+            continue
+        u = np.arange(N) / sr
+        dur = N / sr
+        rel = min(0.06, 0.35 * dur)
+        env = _raised(u / 0.008) * (1.0 - 0.3 * u / dur) * _raised((dur - u) / rel)
+        amp = s["amp"]
+        if s["unvoiced"]:
+            noise = rng.standard_normal(N)
+            spec = np.fft.rfft(noise)
+            f = np.fft.rfftfreq(N, 1.0 / sr)
+            fc = 3500.0 * fs
+            spec *= np.exp(-0.5 * ((f - fc) / 1200.0) ** 2)
+            sig = np.fft.irfft(spec, N)
+            sig /= np.sqrt(np.mean(sig ** 2)) + 1e-9
+            sig *= 0.7 + 0.3 * np.sin(2 * np.pi * rng.uniform(25, 40) * u)
+            sig *= 0.35
+        else:
+            f0 = s["f0_a"] + (s["f0_b"] - s["f0_a"]) * u / dur
+            f0 = f0 * (1.0 + s["accent"] * np.sin(np.pi * u / dur))
+            f0 = f0 * (1.0 + 0.01 * np.sin(2 * np.pi * 5.5 * u + rng.uniform(0, 6.283)))
+            phase = 2 * np.pi * np.cumsum(f0) / sr + rng.uniform(0, 6.283)
+            fm = float(np.mean(f0))
+            K = max(1, int(5500.0 / fm))
+            k = np.arange(1, K + 1, dtype=np.float64)
+            fk = k * fm
+            F = _VOWELS[s["vowel"]] * fs
+            H = (0.04 + (g_form[None, :] / (1.0 + ((fk[:, None] - F[None, :]) / bw[None, :]) ** 2))
+                 .sum(1)) / (1.0 + fk / 900.0)
+            H = H / np.sqrt(0.5 * np.sum(H ** 2))
+            # sum_k H_k sin(k phase) by Clenshaw's recurrence (sin(k p) = U_{k-1}(cos p) sin p)
+            c2 = 2.0 * np.cos(phase)
+            b1 = np.zeros(N)
+            b2 = np.zeros(N)
+            for hk in H[::-1]:
+                b1, b2 = hk + c2 * b1 - b2, b1
+            sig = b1 * np.sin(phase)
+        x = amp * env * sig
+        art[n0:n0 + N] += amp * env * (0.6 if s["unvoiced"] else 1.0)
+        if s["burst"] and not s["unvoiced"]:
+            Lb = float(rng.uniform(0.02, 0.035))
+            Nb = min(int(Lb * sr), N)
+            ub = np.arange(Nb) / sr
+            nb = np.diff(rng.standard_normal(Nb + 1))
+            nb *= (1.0 - np.exp(-ub / 0.002)) * np.exp(-ub / 0.012) * 0.5
+            x[:Nb] = x[:Nb] * _raised(ub / Lb) + amp * nb
+        out[n0:n0 + N] += x
+    out *= 0.16
+    out += 1e-4 * rng.standard_normal(n_samples)       # a noise floor at -80 dB
+    return np.clip(out, -0.99, 0.99).astype(np.float32), art
+
+
+# --------------------------------------------------------------------------- motion
+
+def _stroke_profile(u, attack, tau):
+    """0 before -attack, raised-cosine rise to 1 at u = 0, then (1 + u/tau) e^(-u/tau)."""
+    p = np.zeros_like(u)
+    rise = (u >= -attack) & (u < 0)
+    p[rise] = _raised((u[rise] + attack) / attack)
+    post = u >= 0
+    q = u[post] / tau
+    p[post] = (1.0 + q) * np.exp(-q)
+    return p
+
+
+def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
+            rng: np.random.Generator):
+    """Ground-truth joints (T, len(JOINTS)) at the frame times t, and per-beat info."""
+    g = style["gesture"]
+    T = len(t)
+    J = np.zeros((T, len(JOINTS)), np.float64)
+    # each stroke is released with its phrase: a raised cosine over `release` seconds
+    # after the phrase's last syllable, so the arms are at rest in every pause
+    rel = float(g["release"])
+    ends = np.array([b for _, b in tl["phrases"]] or [np.inf])
+
+    def released(tb):
+        pe = ends[min(int(np.searchsorted(ends, tb - 1e-9)), len(ends) - 1)]
+        return 1.0 - _raised((t - pe) / rel)
+
+    names = sorted(g["strokes"])
+    probs = np.array([g["strokes"][n] for n in names], np.float64)
+    probs /= probs.sum()
+    act = {"r": np.zeros((T, 3)), "l": np.zeros((T, 3))}
+    a_sum = {"r": np.zeros(T), "l": np.zeros(T)}
+    nod = np.zeros(T)
+    beat_info = []
+    alt = int(rng.integers(2))
+    for tb, ab in zip(tl["beats"], tl["beat_amps"]):
+        mode = g["arms"]
+        if mode == "both":
+            arms = ("r", "l")
+        elif mode == "alternate":
+            arms = ("r",) if alt % 2 == 0 else ("l",)
+            alt += 1
+        else:
+            main = "r" if mode == "right" else "l"
+            other = "l" if main == "r" else "r"
+            arms = (main,) if rng.random() < float(g["main_prob"]) else (other,)
+        kind = names[int(rng.choice(len(names), p=probs))]
+        jitter = rng.uniform(0.85, 1.15, 3)
+        a = float(g["amp"]) * ab
+        gate = released(tb)
+        p = _stroke_profile(t - tb, float(g["attack"]), float(g["decay"])) * gate
+        vec = np.asarray(STROKES[kind]) * jitter
+        for arm in arms:
+            act[arm] += a * p[:, None] * vec[None, :]
+            a_sum[arm] += a * p
+        nod += ab * _stroke_profile(t - tb, float(g["attack"]), 0.6 * float(g["decay"])) * gate
+        beat_info.append({"time": round(float(tb), 5), "amplitude": round(a, 5),
+                          "arms": "both" if len(arms) == 2 else
+                          ("right" if arms[0] == "r" else "left"), "stroke": kind})
+    lim = np.array([1.25 * max(abs(STROKES[n][c]) for n in names) + 1e-6 for c in range(3)])
+    for arm, pre in (("r", "r_"), ("l", "l_")):
+        d = lim * np.tanh(act[arm] / lim)
+        J[:, _J[pre + "shoulder"]] = REST["shoulder"] + d[:, 0]
+        J[:, _J[pre + "elbow"]] = REST["elbow"] + d[:, 1]
+        J[:, _J[pre + "wrist"]] = REST["wrist"] + d[:, 2]
+    side = np.tanh(a_sum["l"] - a_sum["r"])     # > 0: the left arm is busier
+    J[:, _J["head_roll"]] = float(g["roll"]) * side
+    J[:, _J["head_dx"]] = 0.25 * float(g["roll"]) * side
+    J[:, _J["torso_lean"]] = float(g["lean"]) * side
+    J[:, _J["head_dy"]] = float(g["nod"]) * np.tanh(nod)
+    phase = float(rng.uniform(0, 2 * np.pi))
+    J[:, _J["breath"]] = float(g["breath"]) * np.sin(2 * np.pi * t / float(g["breath_period"]) + phase)
+    J[:, _J["mouth"]] = np.clip(art_frames / 0.5, 0.0, 1.0) ** 0.7
+    return J, beat_info
+
+
+# --------------------------------------------------------------------------- drawing
+
+def _background(style: dict, size: int) -> np.ndarray:
+    """Static procedural background (H, W, 3) float32, a function of the style only."""
+    ap = style["appearance"]
+    seed = sum(ord(c) * (i + 1) for i, c in enumerate(style["name"]))
+    rng = np.random.default_rng(np.random.SeedSequence([4201, seed]))
+    xs = ((2 * np.arange(size) + 1) / size - 1).astype(np.float64)
+    X, Y = np.meshgrid(xs, xs)
+    pat = ap["bg_pattern"]
+    if pat == "stripes":
+        ang = rng.uniform(0.3, 1.2)
+        v = np.sin(2 * np.pi * (X * np.cos(ang) + Y * np.sin(ang)) / rng.uniform(0.35, 0.55))
+        m = 0.5 + 0.5 * np.tanh(2.0 * v)
+    elif pat == "tiles":
+        f = np.pi / rng.uniform(0.25, 0.4)
+        m = 0.5 + 0.5 * np.tanh(2.5 * np.sin(f * X + 0.3) * np.sin(f * Y + 0.7))
+    else:   # blobs: a few smooth random waves
+        m = np.zeros_like(X)
+        for _ in range(6):
+            kx, ky = rng.normal(0, 3.0, 2)
+            m += np.sin(kx * X + ky * Y + rng.uniform(0, 2 * np.pi))
+        m = 0.5 + 0.5 * np.tanh(0.8 * m)
+    c1 = np.asarray(ap["bg"][0], np.float64)
+    c2 = np.asarray(ap["bg"][1], np.float64)
+    img = c1 * (1 - m[..., None]) + c2 * m[..., None]
+    img *= (1.0 - 0.12 * (X ** 2 + 0.5 * (Y + 0.2) ** 2))[..., None]   # soft vignette
+    grain = np.random.default_rng(np.random.SeedSequence([4202, seed, size])).standard_normal(
+        (size, size, 1)) * 0.008
+    return np.clip(img + grain, 0, 1).astype(np.float32)
+
+
+def _col(a):
+    """(T,) -> (T, 1, 1) float32 for broadcasting over an image crop."""
+    return np.asarray(a, np.float32).reshape(-1, 1, 1)
+
+
+class _Renderer:
+    """Draws one speaker at one size.  `frames(J)` renders joints (T, len(JOINTS)) as
+    (T, H, W, 3) uint8, vectorised over a chunk of frames and over the pixels of each
+    shape's bounding box (the union over the chunk)."""
+
+    def __init__(self, style: dict, size: int):
+        self.style = style
+        self.size = size
+        self.px = 2.0 / size
+        self.inv_px = np.float32(size / 2.0)
+        self.xs = ((2 * np.arange(size) + 1) / size - 1).astype(np.float32)
+        self.bg = _background(style, size)
+        ap = style["appearance"]
+        self.skin = np.asarray(ap["skin"], np.float32)
+        self.shirt = np.asarray(ap["shirt"], np.float32)
+        self.stripe = np.asarray(ap["shirt_stripe"], np.float32)
+        self.hair = np.asarray(ap["hair"], np.float32)
+        self.sleeve = self.shirt * np.float32(0.9)
+        self.sleeve_fore = self.sleeve if ap["long_sleeves"] else self.skin
+        self.rim = self.stripe * np.float32(0.55)
+        self.dark = np.array([0.10, 0.07, 0.07], np.float32)
+        self.lips = np.array([0.45, 0.12, 0.12], np.float32)
+        # frames per chunk: about 32 at 64 x 64, one at 256 x 256 and above
+        self.chunk = int(np.clip(round(32 * (64.0 / size) ** 2), 1, 32))
+
+    def _grid(self, x0, x1, y0, y1):
+        """Crop covering the union of the boxes (arrays over frames), 2-pixel margin:
+        (row slice, column slice, X (1, 1, w), Y (1, h, 1))."""
+        n = self.size
+        c0 = max(0, int(math.floor((float(np.min(x0)) + 1) * n / 2)) - 2)
+        c1 = min(n, int(math.ceil((float(np.max(x1)) + 1) * n / 2)) + 2)
+        r0 = max(0, int(math.floor((float(np.min(y0)) + 1) * n / 2)) - 2)
+        r1 = min(n, int(math.ceil((float(np.max(y1)) + 1) * n / 2)) + 2)
+        if c0 >= c1 or r0 >= r1:
+            return None
+        return (slice(r0, r1), slice(c0, c1), self.xs[None, None, c0:c1],
+                self.xs[None, r0:r1, None])
+
+    def _paint(self, img, g, d, color, shade=None):
+        """Composite `color` (3,) or (T, h, w, 3), times `shade`, with the coverage of
+        the signed distance d (a one-pixel linear ramp: box-filter anti-aliasing)."""
+        a = np.clip(np.float32(0.5) - d * self.inv_px, 0.0, 1.0)
+        reg = img[:, g[0], g[1]]
+        col = color if shade is None else shade[..., None] * color
+        reg += a[..., None] * (col - reg)
+
+    def capsule(self, img, p, q, r0, r1, color):
+        """Tapered capsule between points p and q, (T, 2) each, radii r0 -> r1."""
+        rm = max(r0, r1)
+        g = self._grid(np.minimum(p[:, 0], q[:, 0]) - rm, np.maximum(p[:, 0], q[:, 0]) + rm,
+                       np.minimum(p[:, 1], q[:, 1]) - rm, np.maximum(p[:, 1], q[:, 1]) + rm)
+        if g is None:
+            return
+        X, Y = g[2], g[3]
+        px, py = _col(p[:, 0]), _col(p[:, 1])
+        bx, by = _col(q[:, 0] - p[:, 0]), _col(q[:, 1] - p[:, 1])
+        ax, ay = X - px, Y - py
+        h = np.clip((ax * bx + ay * by) / np.maximum(bx * bx + by * by, 1e-12), 0.0, 1.0)
+        dx, dy = ax - bx * h, ay - by * h
+        dist = np.sqrt(dx * dx + dy * dy)
+        r = np.float32(r0) + np.float32(r1 - r0) * h
+        shade = 0.78 + 0.22 * np.sqrt(np.clip(1.0 - (dist / r) ** 2, 0.0, 1.0))
+        self._paint(img, g, dist - r, color, shade)
+
+    def ellipse(self, img, c, ra, rb, ang, color, cut=None, shade=True):
+        """Ellipses at c (T, 2) with semi-axes ra (along the angle ang (T,)) and rb.
+        `cut` = (offset, bend): keep only v < offset + bend * u^2 / ra in the ellipse's
+        frame (the hair fringe)."""
+        rm = max(ra, rb)
+        g = self._grid(c[:, 0] - rm, c[:, 0] + rm, c[:, 1] - rm, c[:, 1] + rm)
+        if g is None:
+            return
+        X, Y = g[2] - _col(c[:, 0]), g[3] - _col(c[:, 1])
+        cs, sn = _col(np.cos(ang)), _col(np.sin(ang))
+        u = X * cs + Y * sn
+        v = Y * cs - X * sn
+        ua, vb = u * np.float32(1.0 / ra), v * np.float32(1.0 / rb)
+        k0 = np.sqrt(ua * ua + vb * vb)
+        k1 = np.sqrt((ua * np.float32(1.0 / ra)) ** 2 + (vb * np.float32(1.0 / rb)) ** 2)
+        d = k0 * (k0 - 1.0) / np.maximum(k1, 1e-6)
+        if cut is not None:
+            d = np.maximum(d, v - np.float32(cut[0]) - np.float32(cut[1] / ra) * u * u)
+        sh = (0.80 + 0.20 * np.sqrt(np.clip(1.0 - k0 * k0, 0.0, 1.0))) if shade else None
+        self._paint(img, g, d, color, sh)
+
+    def torso(self, img, xc, top, w, flare):
+        """Rounded trapezoid from `top` (T,) down past the frame, half width w widening
+        by `flare` per unit of height, with vertical stripes that move with it."""
+        rc = np.float32(0.12)
+        wmax = w + flare * 2.2 + 0.1
+        g = self._grid(xc - wmax, xc + wmax, top, np.full_like(top, 1.0))
+        if g is None:
+            return
+        X, Y = g[2], g[3]
+        tp = _col(top)
+        wy = np.float32(w) + np.float32(flare) * (Y - tp)
+        lx = X - _col(xc)
+        ds = np.abs(lx) - wy + rc
+        dt = (tp - Y) + rc
+        d = (np.sqrt(np.maximum(ds, 0) ** 2 + np.maximum(dt, 0) ** 2)
+             + np.minimum(np.maximum(ds, dt), 0) - rc)
+        m = (0.5 + 0.5 * np.tanh(3.0 * np.cos(np.float32(2 * np.pi / 0.16) * lx)))[..., None]
+        col = self.shirt * (1 - m) + self.stripe * m
+        shade = 1.0 - 0.22 * np.clip(lx / wy, -1, 1) ** 2
+        self._paint(img, g, d, col, shade)
+
+    def skeleton(self, J):
+        """Joint positions (normalised coordinates) of frames of joints (T, len(JOINTS)):
+        dict of (T,) and (T, 2) arrays."""
+        b = self.style["body"]
+        J = np.atleast_2d(np.asarray(J, np.float64))
+        xc = b["x"] + 0.5 * J[:, _J["torso_lean"]]
+        sy = b["shoulder_y"] - J[:, _J["breath"]]
+        hh = b["head_r"] * b["head_aspect"]
+        head = np.stack([xc + J[:, _J["head_dx"]],
+                         sy - b["neck_len"] - 0.85 * hh + J[:, _J["head_dy"]]], 1)
+        sk = {"xc": xc, "sy": sy, "head": head, "hh": hh, "roll": J[:, _J["head_roll"]]}
+        for side, s in (("r", -1.0), ("l", 1.0)):
+            th = J[:, _J[side + "_shoulder"]]
+            al = th + J[:, _J[side + "_elbow"]]
+            wa = al + J[:, _J[side + "_wrist"]]
+            sh = np.stack([xc + s * b["shoulder_w"], sy + 0.04], 1)
+            el = sh + b["upper_arm"] * np.stack([s * np.sin(th), np.cos(th)], 1)
+            wr = el + b["forearm"] * np.stack([s * np.sin(al), np.cos(al)], 1)
+            hd = np.stack([s * np.sin(wa), np.cos(wa)], 1)
+            sk[side] = (sh, el, wr, hd)
+        return sk
+
+    def _head_point(self, sk, lx, ly):
+        """Point at (lx, ly) in the head's rotated frame, (T, 2)."""
+        c, s = np.cos(sk["roll"]), np.sin(sk["roll"])
+        return sk["head"] + np.stack([c * lx - s * ly, s * lx + c * ly], 1)
+
+    def _draw(self, J):
+        b = self.style["body"]
+        sk = self.skeleton(J)
+        T = len(sk["xc"])
+        img = np.repeat(self.bg[None], T, axis=0)
+        hr, hh, roll = b["head_r"], sk["hh"], sk["roll"]
+        hc = sk["head"]
+        hb = b["hair_back"]
+        self.ellipse(img, self._head_point(sk, 0.0, -0.04 * hh + b["hair_drop"]),
+                     hr * hb * 1.05, hh * hb + b["hair_drop"], roll, self.hair)
+        neck_top = np.stack([hc[:, 0], hc[:, 1] + 0.6 * hh], 1)
+        self.capsule(img, np.stack([sk["xc"], sk["sy"] + 0.05], 1), neck_top,
+                     b["neck_r"], b["neck_r"], self.skin * np.float32(0.92))
+        self.torso(img, sk["xc"], sk["sy"] - 0.02, b["torso_w"], b["torso_flare"])
+        self.ellipse(img, hc, hr, hh, roll, self.skin)
+        self.ellipse(img, hc, hr * 1.04, hh * 1.03, roll, self.hair, cut=(-0.38 * hh, 0.35 * hh))
+        for s in (-1.0, 1.0):
+            self.ellipse(img, self._head_point(sk, s * 0.38 * hr, -0.02 * hh), 0.12 * hr,
+                         0.15 * hr, roll, self.dark, shade=False)
+        # the mouth: one ellipse whose height follows the syllable envelope
+        mo = np.asarray(J, np.float64)[:, _J["mouth"]]
+        mc = self._head_point(sk, 0.0, 0.50 * hh)
+        rb_max = 0.27 * hr
+        ra = 0.32 * hr
+        g = self._grid(mc[:, 0] - ra, mc[:, 0] + ra, mc[:, 1] - rb_max, mc[:, 1] + rb_max)
+        if g is not None:
+            X, Y = g[2] - _col(mc[:, 0]), g[3] - _col(mc[:, 1])
+            cs, sn = _col(np.cos(roll)), _col(np.sin(roll))
+            u = (X * cs + Y * sn) * np.float32(1.0 / ra)
+            rb = _col((0.05 + 0.22 * mo) * hr)
+            v = (Y * cs - X * sn) / rb
+            k0 = np.sqrt(u * u + v * v)
+            k1 = np.sqrt((u * np.float32(1.0 / ra)) ** 2 + (v / rb) ** 2)
+            self._paint(img, g, k0 * (k0 - 1.0) / np.maximum(k1, 1e-6), self.lips)
+        edge = 1.2 * self.px + 0.012     # a dark rim separates the sleeve from the torso
+        long_sleeves = self.style["appearance"]["long_sleeves"]
+        for side in ("r", "l"):
+            sh, el, wr, hd = sk[side]
+            self.capsule(img, sh, el, b["arm_r"] + edge, b["arm_r"] * 0.92 + edge, self.rim)
+            self.capsule(img, sh, el, b["arm_r"], b["arm_r"] * 0.92, self.sleeve)
+            if long_sleeves:
+                self.capsule(img, el, wr, b["fore_r"] * 1.05 + edge, b["fore_r"] * 0.9 + edge,
+                             self.rim)
+            self.capsule(img, el, wr, b["fore_r"] * 1.05, b["fore_r"] * 0.9, self.sleeve_fore)
+            self.ellipse(img, wr + 0.9 * b["hand_r"] * hd, 1.3 * b["hand_r"], 0.9 * b["hand_r"],
+                         np.arctan2(hd[:, 1], hd[:, 0]), self.skin)
+        return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+    def frames(self, J):
+        """Yield (start index, uint8 frames (t, H, W, 3)) chunk by chunk."""
+        J = np.asarray(J, np.float64)
+        for k in range(0, len(J), self.chunk):
+            yield k, self._draw(J[k:k + self.chunk])
+
+    def frame(self, j) -> np.ndarray:
+        return self._draw(np.asarray(j, np.float64)[None])[0]
+
+
+
+# --------------------------------------------------------------------------- clips
+
+def n_frames_for(seconds: float, fps: float) -> int:
+    return int(math.ceil(seconds * fps - 1e-9))
+
+
+def _as_style(speaker_style) -> dict:
+    if isinstance(speaker_style, (int, np.integer)):
+        return _STYLE_BY_INDEX(int(speaker_style))
+    if not isinstance(speaker_style, dict):
+        raise AngieInputError("speaker_style must be a style dict (see synth.SPEAKERS) or an index")
+    return speaker_style
+
+
+def _plan_clip(style: dict, seed: int, seconds: float, fps: float):
+    """Audio, joints and meta (no frames) of one clip."""
+    if seconds <= 0:
+        raise AngieInputError(f"clip length {seconds} s must be positive")
+    if fps <= 0:
+        raise AngieInputError(f"fps {fps} must be positive")
+    ss_tl, ss_audio, ss_motion = np.random.SeedSequence(int(seed)).spawn(3)
+    tl = _timeline(style, np.random.default_rng(ss_tl), float(seconds))
+    n_samples = int(round(seconds * SAMPLE_RATE))
+    audio, art = _synth_audio(style, tl, n_samples, np.random.default_rng(ss_audio))
+    T = n_frames_for(seconds, fps)
+    t = np.arange(T) / float(fps)
+    # articulation averaged over each frame's interval, centred on the frame time
+    c = np.concatenate([[0.0], np.cumsum(art)])
+    lo = np.clip(np.round((t - 0.5 / fps) * SAMPLE_RATE).astype(int), 0, n_samples)
+    hi = np.clip(np.round((t + 0.5 / fps) * SAMPLE_RATE).astype(int), 0, n_samples)
+    art_f = (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
+    J, beat_info = _motion(style, tl, t, art_f, np.random.default_rng(ss_motion))
+    meta = {
+        "format": FORMAT + "-clip", "version": VERSION,
+        "fps": float(fps), "n_frames": T, "seconds": float(seconds),
+        "sample_rate": SAMPLE_RATE, "n_samples": n_samples, "seed": int(seed),
+        "frame_times": "frame k (file %06d, k + 1) shows time k / fps",
+        "beats": [b["time"] for b in beat_info],
+        "beat_info": beat_info,
+        "syllable_onsets": [round(s["onset"], 5) for s in tl["syllables"]],
+        "phrases": [[round(a, 5), round(b, 5)] for a, b in tl["phrases"]],
+        "pauses": [[round(a, 5), round(b, 5)] for a, b in tl["pauses"]],
+        "joint_names": list(JOINTS),
+        "joint_units": "radians, except head_dx, head_dy, breath (image half-widths) "
+                       "and mouth (0 closed .. 1 open)",
+        "joints": J,
+        "style": style,
+    }
+    return audio, J, meta
+
+
+def _meta_json(meta: dict) -> dict:
+    m = dict(meta)
+    m["joints"] = [[round(float(x), 5) for x in row] for row in np.asarray(meta["joints"])]
+    return m
+
+
+def render_clip(speaker_style, seed: int, seconds: float = 20.0, fps: float = 25,
+                size: int = 64):
+    """One clip in memory: (audio float32 (n,) at 16 kHz, frames uint8 (T, H, W, 3),
+    meta dict).  `speaker_style` is a dict of SPEAKERS (or an index); T = ceil(seconds
+    * fps), n = round(seconds * 16000).  meta["joints"] is a float array (T, J) here."""
+    style = _as_style(speaker_style)
+    _check_size(size)
+    audio, J, meta = _plan_clip(style, seed, seconds, fps)
+    r = _Renderer(style, int(size))
+    frames = np.empty((len(J), size, size, 3), np.uint8)
+    for k, chunk in r.frames(J):
+        frames[k:k + len(chunk)] = chunk
+    meta["size"] = int(size)
+    return audio, frames, meta
+
+
+def _check_size(size):
+    if int(size) != size or size < 16:
+        raise AngieInputError(f"--size {size} must be an integer of at least 16")
+
+
+def _write_png(path: str, img: np.ndarray):
+    import OpenImageIO as oiio
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise RuntimeError(f"OpenImageIO cannot write {path}: {oiio.geterror()}")
+    spec = oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8")
+    spec.attribute("png:compressionLevel", 1)     # 3-4x faster than 6, files ~10 % larger
+    if not out.open(path, spec) or not out.write_image(img) or not out.close():
+        raise RuntimeError(f"OpenImageIO failed writing {path}: {out.geterror()}")
+
+
+def _write_clip(job: dict) -> dict:
+    """Render and write one clip; runs in a worker process."""
+    import soundfile as sf
+    t0 = time.time()
+    style = speaker_style(job["speaker"])
+    audio, J, meta = _plan_clip(style, job["seed"], job["seconds"], job["fps"])
+    meta["size"] = job["size"]
+    meta["speaker"] = job["speaker"]
+    meta["clip"] = job["clip"]
+    d = job["dir"]
+    if os.path.isdir(d):
+        shutil.rmtree(d)
+    fdir = os.path.join(d, "frames")
+    os.makedirs(fdir)
+    r = _Renderer(style, job["size"])
+    for k0, chunk in r.frames(J):
+        for k, img in enumerate(chunk, start=k0):
+            _write_png(os.path.join(fdir, f"{k + 1:06d}.png"), img)
+    sf.write(os.path.join(d, "audio.wav"), audio, SAMPLE_RATE, subtype="PCM_16")
+    with open(os.path.join(d, "meta.json"), "w", encoding="utf-8") as f:
+        json.dump(_meta_json(meta), f)
+    return {"speaker": job["speaker"], "clip": job["clip"], "n_frames": meta["n_frames"],
+            "seconds": job["seconds"], "n_beats": len(meta["beats"]),
+            "elapsed": time.time() - t0}
+
+
+def clip_lengths(minutes: float, clip_seconds: float) -> list:
+    """Clips of clip_seconds that add up to `minutes`; a remainder of at least a second
+    becomes a shorter last clip."""
+    total = minutes * 60.0
+    n = int(math.floor(total / clip_seconds + 1e-9))
+    out = [float(clip_seconds)] * n
+    rest = total - n * clip_seconds
+    if rest >= 1.0 - 1e-9 or not out:
+        out.append(round(rest, 6))
+    return out
+
+
+def _parser():
+    p = argparse.ArgumentParser(prog="python -m core synth",
+                                description="Render synthetic talking speakers whose gestures "
+                                            "are caused by their audio.")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--speakers", type=int, default=2, help="number of speakers (default 2)")
+    p.add_argument("--minutes", type=float, default=1.0,
+                   help="minutes of footage per speaker (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--size", type=int, default=64,
+                   help="frame size in pixels (default 64, the tiny preset; 256 for paper)")
+    p.add_argument("--clip-seconds", type=float, default=20.0,
+                   help="length of each clip in seconds (default 20)")
+    p.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _run(args)
+    except AngieInputError as e:
+        print(f"synth: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
+    if args.speakers < 1:
+        raise AngieInputError(f"--speakers {args.speakers} must be at least 1")
+    if not args.minutes > 0:
+        raise AngieInputError(f"--minutes {args.minutes} must be positive")
+    if not args.clip_seconds >= 1.0:
+        raise AngieInputError(f"--clip-seconds {args.clip_seconds} must be at least 1")
+    if not args.fps > 0:
+        raise AngieInputError(f"--fps {args.fps} must be positive")
+    _check_size(args.size)
+    out = os.path.abspath(args.out)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as e:
+        raise AngieInputError(f"cannot create output folder '{args.out}': {e.strerror}") from None
+    lengths = clip_lengths(args.minutes, args.clip_seconds)
+    jobs = []
+    for i in range(args.speakers):
+        for j, sec in enumerate(lengths):
+            seed = int(np.random.SeedSequence([int(args.seed) & 0xFFFFFFFF, i, j])
+                       .generate_state(1)[0])
+            jobs.append({"speaker": i, "clip": j, "seed": seed, "seconds": sec,
+                         "fps": float(args.fps), "size": int(args.size),
+                         "dir": os.path.join(out, f"speaker_{i}", f"clip_{j}")})
+    workers = _n_workers(len(jobs))
+    print(f"synth: {args.speakers} speaker(s) x {len(lengths)} clip(s) of {args.clip_seconds:g} s "
+          f"at {args.size}x{args.size}, {args.fps:g} fps -> {out} ({workers} worker(s))",
+          file=sys.stderr, flush=True)
+    t0 = time.time()
+    results = []
+
+    def report(res):
+        results.append(res)
+        print(f"synth: speaker {res['speaker']} clip {res['clip'] + 1}/{len(lengths)} "
+              f"({res['seconds']:g} s, {res['n_frames']} frames, {res['n_beats']} beats) "
+              f"in {res['elapsed']:.1f} s [{len(results)}/{len(jobs)}]",
+              file=sys.stderr, flush=True)
+
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork")) as ex:
+            futs = [ex.submit(_write_clip, jb) for jb in jobs]
+            for fu in as_completed(futs):
+                report(fu.result())
+    else:
+        for jb in jobs:
+            report(_write_clip(jb))
+    manifest = {
+        "format": FORMAT, "version": VERSION, "layout": "frame folders with audio.wav",
+        "fps": float(args.fps), "size": int(args.size), "sample_rate": SAMPLE_RATE,
+        "seed": int(args.seed), "clip_seconds": float(args.clip_seconds),
+        "minutes": float(args.minutes),
+        "speakers": [{"index": i, "name": speaker_style(i)["name"], "dir": f"speaker_{i}",
+                      "style": speaker_style(i)} for i in range(args.speakers)],
+        "clips": [{"speaker": jb["speaker"], "clip": jb["clip"],
+                   "dir": f"speaker_{jb['speaker']}/clip_{jb['clip']}",
+                   "frames": f"speaker_{jb['speaker']}/clip_{jb['clip']}/frames",
+                   "audio": f"speaker_{jb['speaker']}/clip_{jb['clip']}/audio.wav",
+                   "meta": f"speaker_{jb['speaker']}/clip_{jb['clip']}/meta.json",
+                   "seconds": jb["seconds"], "n_frames": n_frames_for(jb["seconds"], jb["fps"]),
+                   "seed": jb["seed"]} for jb in jobs],
+    }
+    tmp = os.path.join(out, f"manifest.json.partial-{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(manifest, f, indent=1)
+    os.replace(tmp, os.path.join(out, "manifest.json"))
+    n_fr = sum(r["n_frames"] for r in results)
+    print(f"synth: done, {len(jobs)} clip(s), {n_fr} frames in {time.time() - t0:.1f} s",
+          file=sys.stderr, flush=True)
+    return 0
+
+
+def _n_workers(n_jobs: int) -> int:
+    env = os.environ.get("ANGIE_SYNTH_WORKERS")
+    if env:
+        try:
+            w = int(env)
+        except ValueError:
+            raise AngieInputError(f"ANGIE_SYNTH_WORKERS='{env}' must be an integer") from None
+    else:
+        w = min(2, os.cpu_count() or 1)
+    if not hasattr(os, "fork"):
+        w = 1
+    return max(1, min(w, n_jobs))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

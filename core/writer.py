@@ -1,0 +1,364 @@
+"""The one writer of image sequences, and the atomic job folder.
+
+`SequenceWriter(folder, fmt)` writes numbered frames: `write(1, img)` -> `frame_000001.png|exr`:
+
+* input: float32 numpy (H, W, 3) RGB or (H, W, 4) RGBA, display-referred sRGB-encoded
+  values in [0, 1] (the network's convention), alpha straight (not premultiplied);
+* PNG: 8-bit sRGB, round(clip(x, 0, 1) * 255); RGBA keeps straight alpha (PNG's rule);
+* EXR: half float, scene-linear (colour channels decoded with the exact sRGB transfer
+  function; alpha is coverage and is never transfer-coded), ZIP compression, channels
+  R, G, B(, A).  RGBA is written PREMULTIPLIED (colour * alpha), as the OpenEXR spec,
+  OpenImageIO and Blender's compositor/sequencer expect of EXR;
+* each frame is written to a hidden temp name in the same folder and `os.replace`d, so
+  no half-written frame is ever visible under its final name;
+* OSError (disk full, no permission, read-only disk, ...) becomes a one-line
+  `AngieInputError` naming the output folder and the fix.
+
+`OutputDir(final)` is the job folder: work goes into a sibling
+`<final>.partial-<pid>-<rand>` that `commit()` swaps in (rename final -> `.old-...`,
+rename partial -> final, delete old: on POSIX the window without a final folder is
+two renames); leaving the `with` block without `commit()` (an error, a cancel) deletes
+the partial folder and leaves a previous final folder untouched.  An existing final
+folder is replaced only if it is empty or was written by OutputDir (it carries the
+marker file `.angie-output`), so picking e.g. a home folder as output can never
+delete it.  `cleanup_stale(final)` removes `.partial-*` / `.old-*` siblings left by
+killed runs whose process is gone.
+
+No torch here.
+"""
+from __future__ import annotations
+
+import errno
+import os
+import secrets
+import shutil
+import sys
+
+import numpy as np
+
+from .errors import AngieInputError
+from .images import srgb_to_linear
+
+MARKER = ".angie-output"
+FORMATS = ("exr", "png")
+
+
+# --------------------------------------------------------------------------- errors
+def _os_error_message(e: OSError, what: str, folder: str) -> str:
+    """One line for an OSError hit while writing `what` in `folder`."""
+    code = e.errno
+    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
+        return (f"disk full while writing {what} in '{folder}'; free space and run again; "
+                "the previous result is untouched")
+    if code in (errno.EACCES, errno.EPERM):
+        return (f"no permission to write {what} in '{folder}'; choose an output folder you "
+                "can write to; the previous result is untouched")
+    if code == errno.EROFS:
+        return (f"'{folder}' is on a read-only disk; choose an output folder on a writable "
+                "disk; the previous result is untouched")
+    if code in (errno.ENOTDIR, errno.EEXIST):
+        return (f"cannot write {what} in '{folder}': a file is in the way of the folder; "
+                "choose another output folder")
+    why = e.strerror or str(e) or type(e).__name__
+    return (f"cannot write {what} in '{folder}' ({why}); check the output folder and run "
+            "again; the previous result is untouched")
+
+
+def _errno_from_text(text: str) -> int:
+    t = text.lower()
+    if "no space" in t or "disk full" in t or "quota" in t:
+        return errno.ENOSPC
+    if "permission" in t or "access" in t:
+        return errno.EACCES
+    if "read-only" in t:
+        return errno.EROFS
+    return errno.EIO
+
+
+# --------------------------------------------------------------------------- frames
+class SequenceWriter:
+    """Numbered frames in one folder.  `write(number, image)` writes the file whose
+    name carries that frame number: `write(1, img)` -> `frame_000001.png`.  `start`
+    (default 1, as the output folder's frames are numbered from 1) is the lowest number
+    accepted and the number `write_next` begins with."""
+
+    def __init__(self, folder, fmt: str = "png", prefix: str = "frame_", start: int = 1,
+                 digits: int = 6):
+        fmt = str(fmt).lower().lstrip(".")
+        if fmt not in FORMATS:
+            raise AngieInputError(f"unknown frame format '{fmt}'; choose exr or png")
+        self.folder = os.path.abspath(os.fspath(folder))
+        self.fmt = fmt
+        self.prefix = prefix
+        self.start = int(start)
+        self.digits = int(digits)
+        self.written: list[str] = []
+        self._next = self.start
+        try:
+            os.makedirs(self.folder, exist_ok=True)
+        except OSError as e:
+            raise AngieInputError(_os_error_message(e, "the frames folder", self.folder)) from None
+
+    def name_for(self, number: int) -> str:
+        number = int(number)
+        if number < self.start:
+            raise ValueError(f"frame number {number} is below the first number {self.start}")
+        return f"{self.prefix}{number:0{self.digits}d}.{self.fmt}"
+
+    def path_for(self, number: int) -> str:
+        return os.path.join(self.folder, self.name_for(number))
+
+    # the encoding of one frame ---------------------------------------------------
+    def encode(self, image) -> np.ndarray:
+        """Display-referred float image -> the array stored in the file (uint8 sRGB for
+        PNG; float32 linear, premultiplied when RGBA, for EXR, cast to half on write)."""
+        a = np.asarray(image)
+        if a.ndim == 2:
+            a = a[:, :, None].repeat(3, axis=2)
+        if a.ndim != 3 or a.shape[2] not in (3, 4) or a.shape[0] < 1 or a.shape[1] < 1:
+            raise ValueError(f"frame must be (H, W, 3) or (H, W, 4), got {a.shape}")
+        a = np.nan_to_num(a.astype(np.float32, copy=False), nan=0.0, posinf=1.0, neginf=0.0)
+        a = np.clip(a, 0.0, 1.0)
+        if self.fmt == "png":
+            return np.ascontiguousarray(np.rint(a * 255.0).astype(np.uint8))
+        out = np.empty(a.shape, np.float32)  # C-contiguous, whatever the layout of `image`
+        out[..., :3] = srgb_to_linear(a[..., :3])
+        if a.shape[2] == 4:
+            out[..., 3] = a[..., 3]
+            out[..., :3] *= a[..., 3:4]
+        return out
+
+    def write_next(self, image) -> str:
+        """Write the next frame: `start`, then one more than the last written number."""
+        return self.write(self._next, image)
+
+    def write(self, number: int, image) -> str:
+        """Write frame `number` (the number in the file name); returns its path."""
+        final = self.path_for(number)
+        data = self.encode(image)
+        tmp = os.path.join(self.folder, f".{os.path.basename(final)}.tmp-{os.getpid()}")
+        try:
+            self._write_file(tmp, data)
+            os.replace(tmp, final)
+        except OSError as e:
+            _silent_remove(tmp)
+            raise AngieInputError(_os_error_message(e, f"frame '{os.path.basename(final)}'",
+                                                    self.folder)) from None
+        except BaseException:
+            _silent_remove(tmp)
+            raise
+        self.written.append(final)
+        self._next = max(self._next, int(number) + 1)
+        return final
+
+    def _write_file(self, path: str, array: np.ndarray) -> None:
+        """Write one encoded frame to `path` with OpenImageIO.  Raises OSError on any
+        failure (tests replace this method to simulate a full disk)."""
+        import OpenImageIO as oiio
+        # Python creates the file first: permission / read-only / no-inode errors arrive
+        # as real OSErrors with errno; OpenImageIO then writes into it.
+        with open(path, "wb"):
+            pass
+        h, w, c = array.shape
+        if self.fmt == "png":
+            spec = oiio.ImageSpec(w, h, c, "uint8")
+            spec.attribute("oiio:ColorSpace", "sRGB")
+            if c == 4:
+                spec.attribute("oiio:UnassociatedAlpha", 1)   # data is straight: keep it
+        else:
+            spec = oiio.ImageSpec(w, h, c, "half")
+            spec.attribute("compression", "zip")
+            spec.attribute("oiio:ColorSpace", "lin_rec709")
+        spec.channelnames = ("R", "G", "B", "A")[:c]
+        spec.alpha_channel = 3 if c == 4 else -1
+        out = oiio.ImageOutput.create(self.fmt)
+        if out is None:
+            raise OSError(errno.EIO, f"OpenImageIO has no {self.fmt} writer: {oiio.geterror()}")
+        ok = out.open(path, spec)
+        if ok:
+            ok = out.write_image(array)
+            ok = out.close() and ok
+        if not ok:
+            err = out.geterror() or oiio.geterror() or "write failed"
+            code = _errno_from_text(err)
+            if code == errno.EIO:
+                try:
+                    if shutil.disk_usage(self.folder).free < array.nbytes + (1 << 20):
+                        code = errno.ENOSPC
+                except OSError:
+                    pass
+            raise OSError(code, " ".join(err.split()) or os.strerror(code))
+
+
+def _silent_remove(path: str) -> None:
+    try:
+        os.remove(path)
+    except OSError:
+        pass
+
+
+# --------------------------------------------------------------------------- job folder
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    if pid == os.getpid():
+        return True
+    if sys.platform == "win32":  # os.kill(pid, 0) would terminate the process there
+        import ctypes
+        kernel32 = ctypes.windll.kernel32
+        handle = kernel32.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+        if not handle:
+            return ctypes.get_last_error() == 5  # access denied: it exists
+        try:
+            code = ctypes.c_ulong()
+            if kernel32.GetExitCodeProcess(handle, ctypes.byref(code)):
+                return code.value == 259  # STILL_ACTIVE
+            return True
+        finally:
+            kernel32.CloseHandle(handle)
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def _stale_siblings(final_dir: str):
+    final_dir = os.path.abspath(os.fspath(final_dir)).rstrip(os.sep) or os.sep
+    parent, base = os.path.split(final_dir)
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return
+    for name in names:
+        for tag in (".partial-", ".old-"):
+            head = base + tag
+            if name.startswith(head):
+                pid_s = name[len(head):].split("-", 1)[0]
+                if pid_s.isdigit():
+                    yield os.path.join(parent, name), int(pid_s)
+
+
+def cleanup_stale(final_dir) -> list[str]:
+    """Remove `<final>.partial-<pid>-*` and `<final>.old-<pid>-*` siblings whose process
+    is no longer running (killed runs).  Returns the removed paths."""
+    removed = []
+    for path, pid in _stale_siblings(final_dir):
+        if _pid_alive(pid):
+            continue
+        if os.path.isdir(path) and not os.path.islink(path):
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            _silent_remove(path)
+        if not os.path.lexists(path):
+            removed.append(path)
+    return removed
+
+
+def _replaceable(path: str) -> bool:
+    """An existing final folder may be replaced if it is empty or was written by us."""
+    try:
+        return os.path.isfile(os.path.join(path, MARKER)) or not os.listdir(path)
+    except OSError:
+        return False
+
+
+class OutputDir:
+    """Atomic job folder.
+
+        with OutputDir(final) as out:
+            SequenceWriter(os.path.join(out.path, "frames"), "exr").write(1, img)
+            ...
+            out.commit()       # swap in; without it, nothing of this run remains
+
+    `path` is the partial folder while working and the final folder after commit().
+    `force=True` allows replacing an existing non-empty folder that OutputDir did not
+    write (default: refused in __enter__, before any work is done)."""
+
+    def __init__(self, final_dir, force: bool = False):
+        self.final = os.path.abspath(os.fspath(final_dir)).rstrip(os.sep) or os.sep
+        self.force = bool(force)
+        self.partial: str | None = None
+        self.committed = False
+
+    @property
+    def path(self) -> str:
+        if self.committed:
+            return self.final
+        if self.partial is None:
+            raise RuntimeError("OutputDir is used outside its with block")
+        return self.partial
+
+    def _check_final(self) -> None:
+        f = self.final
+        if os.path.lexists(f) and not os.path.isdir(f):
+            raise AngieInputError(f"output path '{f}' is an existing file, not a folder; "
+                                  "choose a folder path")
+        if os.path.isdir(f) and not self.force and not _replaceable(f):
+            raise AngieInputError(f"output folder '{f}' already exists and was not written by "
+                                  "ANGIE; choose a new or empty folder (its content would be "
+                                  "replaced)")
+
+    def __enter__(self) -> "OutputDir":
+        parent = os.path.dirname(self.final)
+        try:
+            os.makedirs(parent, exist_ok=True)
+        except OSError as e:
+            raise AngieInputError(_os_error_message(e, "the output folder", parent)) from None
+        if not os.path.isdir(parent):
+            raise AngieInputError(f"cannot create output folder in '{parent}': it is not a "
+                                  "folder; choose another output folder")
+        self._check_final()
+        cleanup_stale(self.final)
+        partial = f"{self.final}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            os.mkdir(partial)
+            with open(os.path.join(partial, MARKER), "w", encoding="utf-8") as f:
+                f.write("written by the ANGIE add-on; this folder is replaced by the next run\n")
+        except OSError as e:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise AngieInputError(_os_error_message(e, "the output folder", parent)) from None
+        self.partial = partial
+        self.committed = False
+        return self
+
+    def commit(self) -> str:
+        """Swap the partial folder in as the final folder; returns the final path."""
+        if self.committed:
+            return self.final
+        if self.partial is None:
+            raise RuntimeError("commit() outside the with block")
+        self._check_final()
+        parent = os.path.dirname(self.final)
+        old = None
+        try:
+            if os.path.isdir(self.final):
+                old = f"{self.final}.old-{os.getpid()}-{secrets.token_hex(4)}"
+                os.rename(self.final, old)
+            try:
+                os.rename(self.partial, self.final)
+            except OSError:
+                if old is not None:
+                    os.rename(old, self.final)     # put the previous result back
+                    old = None
+                raise
+        except OSError as e:
+            raise AngieInputError(_os_error_message(e, "the result", parent)) from None
+        self.committed = True
+        self.partial = None
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        return self.final
+
+    def abort(self) -> None:
+        if self.partial is not None and not self.committed:
+            shutil.rmtree(self.partial, ignore_errors=True)
+            self.partial = None
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        self.abort()
+        return False

@@ -1,0 +1,305 @@
+"""core.audio: decoding real files, MFCC windows, the 426-d onset feature, alignment."""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+import soundfile as sf
+
+sys.path.insert(0, os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..")))
+
+from core import audio as A  # noqa: E402
+from core.config import AudioConfig  # noqa: E402
+from core.errors import AngieInputError  # noqa: E402
+
+SR = 16000
+CFG = AudioConfig()
+FPS = 25
+CLICK_T = np.arange(0.3, 5.8, 0.5)          # clicks every 0.5 s
+CLICK_DUR = 6.0
+
+
+def _click_track():
+    y = np.zeros(int(SR * CLICK_DUR), np.float32)
+    burst = (0.9 * np.random.default_rng(0).uniform(-1, 1, 16)).astype(np.float32)  # 1 ms
+    for t in CLICK_T:
+        i = int(round(t * SR))
+        y[i:i + burst.size] = burst
+    return y
+
+
+@pytest.fixture(scope="module")
+def clicks():
+    y = _click_track()
+    an = A.onset_analysis(y, CFG)
+    n = A.n_video_frames(A.audio_duration(y), FPS)
+    return y, an, n, A._onset_matrix(an, n, float(FPS), CFG)
+
+
+def _near(a, b, tol):
+    """Every element of a is within tol of some element of b."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return np.all(np.min(np.abs(a[:, None] - b[None, :]), axis=1) <= tol + 1e-9)
+
+
+# ------------------------------------------------------------------ onset feature
+
+def test_onset_dim_and_composition(clicks):
+    _, _, n, f = clicks
+    assert CFG.onset_dim == 426
+    assert f.shape == (n, 426) and f.dtype == np.float32
+    assert np.isfinite(f).all()
+    chroma, tg, strength, beat, tempo = (f[:, :12], f[:, 12:396], f[:, 396], f[:, 397],
+                                         f[:, 398:])
+    assert chroma.min() >= 0 and chroma.max() <= 1 + 1e-5
+    assert tg.max() <= 1 + 1e-5
+    assert strength.min() >= 0
+    assert set(np.unique(beat)) <= {0.0, 1.0}
+    # the soft one-hot sums to 1 where a tempo exists and peaks near 120 BPM
+    s = tempo.sum(1)
+    assert np.allclose(s[s > 0], 1, atol=1e-4) and (s > 0).mean() > 0.9
+    bins = np.geomspace(40, 320, 28)
+    peak_bpm = bins[np.bincount(tempo[s > 0].argmax(1)).argmax()]
+    assert 100 < peak_bpm < 145
+
+
+def test_click_track_onsets_and_beats_on_the_clicks(clicks):
+    _, an, n, f = clicks
+    click_frames = np.round(CLICK_T * FPS)
+    strength = f[:, 396]
+    peaks = [i for i in range(1, n - 1)
+             if strength[i] > 0.3 and strength[i] >= strength[i - 1] and strength[i] >= strength[i + 1]]
+    assert _near(peaks, click_frames, 1)
+    assert _near(click_frames, peaks, 1)                  # every click has its peak
+    beat_frames = np.nonzero(f[:, 397])[0]
+    assert len(beat_frames) >= len(CLICK_T) - 2           # beat_track trims the ends
+    assert _near(beat_frames, click_frames, 1)
+    # seconds, for the metrics
+    y = _click_track()
+    beats = A.detect_beats(y, CFG)
+    onsets = A.onset_times(y, CFG)
+    assert len(beats) >= len(CLICK_T) - 2
+    assert _near(beats, CLICK_T, 1 / FPS)
+    assert _near(onsets, CLICK_T, 1 / FPS) and _near(CLICK_T, onsets, 1 / FPS)
+    np.testing.assert_allclose(beats, an["beat_times"])
+
+
+def test_beats_survive_low_frame_rate(clicks):
+    _, an, _, _ = clicks
+    for fps in (5, 2):
+        n = A.n_video_frames(CLICK_DUR, fps)
+        f = A._onset_matrix(an, n, float(fps), CFG)
+        marked = np.nonzero(f[:, 397])[0]
+        expect = np.unique(np.clip(np.floor(an["beat_times"] * fps + 0.5), 0, n - 1))
+        np.testing.assert_array_equal(marked, expect)
+
+
+def test_silence_gives_zeros_and_no_nan():
+    y = np.zeros(3 * SR, np.float32)
+    n = A.n_video_frames(3.0, FPS)
+    feats = A.extract(y, n, FPS, CFG)
+    assert feats.onset.shape == (n, 426) and feats.mfcc.shape == (n, 28, 12)
+    assert np.isfinite(feats.onset).all() and np.isfinite(feats.mfcc).all()
+    assert not feats.onset[:, 396:398].any()              # onset strength and beat
+    assert not feats.onset.any()
+    assert np.abs(feats.mfcc).max() < 1e-4                # constant log-mel -> cepstra 0
+    assert A.detect_beats(y, CFG).size == 0
+    assert A.onset_times(y, CFG).size == 0
+
+
+def test_quiet_noise_has_no_nan():
+    y = (1e-4 * np.random.default_rng(1).standard_normal(2 * SR)).astype(np.float32)
+    y[: SR // 2] = 0
+    f = A.onset_features(y, 50, FPS, CFG)
+    assert np.isfinite(f).all()
+
+
+@pytest.mark.parametrize("fps", [24, 25, 30, 60, 24000 / 1001])
+def test_lengths_follow_video_frames(fps):
+    dur = 2.37
+    y = (0.1 * np.random.default_rng(2).standard_normal(int(dur * SR))).astype(np.float32)
+    n = A.n_video_frames(A.audio_duration(y), fps)
+    assert n == math.ceil(len(y) / SR * fps - 1e-6)
+    assert (n - 1) / fps < len(y) / SR <= n / fps + 1e-9
+    feats = A.extract(y, n, fps, CFG)
+    assert feats.mfcc.shape == (n, 28, 12) and feats.onset.shape == (n, CFG.onset_dim)
+    assert feats.onset.shape[1] == 426
+    assert A.extract(y, None, fps, CFG).n_frames == n
+
+
+def test_n_video_frames():
+    assert A.n_video_frames(4.0, 25) == 100
+    assert A.n_video_frames(4.0 + 1e-9, 25) == 100
+    assert A.n_video_frames(4.001, 25) == 101
+    assert A.n_video_frames(0.0, 25) == 1
+    assert A.n_video_frames(1001 / 24000 * 10, 24000 / 1001) == 10
+    with pytest.raises(AngieInputError):
+        A.n_video_frames(1.0, 0)
+
+
+# ------------------------------------------------------------------ MFCC
+
+def test_mfcc_shape_and_rate():
+    y = (0.1 * np.random.default_rng(3).standard_normal(SR)).astype(np.float32)
+    m = A.mfcc(y, CFG)
+    assert m.shape == (101, 12) and m.dtype == np.float32
+
+
+def test_mfcc_matches_librosa():
+    import librosa
+    y = (0.1 * np.random.default_rng(4).standard_normal(SR + 77)).astype(np.float32)
+    mel = librosa.feature.melspectrogram(y=y, sr=SR, n_fft=512, win_length=400, hop_length=160,
+                                         n_mels=26, center=True)
+    ref = librosa.feature.mfcc(S=librosa.power_to_db(mel, top_db=None), n_mfcc=13)[1:].T
+    np.testing.assert_allclose(A.mfcc(y, CFG), ref, atol=1e-3)
+
+
+def test_mfcc_windows_are_centred():
+    t0 = 1.0
+    y = np.zeros(int(2.0 * SR), np.float32)
+    tt = np.arange(len(y)) / SR
+    y[tt >= t0] = 0.5 * np.sin(2 * np.pi * 1000 * tt[tt >= t0])
+    n = A.n_video_frames(2.0, FPS)
+    w = A.mfcc_windows(y, n, FPS, CFG)
+    assert w.shape == (n, 28, 12) and w.dtype == np.float32
+    n0 = int(round(t0 * FPS))
+    energy = np.abs(w[n0]).sum(1)
+    assert energy[14 - 5] < 1e-3 and energy[14 + 5] > 1.0   # the change is at the centre
+    assert np.abs(w[n0 - 5]).max() < 1e-3                   # wholly before the change
+    assert (np.abs(w[n0 + 5]).sum(1) > 1.0).all()           # wholly after
+    m = A.mfcc(y, CFG)
+    np.testing.assert_array_equal(w[n0, 14], m[int(round(n0 / FPS * 100))])
+    # edges repeat the first and last MFCC frames
+    np.testing.assert_array_equal(w[0, :14], np.repeat(m[:1], 14, 0))
+    np.testing.assert_array_equal(w[-1, -1], m[-1])
+
+
+def test_pool_to_codes():
+    f = np.arange(20, dtype=np.float32)[:, None] * np.ones((1, 3), np.float32)
+    p = A.pool_to_codes(f, 8)
+    assert p.shape == (3, 3)
+    np.testing.assert_allclose(p[:, 0], [3.5, 11.5, (16 + 17 + 18 + 19 * 5) / 8])
+    assert A.pool_to_codes(f[:16]).shape == (2, 3)
+
+
+# ------------------------------------------------------------------ loading
+
+def _tone(sr, dur, ch=1):
+    t = np.arange(int(sr * dur)) / sr
+    y = 0.5 * np.sin(2 * np.pi * 440 * t)
+    return np.stack([y] * ch, 1) if ch > 1 else y
+
+
+@pytest.mark.parametrize("name,sr,ch,fmt,subtype", [
+    ("a8k.wav", 8000, 1, "WAV", "PCM_16"),
+    ("a48k.wav", 48000, 1, "WAV", "PCM_16"),
+    ("stereo.wav", 44100, 2, "WAV", "PCM_16"),
+    ("pcm24.wav", 22050, 1, "WAV", "PCM_24"),
+    ("pcmu8.wav", 11025, 1, "WAV", "PCM_U8"),
+    ("float.wav", 16000, 1, "WAV", "FLOAT"),
+    ("a.flac", 44100, 2, "FLAC", "PCM_16"),
+    ("a.ogg", 32000, 1, "OGG", "VORBIS"),
+])
+def test_load_formats(tmp_path, name, sr, ch, fmt, subtype):
+    dur = 1.5
+    p = tmp_path / name
+    sf.write(str(p), _tone(sr, dur, ch), sr, format=fmt, subtype=subtype)
+    y = A.load_audio(p)
+    assert y.dtype == np.float32 and y.ndim == 1
+    assert abs(len(y) / SR - dur) <= 0.01 * dur
+    assert np.isfinite(y).all() and 0.3 < np.abs(y).max() < 0.7
+
+
+def test_load_mp3(tmp_path):
+    p = tmp_path / "a.mp3"
+    try:
+        sf.write(str(p), _tone(44100, 1.5), 44100, format="MP3")
+    except Exception:
+        pytest.skip("libsndfile here cannot write MP3")
+    y = A.load_audio(p)
+    assert y.dtype == np.float32 and abs(len(y) / SR - 1.5) < 0.1
+
+
+def test_load_m4a_through_pyav(tmp_path):
+    av = pytest.importorskip("av")
+    p = tmp_path / "a.m4a"
+    sr, dur = 44100, 1.5
+    x = _tone(sr, dur).astype(np.float32)
+    with av.open(str(p), "w") as c:
+        s = c.add_stream("aac", rate=sr, layout="mono")
+        for i in range(0, len(x), 1024):
+            fr = av.AudioFrame.from_ndarray(x[None, i:i + 1024], format="fltp", layout="mono")
+            fr.sample_rate = sr
+            for pkt in s.encode(fr):
+                c.mux(pkt)
+        for pkt in s.encode(None):
+            c.mux(pkt)
+    y = A.load_audio(p)
+    assert y.dtype == np.float32 and abs(len(y) / SR - dur) < 0.1
+    rms = float(np.sqrt(np.mean(y[SR // 4: -SR // 4] ** 2)))
+    assert abs(rms - 0.5 / np.sqrt(2)) < 0.05
+
+
+def test_stereo_downmix_is_mean(tmp_path):
+    t = np.arange(SR) / SR
+    left = 0.6 * np.sin(2 * np.pi * 300 * t)
+    right = 0.2 * np.sin(2 * np.pi * 700 * t + 1.0)
+    p = tmp_path / "lr.wav"
+    sf.write(str(p), np.stack([left, right], 1), SR, subtype="FLOAT")
+    y = A.load_audio(p)
+    np.testing.assert_allclose(y, (left + right) / 2, atol=1e-6)
+
+
+def test_max_seconds(tmp_path):
+    p = tmp_path / "long.wav"
+    sf.write(str(p), _tone(SR, 3.0), SR)
+    assert len(A.load_audio(p, max_seconds=5)) == 3 * SR
+    with pytest.raises(AngieInputError) as e:
+        A.load_audio(p, max_seconds=2)
+    msg = str(e.value)
+    assert "long.wav" in msg and "3.0" in msg and "2.0" in msg and "\n" not in msg
+
+
+def _expect_input_error(p):
+    with pytest.raises(AngieInputError) as e:
+        A.load_audio(p)
+    msg = str(e.value)
+    assert os.path.basename(str(p)) in msg and "\n" not in msg and msg.strip() == msg
+    return msg
+
+
+def test_bad_inputs(tmp_path):
+    assert "does not exist" in _expect_input_error(tmp_path / "missing.wav")
+    d = tmp_path / "folder.wav"
+    d.mkdir()
+    assert "folder" in _expect_input_error(d)
+    t = tmp_path / "notes.wav"
+    t.write_text("this is a text file, not audio\n" * 20)
+    _expect_input_error(t)
+    z = tmp_path / "zero.wav"
+    sf.write(str(z), np.zeros(0, np.float32), SR)
+    assert "contains no samples" in _expect_input_error(z)
+    e = tmp_path / "empty.wav"
+    e.write_bytes(b"")
+    _expect_input_error(e)
+    g = tmp_path / "noise.mp3"
+    g.write_bytes(np.random.default_rng(5).integers(0, 256, 4000, dtype=np.uint8).tobytes())
+    _expect_input_error(g)
+
+
+def test_truncated_wav(tmp_path):
+    full = tmp_path / "full.wav"
+    sf.write(str(full), _tone(SR, 2.0), SR, subtype="PCM_16")
+    data = full.read_bytes()
+    for name, cut in [("header_only.wav", 44), ("half.wav", len(data) // 2), ("odd.wav", 1001),
+                      ("stub.wav", 20)]:
+        p = tmp_path / name
+        p.write_bytes(data[:cut])
+        try:
+            y = A.load_audio(p)
+        except AngieInputError as e:
+            assert name in str(e) and "\n" not in str(e)
+            continue
+        expect = (cut - 44) // 2
+        assert y.dtype == np.float32 and abs(len(y) - expect) <= 2, (name, len(y), expect)

@@ -1,0 +1,55 @@
+"""Configs: the paper preset holds the paper's numbers; JSON round trip; bad configs refused."""
+import json
+
+import pytest
+
+from core.config import ModelConfig, load_config, paper, preset, tiny
+from core.errors import AngieInputError
+
+
+def test_paper_preset_numbers():
+    c = paper()
+    assert c.image_size == 256 and c.audio.fps == 25
+    assert c.num_regions == 20
+    assert c.vq.codebook_size == 512 and c.vq.code_dim == 512 and c.vq.beta == 0.1
+    assert c.clip_frames == 96 and c.clip_stride == 32 and c.codes_per_clip == 12
+    assert (c.gpt.n_layer, c.gpt.n_embd, c.gpt.n_head, c.gpt.dropout) == (12, 768, 12, 0.1)
+    assert c.audio.onset_dim == 426
+    assert c.audio.n_mfcc == 12 and c.audio.mfcc_window == 28
+    assert (c.audio.mfcc_win_ms, c.audio.mfcc_step_ms, c.audio.n_filters, c.audio.n_fft) == (25.0, 10.0, 26, 512)
+    assert (c.audio.onset_hop, c.audio.tempogram_win, c.audio.onset_lag) == (512, 384, 1)
+    assert c.region.temperature == 0.1 and c.region.scale_factor == 0.25
+    assert c.refine.conv_channels == (64, 128, 256, 256, 512) and c.refine.fc_dims == (2048, 256, 128)
+
+
+@pytest.mark.parametrize("make", [paper, tiny])
+def test_json_round_trip(make):
+    c = make()
+    assert ModelConfig.from_json(c.to_json()) == c
+
+
+def test_file_config(tmp_path):
+    d = tiny().to_dict()
+    d["vq"]["codebook_size"] = 64
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))
+    assert load_config(str(p)).vq.codebook_size == 64
+
+
+def test_bad_configs(tmp_path):
+    with pytest.raises(AngieInputError, match="unknown config preset"):
+        preset("huge")
+    with pytest.raises(AngieInputError, match="neither a preset"):
+        load_config(str(tmp_path / "missing.json"))
+    p = tmp_path / "bad.json"
+    p.write_text("{nope")
+    with pytest.raises(AngieInputError, match="not valid JSON"):
+        load_config(str(p))
+    d = tiny().to_dict()
+    d["clip_frames"] = 90
+    with pytest.raises(AngieInputError, match="multiple"):
+        ModelConfig.from_dict(d)
+    d = tiny().to_dict()
+    d["gpt"]["width"] = 3
+    with pytest.raises(AngieInputError, match="unknown keys"):
+        ModelConfig.from_dict(d)

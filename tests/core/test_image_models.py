@@ -1,0 +1,161 @@
+"""Image models (tiny preset, random inputs): region predictor, flow predictor,
+generator; and a size check of the paper preset built on the meta device."""
+import torch
+
+from core import regions as R
+from core.config import paper, tiny
+from core.models.flow import FlowPredictor
+from core.models.generator import Generator
+from core.models.hourglass import AntiAliasInterpolation2d, Hourglass
+from core.models.region_predictor import RegionPredictor
+
+CFG = tiny()
+S = CFG.image_size
+K = CFG.num_regions
+
+
+def random_regions(b, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    mu = torch.rand(b, K, 2, generator=g) * 1.2 - 0.6
+    raw = torch.stack([0.05 + 0.2 * torch.rand(b, K, generator=g),
+                       0.1 * torch.randn(b, K, generator=g),
+                       0.05 + 0.2 * torch.rand(b, K, generator=g)], -1)
+    return {"mu": mu, "cov": R.L_to_cov(raw)}
+
+
+def test_hourglass_shapes():
+    hg = Hourglass(block_expansion=4, in_features=3, num_blocks=3, max_features=16)
+    y = hg(torch.rand(2, 3, 16, 16))
+    assert y.shape == (2, hg.out_filters, 16, 16) and hg.out_filters == 7
+
+
+def test_antialias_downscale():
+    aa = AntiAliasInterpolation2d(3, 0.25)
+    x = torch.full((1, 3, 32, 32), 0.3)
+    y = aa(x)
+    assert y.shape == (1, 3, 8, 8)
+    assert torch.allclose(y, torch.full_like(y, 0.3), atol=1e-6)     # replicate border: no dark rim
+    assert "weight" not in aa.state_dict()
+
+
+def test_region_predictor_outputs():
+    torch.manual_seed(0)
+    net = RegionPredictor(CFG)
+    out = net(torch.rand(2, 3, S, S))
+    h = int(S * CFG.region.scale_factor)
+    assert out["heatmap"].shape == (2, K, h, h)
+    assert torch.allclose(out["heatmap"].sum(dim=(-2, -1)), torch.ones(2, K), atol=1e-5)
+    assert out["mu"].shape == (2, K, 2) and out["cov"].shape == (2, K, 2, 2)
+    assert out["Lp"].shape == (2, K, 3) and out["affine"].shape == (2, K, 2, 2)
+    assert torch.equal(out["cov"], out["cov"].mT)
+    assert torch.all(torch.linalg.eigvalsh(out["cov"]) > 0)
+    assert (out["mu"].abs() <= 1).all()
+    a = out["affine"]
+    assert torch.allclose(a @ a.mT, out["cov"], atol=1e-6)
+    L = R.L_matrix(out["Lp"])
+    assert torch.allclose(L @ L.mT, out["cov"], atol=1e-6)
+    out["mu"].sum().backward()
+    assert all(p.grad is not None for p in net.regions.parameters())
+
+
+def test_flow_identity_when_driving_equals_source():
+    torch.manual_seed(1)
+    net = FlowPredictor(CFG).eval()
+    src = torch.rand(2, 3, S, S)
+    reg = random_regions(2)
+    with torch.no_grad():
+        out = net(src, reg, reg)
+    h = int(S * CFG.flow.scale_factor)
+    assert out["flow"].shape == (2, h, h, 2)
+    assert out["mask"].shape == (2, K + 1, h, h) and out["occlusion"].shape == (2, 1, h, h)
+    assert torch.allclose(out["mask"].sum(1), torch.ones(2, h, h), atol=1e-5)
+    assert ((out["occlusion"] > 0) & (out["occlusion"] < 1)).all()
+    ident = R.make_grid(h, h).expand(2, h, h, 2)
+    assert (out["flow"] - ident).abs().max() < 1e-4
+    # every sparse motion is the identity, not just their mixture
+    prep = net.prepare_source(src, reg)
+    assert (net.sparse_motions(prep, reg) - ident[:, None]).abs().max() < 1e-4
+
+
+def test_flow_prepared_equals_plain_and_broadcasts():
+    torch.manual_seed(2)
+    net = FlowPredictor(CFG).eval()
+    src = torch.rand(1, 3, S, S)
+    s_reg = random_regions(1, seed=3)
+    d_reg = random_regions(3, seed=4)
+    with torch.no_grad():
+        prep = net.prepare_source(src, s_reg)
+        batched = net.forward_prepared(prep, d_reg)
+        for i in range(3):
+            one = {k: v[i:i + 1] for k, v in d_reg.items()}
+            plain = net(src, one, s_reg)
+            prepared = net.forward_prepared(prep, one)
+            for key in ("flow", "mask", "occlusion"):
+                assert torch.equal(plain[key], prepared[key])
+                assert torch.allclose(batched[key][i:i + 1], plain[key], atol=1e-5)
+    # a rotated/moved driving region moves the flow away from the identity
+    assert (batched["flow"] - R.make_grid(*batched["flow"].shape[1:3])).abs().max() > 1e-2
+
+
+def test_generator_shape_range_and_batched_decode():
+    torch.manual_seed(3)
+    gen = Generator(CFG).eval()
+    src = torch.rand(1, 3, S, S)
+    h = int(S * CFG.flow.scale_factor)
+    flow = R.make_grid(h, h).expand(4, h, h, 2) + 0.05 * torch.randn(4, h, h, 2)
+    occ = torch.rand(4, 1, h, h)
+    with torch.no_grad():
+        enc = gen.encode(src)
+        out = gen.decode(enc, flow, occ)
+        assert out.shape == (4, 3, S, S)
+        assert out.min() >= 0 and out.max() <= 1
+        for i in range(4):
+            one = gen.decode(enc, flow[i:i + 1], occ[i:i + 1])
+            assert torch.allclose(out[i:i + 1], one, atol=1e-5)
+        assert torch.allclose(gen(src.expand(4, -1, -1, -1), flow, occ), out, atol=1e-5)
+
+
+def test_generator_identity_flow_full_occlusion_copies_source():
+    torch.manual_seed(4)
+    gen = Generator(CFG).eval()
+    src = torch.rand(2, 3, S, S)
+    h = int(S * CFG.flow.scale_factor)
+    ident = R.make_grid(h, h).expand(2, h, h, 2)
+    with torch.no_grad():
+        enc = gen.encode(src)
+        for f in enc:
+            assert torch.allclose(R.warp(f, ident), f, atol=1e-5)
+        # skips blend the warped source in with weight = occlusion: 1 gives the source
+        out = gen.decode(enc, ident, torch.ones(2, 1, h, h))
+    assert torch.allclose(out, src, atol=1e-5)
+
+
+def test_generator_training_mode_gradients():
+    gen = Generator(CFG).train()
+    src = torch.rand(2, 3, S, S)
+    h = int(S * CFG.flow.scale_factor)
+    flow = (R.make_grid(h, h).expand(2, h, h, 2) + 0.01 * torch.randn(2, h, h, 2)).requires_grad_(True)
+    occ = torch.rand(2, 1, h, h, requires_grad=True)
+    gen(src, flow, occ).mean().backward()
+    assert torch.isfinite(flow.grad).all() and torch.isfinite(occ.grad).all()
+    assert gen.final.weight.grad is not None
+
+
+def test_paper_preset_sizes():
+    cfg = paper()
+    with torch.device("meta"):
+        rp = RegionPredictor(cfg)
+        fp = FlowPredictor(cfg)
+        gen = Generator(cfg)
+        enc = gen.encode(torch.empty(1, 3, 256, 256))
+        reg_logits = rp.regions(rp.predictor(rp.down(torch.empty(1, 3, 256, 256))))
+    for hg in (rp.predictor, fp.hourglass):
+        assert len(hg.encoder.down_blocks) == 5 and len(hg.decoder.up_blocks) == 5
+    assert [b.conv.out_channels for b in rp.predictor.encoder.down_blocks] == [64, 128, 256, 512, 1024]
+    assert rp.regions.out_channels == 20 and rp.regions.kernel_size == (7, 7)
+    assert reg_logits.shape == (1, 20, 64, 64)
+    assert fp.mask.out_channels == 21 and fp.hourglass.encoder.down_blocks[0].conv.in_channels == 21 * 4
+    assert len(gen.bottleneck) == 6 and len(gen.down_blocks) == 2 and len(gen.up_blocks) == 2
+    assert gen.first.conv.kernel_size == (7, 7) and gen.final.kernel_size == (7, 7)
+    assert [f.shape[1] for f in enc[1:]] == [64, 128, 256]
+    assert enc[-1].shape[2:] == (64, 64)
