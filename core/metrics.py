@@ -1,0 +1,319 @@
+"""The paper's metrics, measured on region trajectories (no bpy; torch and numpy).
+
+The paper measures 2D skeletons; this project has none, so every motion metric reads
+the motion itself: per frame and region mu (2) and the Cholesky triple Lp (3), i.e.
+arrays (T, K, 5) (PAPER_FACTS.md, "How the metrics are computed").
+
+FGD
+    Frechet distance |m1 - m2|^2 + Tr(S1 + S2 - 2 (S1 S2)^(1/2)) between the latent
+    features (`MotionAutoencoder.features`) of real and generated clips of
+    cfg.clip_frames frames.  The trace of the matrix square root is computed as
+    Tr (S1^(1/2) S2 S1^(1/2))^(1/2) from two symmetric eigendecompositions in float64
+    (eigenvalues clipped at 0), which is exact for positive semi-definite S1, S2,
+    needs no complex arithmetic and is stable when N < D (rank-deficient covariances).
+    Sample covariances use N - 1; each set needs at least 2 clips.
+
+BC (beat consistency, HA2G style)
+    Motion speed per frame: mean over regions of |d mu| per frame (central
+    differences, so the speed of frame t is centred on frame t), divided by the
+    clip's maximum speed (HA2G normalises the angle change).  No smoothing by default
+    (`SPEED_SMOOTH_FRAMES` = 0): measured on the synthetic speaker's skeleton joints
+    (core.synth, 16 s clips, 96-frame windows), a stroke peaks in speed two frames
+    before its apex and a Gaussian of even 1 frame fills the apex's dip: BC against
+    the designed stroke beats fell from 0.85 to 0.25, and against onsets, own audio
+    vs another clip's audio, from 0.53 vs 0.40 to 0.34 vs 0.28; jitter of 0.002 grid
+    units (0.06 px at 64 px) left it unchanged.
+    Motion beats are the local minima of that normalised speed whose drop, i.e. the
+    topographic prominence (the speed must rise by at least that much on both sides
+    before a lower minimum is reached), is at least
+    `BEAT_DROP` = 0.03, HA2G's threshold; minima at the first and last frame do not
+    count.  A clip whose maximum speed is below `MIN_SPEED` grid units per frame is
+    still and has no beats.
+    BC = mean over audio beats a (librosa onsets inside the clip, `core.audio.
+    onset_times`, passed by the caller) of exp(-min_m (a - m)^2 / (2 sigma^2)),
+    sigma = 0.1 s.  No motion beat gives 0 per audio beat; no audio beat gives NaN
+    (the clip does not count; `mean_bc` skips it).
+
+Diversity
+    Mean L1 distance (sum of absolute differences) between the autoencoder features
+    of random pairs of distinct generated clips, `pairs` = 400 pairs per seed,
+    `seeds` = 5 seeds; returns (mean over seeds, standard deviation over seeds).
+
+Stage 1 (motion estimator + generator, self-reconstruction)
+    `stage1_metrics`: mean absolute error of the reconstruction of a driving frame
+    from a source frame of the same clip (images in [0, 1]), and the distance between
+    the region means the region predictor finds on the driving frame and on its
+    reconstruction (mean Euclidean distance over regions, in grid units and in
+    pixels of the model resolution).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+import torch
+
+#: HA2G's minimum drop (on a normalised speed) for a local minimum to be a beat
+BEAT_DROP = 0.03
+#: sigma (frames) of a Gaussian smoothing the speed before the minima are searched; 0 = none
+SPEED_SMOOTH_FRAMES = 0.0
+#: below this maximum speed (grid units per frame, about 1/300 px at 64 px) a clip is still
+MIN_SPEED = 1e-5
+#: BC's sigma, seconds
+BC_SIGMA = 0.1
+
+
+# ------------------------------------------------------------------------------- FGD
+
+def _psd_sqrt(s: np.ndarray) -> np.ndarray:
+    w, v = np.linalg.eigh(0.5 * (s + s.T))
+    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+
+
+def frechet_distance(feat_a, feat_b) -> float:
+    """Frechet distance between Gaussians fitted to feature sets (N, D) and (M, D)."""
+    a = np.asarray(feat_a, np.float64)
+    b = np.asarray(feat_b, np.float64)
+    if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"features must be (N, D) and (M, D); got {a.shape} and {b.shape}")
+    if a.shape[0] < 2 or b.shape[0] < 2:
+        raise ValueError(f"the Frechet distance needs at least 2 samples per set; got "
+                         f"{a.shape[0]} and {b.shape[0]}")
+    if not (np.isfinite(a).all() and np.isfinite(b).all()):
+        raise ValueError("features contain NaN or inf")
+    m1, m2 = a.mean(0), b.mean(0)
+    s1 = np.cov(a, rowvar=False).reshape(a.shape[1], a.shape[1])
+    s2 = np.cov(b, rowvar=False).reshape(b.shape[1], b.shape[1])
+    r1 = _psd_sqrt(s1)
+    mid = r1 @ s2 @ r1
+    w = np.linalg.eigvalsh(0.5 * (mid + mid.T))
+    tr_covmean = float(np.sqrt(np.clip(w, 0.0, None)).sum())
+    d = float(((m1 - m2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2.0 * tr_covmean)
+    # rounding can leave a tiny negative number for (near) identical sets
+    scale = float(np.trace(s1) + np.trace(s2) + ((m1 - m2) ** 2).sum())
+    return 0.0 if d < 1e-10 * max(scale, 1.0) else d
+
+
+# ----------------------------------------------------------------- motion autoencoder
+
+def _as_clips(clips) -> torch.Tensor:
+    """list of (T, K, 5) or an array (N, T, K, 5) -> float32 tensor (N, T, K, 5)."""
+    if isinstance(clips, torch.Tensor):
+        x = clips.detach().float().cpu()
+    elif isinstance(clips, np.ndarray):
+        x = torch.from_numpy(np.ascontiguousarray(clips, np.float32))
+    else:
+        x = torch.stack([torch.as_tensor(np.asarray(c, np.float32)) for c in clips])
+    if x.dim() != 4 or x.shape[-1] != 5:
+        raise ValueError(f"clips must be (N, T, K, 5); got {tuple(x.shape)}")
+    return x
+
+
+def cut_clips(motions: Sequence[np.ndarray], T: int, stride: int) -> np.ndarray:
+    """Clips of T frames with the given stride from motions (T_i, K, 5) -> (N, T, K, 5);
+    motions shorter than T give nothing."""
+    out = []
+    for m in motions:
+        m = np.asarray(m, np.float32)
+        for s in range(0, m.shape[0] - T + 1, stride):
+            out.append(m[s:s + T])
+    if not out:
+        raise ValueError(f"no motion is at least {T} frames long")
+    return np.stack(out)
+
+
+def train_motion_ae(motions: Sequence[np.ndarray], cfg, steps: int = 2000, seed: int = 0,
+                    progress: Callable | None = None, batch_size: int = 32, lr: float = 1e-3,
+                    device="cpu"):
+    """Train a `MotionAutoencoder` on clips of cfg.clip_frames frames cut at random
+    (seeded) offsets from real motions (T_i, K, 5); reconstruction L1 with Adam.
+
+    The per-channel scale is the standard deviation (floored) of the relative motion of
+    clips cut with stride cfg.clip_stride.  `progress(step, steps, loss)` is called
+    every step.  Returns the autoencoder in eval mode; its `loss_history` lists the
+    loss of every step.  Deterministic for a seed; the global RNG is left untouched."""
+    from .models.motion_ae import SCALE_FLOOR, MotionAutoencoder
+    T = cfg.clip_frames
+    motions = [np.asarray(m, np.float32) for m in motions if np.asarray(m).shape[0] >= T]
+    if not motions:
+        raise ValueError(f"no real motion is at least {T} frames long; the motion "
+                         "autoencoder needs clips of clip_frames frames")
+    K = cfg.num_regions
+    for m in motions:
+        if m.shape[1:] != (K, 5):
+            raise ValueError(f"motion must be (T, {K}, 5); got {m.shape}")
+    ref = cut_clips(motions, T, max(1, cfg.clip_stride))
+    rel = (ref - ref[:, :1]).reshape(-1, 5 * K)
+    scale = np.maximum(rel.std(axis=0), SCALE_FLOOR).astype(np.float32)
+
+    lengths = np.array([m.shape[0] - T + 1 for m in motions], np.int64)
+    weights = lengths / lengths.sum()
+    rng = np.random.default_rng(seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        ae = MotionAutoencoder(cfg)
+    ae.scale.copy_(torch.from_numpy(scale))
+    ae.to(device).train()
+    opt = torch.optim.Adam(ae.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps), eta_min=lr * 0.05)
+    history = []
+    for step in range(1, steps + 1):
+        vids = rng.choice(len(motions), size=batch_size, p=weights)
+        starts = [int(rng.integers(0, lengths[v])) for v in vids]
+        x = torch.from_numpy(np.stack([motions[v][s:s + T] for v, s in zip(vids, starts)])).to(device)
+        loss = ae.loss(x)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        history.append(float(loss.detach()))
+        if progress is not None:
+            progress(step, steps, history[-1])
+    ae.eval().cpu()
+    ae.loss_history = history
+    return ae
+
+
+@torch.no_grad()
+def ae_features(ae, clips, batch: int = 64) -> np.ndarray:
+    """Autoencoder features (N, D) float64 of clips (N, T, K, 5)."""
+    x = _as_clips(clips)
+    dev = ae.scale.device
+    was = ae.training
+    ae.eval()
+    out = [ae.features(x[i:i + batch].to(dev)).double().cpu() for i in range(0, x.shape[0], batch)]
+    ae.train(was)
+    return torch.cat(out).numpy()
+
+
+def fgd(ae, real_clips, gen_clips) -> float:
+    """FGD: Frechet distance between autoencoder features of real and generated clips."""
+    return frechet_distance(ae_features(ae, real_clips), ae_features(ae, gen_clips))
+
+
+def diversity(ae, gen_clips, pairs: int = 400, seeds: int = 5, seed: int = 0
+              ) -> tuple[float, float]:
+    """(mean, std over `seeds` seeds) of the mean L1 distance between the features of
+    `pairs` random pairs of distinct clips (seed s uses numpy seed `seed + s`)."""
+    return diversity_of_features(ae_features(ae, gen_clips), pairs, seeds, seed)
+
+
+def diversity_of_features(f: np.ndarray, pairs: int = 400, seeds: int = 5, seed: int = 0
+                          ) -> tuple[float, float]:
+    f = np.asarray(f, np.float64)
+    n = f.shape[0]
+    if n < 2:
+        raise ValueError(f"diversity needs at least 2 clips; got {n}")
+    means = []
+    for s in range(seeds):
+        rng = np.random.default_rng(seed + s)
+        i = rng.integers(0, n, pairs)
+        j = (i + rng.integers(1, n, pairs)) % n          # uniform over the others
+        means.append(float(np.abs(f[i] - f[j]).sum(axis=1).mean()))
+    return float(np.mean(means)), float(np.std(means))
+
+
+# ---------------------------------------------------------------------------- BC
+
+def motion_speed(motion) -> np.ndarray:
+    """Mean over regions of |d mu| per frame, (T,), central differences (one-sided at
+    the ends), grid units per frame."""
+    m = np.asarray(motion, np.float64)
+    if m.ndim != 3 or m.shape[-1] < 2:
+        raise ValueError(f"motion must be (T, K, 5) or (T, K, 2); got {m.shape}")
+    mu = m[..., :2]
+    if mu.shape[0] < 2:
+        return np.zeros(mu.shape[0])
+    v = np.gradient(mu, axis=0)
+    return np.linalg.norm(v, axis=-1).mean(axis=1)
+
+
+def motion_beats(motion, fps: float, drop: float = BEAT_DROP,
+                 smooth: float = SPEED_SMOOTH_FRAMES, min_speed: float = MIN_SPEED) -> np.ndarray:
+    """Motion beat times in seconds (frame index / fps): prominent local minima of the
+    smoothed, max-normalised region speed (see the module docstring)."""
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.signal import find_peaks
+    s = motion_speed(motion)
+    if s.size < 3:
+        return np.zeros(0)
+    if smooth and smooth > 0:
+        s = gaussian_filter1d(s, smooth, mode="nearest")
+    top = float(s.max())
+    if not top >= min_speed:
+        return np.zeros(0)
+    idx, _ = find_peaks(-(s / top), prominence=drop)
+    return idx.astype(np.float64) / float(fps)
+
+
+def beat_consistency(audio_beat_times_s, motion, fps: float, sigma: float = BC_SIGMA,
+                     drop: float = BEAT_DROP) -> float:
+    """BC of one clip: audio beats (seconds from the clip's first frame; those outside
+    [0, T / fps) are ignored) against the motion beats of `motion` (T, K, 5)."""
+    T = np.asarray(motion).shape[0]
+    a = np.asarray(audio_beat_times_s, np.float64).reshape(-1)
+    a = a[(a >= 0) & (a < T / float(fps))]
+    if a.size == 0:
+        return float("nan")
+    m = motion_beats(motion, fps, drop)
+    if m.size == 0:
+        return 0.0
+    d2 = ((a[:, None] - m[None, :]) ** 2).min(axis=1)
+    return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+
+
+def mean_bc(audio_beats: Iterable, motions: Iterable, fps: float, sigma: float = BC_SIGMA) -> float:
+    """Mean BC over clips (clips without audio beats are skipped; NaN when all are)."""
+    v = [beat_consistency(a, m, fps, sigma) for a, m in zip(audio_beats, motions)]
+    v = [x for x in v if math.isfinite(x)]
+    return float(np.mean(v)) if v else float("nan")
+
+
+# ------------------------------------------------------------------------- stage 1
+
+@torch.no_grad()
+def reconstruct(model, source: torch.Tensor, driving: torch.Tensor) -> dict:
+    """Self-reconstruction of `driving` (B, 3, H, W) from `source` (B, 3, H, W):
+    -> dict(recon (B, 3, H, W), driving_regions, source_regions)."""
+    src = model.region_predictor(source)
+    drv = model.region_predictor(driving)
+    out = model.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
+    recon = model.generator.decode(model.generator.encode(source), out["flow"], out["occlusion"])
+    return {"recon": recon, "driving_regions": drv, "source_regions": src}
+
+
+@torch.no_grad()
+def stage1_metrics(model, pairs: Iterable[tuple[torch.Tensor, torch.Tensor]]) -> dict:
+    """Over batches of (source, driving) frames: "L1" = mean |recon - driving| (images in
+    [0, 1]); "region_distance" = mean over frames and regions of |mu(driving) -
+    mu(recon)| (grid units, the region predictor run on both); "region_distance_px" the
+    same in pixels of the model resolution; "frames" = how many driving frames."""
+    l1_sum, d_sum, n_px, n_reg, n_frames = 0.0, 0.0, 0, 0, 0
+    size = None
+    for source, driving in pairs:
+        r = reconstruct(model, source, driving)
+        recon = r["recon"]
+        size = driving.shape[-1]
+        l1_sum += float((recon - driving).abs().sum())
+        n_px += driving.numel()
+        mu_rec = model.region_predictor(recon)["mu"]
+        d = (mu_rec - r["driving_regions"]["mu"]).norm(dim=-1)
+        d_sum += float(d.sum())
+        n_reg += d.numel()
+        n_frames += driving.shape[0]
+    if n_frames == 0:
+        raise ValueError("stage1_metrics got no frames")
+    dist = d_sum / n_reg
+    return {"L1": l1_sum / n_px, "region_distance": dist,
+            "region_distance_px": dist * size / 2.0, "frames": n_frames}
+
+
+def reconstruction_l1(model, pairs) -> float:
+    """Mean absolute reconstruction error (see `stage1_metrics`)."""
+    return stage1_metrics(model, pairs)["L1"]
+
+
+def region_distance(model, pairs) -> float:
+    """Mean distance between region means of driving and reconstructed frames (grid units)."""
+    return stage1_metrics(model, pairs)["region_distance"]

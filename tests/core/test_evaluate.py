@@ -1,0 +1,124 @@
+"""`python -m core eval` end to end on a random tiny model and a tiny prepared dataset."""
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import speechlike, write_wav
+from core import evaluate as E
+from core.evaluate import ROWS
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _write_png(path, img):
+    import OpenImageIO as oiio
+    out = oiio.ImageOutput.create(path)
+    out.open(path, oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.UINT8))
+    out.write_image(img)
+    out.close()
+
+
+def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
+    """Frame folders (the synth layout) of a blob whose height follows the loudness."""
+    for v in range(n_videos):
+        d = os.path.join(root, f"speaker_{v % 2}", f"clip_{v}")
+        os.makedirs(os.path.join(d, "frames"))
+        wave = speechlike(seconds, seed=v)
+        write_wav(os.path.join(d, "audio.wav"), wave)
+        hop = 16000 // fps
+        n = int(seconds * fps)
+        env = np.array([np.abs(wave[i * hop:(i + 1) * hop]).mean() for i in range(n)])
+        env = env / (env.max() + 1e-9)
+        yy, xx = np.mgrid[0:size, 0:size]
+        for i in range(n):
+            cy, cx = 40 - 16 * env[i], 28 + 6 * v
+            img = np.zeros((size, size, 3), np.uint8)
+            img[..., 0] = 40 + 20 * v
+            img[..., 2] = (xx * 3) % 255
+            blob = (xx - cx) ** 2 + (yy - cy) ** 2 < 64
+            img[blob] = (230, 190, 150)
+            _write_png(os.path.join(d, "frames", f"{i + 1:06d}.png"), img)
+        with open(os.path.join(d, "meta.json"), "w") as f:
+            json.dump({"fps": fps}, f)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from core.config import tiny
+    from core.data import prepare
+    src = str(tmp_path_factory.mktemp("src"))
+    out = str(tmp_path_factory.mktemp("data"))
+    _make_sources(src)
+    idx = prepare(src, out, tiny(), progress=False)
+    assert sum(v["split"] == "test" for v in idx["videos"]) == 1
+    return out
+
+
+def test_derangement_never_overlaps():
+    rng = np.random.default_rng(0)
+    clips = [(0, s) for s in range(0, 200, 32)] + [(1, s) for s in range(0, 100, 32)]
+    for seed in range(5):
+        p = E.derangement(clips, 96, np.random.default_rng(seed))
+        assert sorted(p) == list(range(len(clips)))
+        for i, j in enumerate(p):
+            assert i != j
+            assert clips[i][0] != clips[j][0] or abs(clips[i][1] - clips[j][1]) >= 96
+    assert E.derangement(clips, 96, np.random.default_rng(3)) == \
+        E.derangement(clips, 96, np.random.default_rng(3))
+    del rng
+
+
+def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
+    out = str(tmp_path / "eval.json")
+    args = ["--model", tiny_model, "--data", dataset, "--json", out, "--seed", "1",
+            "--fgd-steps", "15", "--noquant-steps", "10", "--pairs", "4", "--device", "cpu"]
+    assert E.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| method | FGD | BC | Diversity |" in printed
+    assert "reconstruction L1" in printed
+    with open(out) as f:
+        res = json.load(f)
+    assert set(res["rows"]) == set(ROWS)
+    for name, r in res["rows"].items():
+        for key in ("FGD", "BC", "Diversity", "Diversity_std"):
+            assert r[key] is not None and math.isfinite(r[key]), (name, key, r)
+        assert r["FGD"] >= 0 and 0 <= r["BC"] <= 1 and r["Diversity"] >= 0
+        assert f"| {name} |" in printed
+    assert res["rows"]["GT"]["FGD"] == 0.0
+    assert res["split"] == "test" and res["clips"] >= 2
+    assert res["fgd_ae"].startswith("trained on DATA's train split")
+    m = res["motion"]
+    assert m["frames"] == 4 and math.isfinite(m["L1"]) and math.isfinite(m["region_distance"])
+
+    # an autoencoder from a file (train.py's RUN/fgd.safetensors); the motion rows are
+    # generated again with the same seed, so BC (which does not use the autoencoder)
+    # is identical
+    from core.checkpoint import save_checkpoint
+    from core.config import tiny
+    from core.models.motion_ae import MotionAutoencoder
+    torch.manual_seed(5)
+    ae_file = str(tmp_path / "fgd.safetensors")
+    save_checkpoint(ae_file, tiny(), MotionAutoencoder(tiny()).state_for_file(), ["fgd"])
+    again = E.evaluate(tiny_model, dataset, "test", seed=1, fgd_ae_path=ae_file,
+                       noquant_steps=10, pairs=4, device="cpu")
+    assert again["fgd_ae"] == f"file {ae_file}"
+    for name in ROWS:
+        assert again["rows"][name]["BC"] == res["rows"][name]["BC"], name
+        assert math.isfinite(again["rows"][name]["FGD"])
+    assert again["motion"] == res["motion"]
+
+
+def test_eval_refuses_bad_split_sizes(tiny_model, dataset):
+    from core.errors import AngieInputError
+    with pytest.raises(AngieInputError):
+        E.evaluate(tiny_model, dataset, "train")
