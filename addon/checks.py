@@ -1,0 +1,285 @@
+"""What a generation needs, and why it cannot run yet.
+
+``gather(context)`` resolves every input of a job (sound strip, audio file, reference
+image, model, output folder, worker Python) or returns the reasons it cannot, each one
+line a user can act on.  The panel shows the same reasons next to a greyed-out button,
+and the operator reports the first one and returns CANCELLED.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+from dataclasses import dataclass, field
+
+import bpy
+
+from . import compat, env
+from .properties import TAG_JOB, TAG_SOURCE, TAG_SOUND_ID
+
+
+@dataclass
+class Inputs:
+    scene_name: str
+    strip_name: str
+    audio: str
+    image: str
+    image_label: str
+    model: str
+    out_dir: str                # absolute job folder
+    out_dir_given: str          # as the strips should store it ('//...' when relative)
+    fmt: str                    # "png" | "exr"
+    fps: str                    # the scene rate, 10 significant digits
+    frames: int
+    python: str
+    options: list = field(default_factory=list)   # worker options after the inputs
+    packed_audio: str = ""      # extension of a packed sound (written out at job start)
+    packed_image: str = ""      # extension of a packed image
+
+
+def settings_of(scene):
+    return getattr(scene, "angie", None)
+
+
+# --------------------------------------------------------------------------- sound
+def find_sound_strip(scene, name: str = ""):
+    """The sound strip to use: the named one, else the active strip when it is a sound
+    strip (or a strip generated from one), else the only sound strip of the scene."""
+    ed = scene.sequence_editor if scene else None
+    if ed is None:
+        return None
+    settings = settings_of(scene)
+    name = name or (settings.sound_strip if settings else "")
+    if name:
+        s = compat.get_strip(ed, name)
+        return s if compat.is_sound(s) else None
+    act = ed.active_strip
+    if compat.is_sound(act):
+        return act
+    if act is not None and act.get(TAG_JOB) is not None:
+        src = act.get(TAG_SOURCE)
+        for s in compat.all_strips(ed):
+            if compat.is_sound(s) and s.get(TAG_SOUND_ID) == src:
+                return s
+    sounds = [s for s in compat.all_strips(ed) if compat.is_sound(s)]
+    if len(sounds) == 1:
+        return sounds[0]
+    return None
+
+
+def safe_name(name: str) -> str:
+    """A strip name as a folder name: path separators and characters Windows refuses
+    become '_' (non-ASCII letters stay)."""
+    out = re.sub(r'[<>:"/\\|?*\x00-\x1f]', "_", name).strip().rstrip(".")
+    return out or "strip"
+
+
+# --------------------------------------------------------------------------- inputs
+def resolve_audio(strip) -> tuple[str, str, str]:
+    """(path, extension when the sound is packed into the .blend, error)."""
+    sound = getattr(strip, "sound", None)
+    if sound is None:
+        return "", "", f"The sound strip '{strip.name}' has no sound; pick another strip"
+    if sound.packed_file is not None:
+        return "", os.path.splitext(sound.filepath)[1] or ".wav", ""
+    path = compat.sound_filepath(strip)
+    if not path:
+        return "", "", f"The sound strip '{strip.name}' has no file; pick another strip"
+    if not os.path.isfile(path):
+        return path, "", (f"The sound file of '{strip.name}' is missing ({path}); relink it "
+                            "(File > External Data > Find Missing Files)")
+    return path, "", ""
+
+
+def resolve_image(settings) -> tuple[str, str, str, str]:
+    """(path, extension when the image is packed into the .blend, label, error)."""
+    if settings.image_source == "IMAGE":
+        img = settings.image
+        if img is None:
+            return "", "", "", "Choose a reference image (an image datablock or a file)"
+        if img.packed_file is not None:
+            return "", os.path.splitext(img.filepath)[1] or ".png", img.name, ""
+        if img.source not in {"FILE", "SEQUENCE"} or not img.filepath:
+            return "", "", img.name, (f"The image '{img.name}' has no file on disk; save it "
+                                        "(Image > Save As) or pick a file")
+        path = bpy.path.abspath(img.filepath, library=img.library)
+    else:
+        if not settings.image_path:
+            return "", "", "", "Choose a reference image (a picture of the speaker)"
+        path = bpy.path.abspath(settings.image_path)
+    label = os.path.basename(path)
+    if not path.startswith("//") and not os.path.isabs(path):
+        path = os.path.abspath(path)
+    if os.path.isdir(path):
+        return path, "", label, f"The reference image '{path}' is a folder; choose a picture file"
+    if not os.path.isfile(path):
+        return path, "", label, f"The reference image '{path}' does not exist; choose another file"
+    return path, "", label, ""
+
+
+def resolve_model(settings) -> tuple[str, str]:
+    given = settings.model_path
+    path = bpy.path.abspath(given) if given else env.default_model_path()
+    if not os.path.isabs(path):
+        path = os.path.abspath(path)
+    if not os.path.isfile(path):
+        if not given:
+            return path, (f"Model missing: the sample model is not in the add-on ({path}); "
+                          "choose a .safetensors model file")
+        return path, f"Model missing: '{path}' does not exist; choose a .safetensors model file"
+    if path.lower().endswith((".pt", ".pth", ".ckpt", ".pkl", ".bin")):
+        return path, (f"The model '{os.path.basename(path)}' is a pickle file, which can run "
+                      "code and is never loaded; use a .safetensors model")
+    return path, ""
+
+
+def resolve_output(scene, settings, strip_name: str) -> tuple[str, str, str]:
+    """(absolute job folder, folder as the strips store it, error)."""
+    given = settings.output_dir.strip() or "//angie/"
+    if given.startswith("//") and not bpy.data.filepath:
+        return "", "", (f"The output folder '{given}' is relative to the .blend file, which is "
+                        "not saved yet: save the file or choose an absolute output folder")
+    sub = safe_name(strip_name) if settings.use_strip_subfolder else ""
+    if given.startswith("//"):
+        rel = given.rstrip("/\\")
+        rel_given = (rel + "/" + sub) if sub else rel
+        abs_dir = os.path.normpath(bpy.path.abspath(rel_given))
+        shown = rel_given if rel_given != "/" else "//"
+    else:
+        abs_dir = os.path.normpath(os.path.join(os.path.abspath(os.path.expanduser(given)), sub))
+        shown = abs_dir
+    addon_dir = os.path.normpath(env.ADDON_DIR)
+    if abs_dir == addon_dir or abs_dir.startswith(addon_dir + os.sep):
+        return abs_dir, shown, ("The output folder is inside the add-on's own folder; choose "
+                                "another output folder")
+    if os.path.isfile(abs_dir):
+        return abs_dir, shown, f"The output folder '{abs_dir}' is a file; choose a folder"
+    return abs_dir, shown, ""
+
+
+# --------------------------------------------------------------------------- model header
+def model_num_regions(path: str) -> int | None:
+    """K from a safetensors header's metadata (the config), without loading tensors."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            if len(head) != 8:
+                return None
+            (n,) = struct.unpack("<Q", head)
+            if n <= 0 or n > 16 * 1024 * 1024:
+                return None
+            meta = json.loads(f.read(n).decode("utf-8")).get("__metadata__") or {}
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    cfg = meta.get("config")
+    try:
+        cfg = json.loads(cfg) if isinstance(cfg, str) else cfg
+        return int(cfg["region"]["num_regions"])
+    except (TypeError, ValueError, KeyError):
+        return None
+
+
+def palette(k: int, alpha: float = 1.0) -> list[tuple]:
+    """Evenly spaced hues (as core's default palette), with an alpha."""
+    import colorsys
+    return [colorsys.hsv_to_rgb(i / max(k, 1), 0.9, 1.0) + (alpha,) for i in range(k)]
+
+
+def overlay_colors(settings, model_path: str) -> list[tuple] | None:
+    """Colours for ``--overlay-colors`` (None: the worker's default palette)."""
+    if settings.overlay_color_mode == "PALETTE" and settings.overlay_opacity >= 0.999:
+        return None
+    k = model_num_regions(model_path)
+    if not k:
+        return None
+    if settings.overlay_color_mode == "SINGLE":
+        r, g, b, a = settings.overlay_color
+        return [(r, g, b, a * settings.overlay_opacity)] * k
+    return palette(k, settings.overlay_opacity)
+
+
+# --------------------------------------------------------------------------- gather
+def worker_options(settings, model_path: str) -> list[str]:
+    opts = ["--seed", str(int(settings.seed)),
+            "--sampling", "top1" if settings.sampling == "TOP1" else "sample",
+            "--temperature", f"{settings.temperature:.6g}",
+            "--device", settings.device.lower()]
+    if settings.sampling == "SAMPLE" and settings.top_k > 0:
+        opts += ["--top-k", str(int(settings.top_k))]
+    if settings.overlay:
+        opts += ["--overlay-width", f"{settings.overlay_width:.6g}"]
+        if settings.overlay_labels:
+            opts.append("--overlay-labels")
+        cols = overlay_colors(settings, model_path)
+        if cols:
+            opts += ["--overlay-colors",
+                     ";".join(",".join(f"{min(max(v, 0.0), 1.0):.4g}" for v in c) for c in cols)]
+    else:
+        opts.append("--no-overlay")
+    return opts
+
+
+def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=None
+           ) -> tuple[Inputs | None, list[str]]:
+    """Resolve a job's inputs; (Inputs, []) or (None, reasons)."""
+    from . import state
+    scene = scene or compat.sequencer_scene(context)
+    reasons: list[str] = []
+    if scene is None:
+        return None, ["No scene to work in"]
+    settings = settings_of(scene)
+    if settings is None:
+        return None, ["The ANGIE add-on is not enabled"]
+    if state.job.running:
+        reasons.append("A generation is already running (Esc cancels it)")
+    strip = find_sound_strip(scene, sound_strip)
+    audio = ""
+    packed_audio = ""
+    if strip is None:
+        if sound_strip or settings.sound_strip:
+            reasons.append(f"No sound strip named '{sound_strip or settings.sound_strip}' in the "
+                           "sequencer; pick a sound strip")
+        else:
+            reasons.append("No sound strip selected: select a sound strip in the sequencer (or "
+                           "choose one in the panel)")
+    else:
+        audio, packed_audio, why = resolve_audio(strip)
+        if why:
+            reasons.append(why)
+        elif strip.frame_duration < 1:
+            reasons.append(f"The sound strip '{strip.name}' is empty")
+    image, packed_image, label, why = resolve_image(settings)
+    if why:
+        reasons.append(why)
+    model, why = resolve_model(settings)
+    if why:
+        reasons.append(why)
+    out_dir = out_given = ""
+    if strip is not None:
+        out_dir, out_given, why = resolve_output(scene, settings, strip.name)
+        if why:
+            reasons.append(why)
+    python, why = env.worker_python()
+    if why:
+        reasons.append(why)
+    elif python:
+        st = env.env_status(python, wait=True) if check_env else env.peek_status(python)
+        if st["state"] == "error":
+            reasons.append(f"Dependencies: {st['message']}")
+    if reasons:
+        return None, reasons
+    inputs = Inputs(
+        scene_name=scene.name, strip_name=strip.name, audio=audio, image=image,
+        image_label=label, model=model, out_dir=out_dir, out_dir_given=out_given,
+        fmt="exr" if settings.output_format == "EXR" else "png", fps=compat.fps_text(scene),
+        frames=int(strip.frame_duration), python=python,
+        options=worker_options(settings, model), packed_audio=packed_audio,
+        packed_image=packed_image)
+    return inputs, []
+
+
+def blockers(context=None, scene=None) -> list[str]:
+    """Why Generate cannot run now (empty: it can)."""
+    _inputs, reasons = gather(context, scene=scene)
+    return reasons

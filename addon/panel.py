@@ -1,0 +1,160 @@
+"""The sidebar panel of the sequencer, in its own tab "ANGIE"."""
+from __future__ import annotations
+
+import bpy
+
+from . import checks, compat, env, state
+from .properties import generated_strips
+
+
+def _settings(context):
+    scene = compat.sequencer_scene(context)
+    return scene, (getattr(scene, "angie", None) if scene else None)
+
+
+class _Base:
+    bl_space_type = "SEQUENCE_EDITOR"
+    bl_region_type = "UI"
+    bl_category = "ANGIE"
+
+    @classmethod
+    def poll(cls, context):
+        scene, settings = _settings(context)
+        return settings is not None
+
+
+class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
+    bl_label = "ANGIE Gestures"
+    bl_idname = "SEQUENCER_PT_angie"
+
+    def draw(self, context):
+        layout = self.layout
+        scene, settings = _settings(context)
+        ed = scene.sequence_editor
+
+        col = layout.column(align=True)
+        col.label(text="Speech")
+        if ed is not None:
+            col.prop_search(settings, "sound_strip", ed, compat.all_strips_prop_name(ed), text="",
+                            icon="SOUND")
+        else:
+            col.label(text="No strips in this scene yet", icon="INFO")
+        strip = checks.find_sound_strip(scene)
+        if strip is not None and not settings.sound_strip:
+            col.label(text=f"Using '{strip.name}'", icon="CHECKMARK")
+
+        col = layout.column(align=True)
+        col.label(text="Reference Image")
+        col.row().prop(settings, "image_source", expand=True)
+        if settings.image_source == "FILE":
+            col.prop(settings, "image_path", text="")
+        else:
+            col.template_ID(settings, "image", open="image.open")
+
+        # the button, greyed out with the reasons when it cannot run
+        layout.separator()
+        if state.job.running and state.job.kind == "generate":
+            box = layout.box()
+            if hasattr(box, "progress"):
+                box.progress(factor=state.job.fraction(), type="BAR", text=state.job.status_text())
+            else:
+                box.label(text=state.job.status_text(), icon="TIME")
+            box.label(text="Esc cancels; the previous result stays", icon="INFO")
+            return
+        reasons = checks.blockers(context)
+        row = layout.row()
+        row.scale_y = 1.4
+        row.enabled = not reasons
+        row.operator("angie.generate", icon="PLAY")
+        for why in reasons:
+            layout.label(text=why, icon="ERROR")
+        if state.job.last_message:
+            layout.label(text=state.job.last_message, icon="INFO")
+        row = layout.row(align=True)
+        sub = row.row(align=True)
+        sub.enabled = bool(generated_strips(scene))
+        sub.operator("angie.remove_generated", icon="TRASH")
+        row.operator("angie.open_output_folder", text="", icon="FILE_FOLDER")
+
+
+class SEQUENCER_PT_angie_model(_Base, bpy.types.Panel):
+    bl_label = "Model"
+    bl_parent_id = "SEQUENCER_PT_angie"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        scene, s = _settings(context)
+        layout.prop(s, "model_path")
+        if not s.model_path:
+            layout.label(text="Sample model of the add-on", icon="INFO")
+        layout.prop(s, "device")
+        layout.prop(s, "seed")
+        layout.prop(s, "sampling")
+        if s.sampling == "SAMPLE":
+            layout.prop(s, "temperature")
+            layout.prop(s, "top_k")
+        python, why = env.worker_python()
+        if why:
+            layout.label(text="Dependencies not installed", icon="ERROR")
+        else:
+            st = env.env_status(python)
+            icon = {"ok": "CHECKMARK", "checking": "TIME"}.get(st["state"], "ERROR")
+            layout.label(text=st["message"] or "Checking the environment ...", icon=icon)
+
+
+class SEQUENCER_PT_angie_output(_Base, bpy.types.Panel):
+    bl_label = "Output"
+    bl_parent_id = "SEQUENCER_PT_angie"
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        scene, s = _settings(context)
+        layout.prop(s, "output_format")
+        layout.prop(s, "output_dir")
+        layout.prop(s, "use_strip_subfolder")
+        strip = checks.find_sound_strip(scene)
+        if strip is not None:
+            abs_dir, shown, why = checks.resolve_output(scene, s, strip.name)
+            layout.label(text=why or f"Writes {shown}", icon="ERROR" if why else "FILE_FOLDER")
+
+
+class SEQUENCER_PT_angie_overlay(_Base, bpy.types.Panel):
+    bl_label = "Overlay"
+    bl_parent_id = "SEQUENCER_PT_angie"
+
+    def draw(self, context):
+        layout = self.layout
+        scene, s = _settings(context)
+        row = layout.row(align=True)
+        row.prop(s, "overlay")
+        row.operator("angie.toggle_overlay", text="Hide" if s.show_overlay else "Show",
+                     icon="HIDE_OFF" if s.show_overlay else "HIDE_ON")
+        layout.prop(s, "live_overlay")
+        col = layout.column()
+        col.use_property_split = True
+        col.use_property_decorate = False
+        col.prop(s, "overlay_width")
+        col.prop(s, "overlay_labels")
+        col.prop(s, "overlay_color_mode")
+        if s.overlay_color_mode == "SINGLE":
+            col.prop(s, "overlay_color")
+        col.prop(s, "overlay_opacity")
+
+
+CLASSES = (SEQUENCER_PT_angie, SEQUENCER_PT_angie_model, SEQUENCER_PT_angie_output,
+           SEQUENCER_PT_angie_overlay)
+
+
+def register():
+    for c in CLASSES:
+        bpy.utils.register_class(c)
+
+
+def unregister():
+    for c in reversed(CLASSES):
+        bpy.utils.unregister_class(c)

@@ -1,0 +1,128 @@
+"""Options of the generation, stored on the scene (``scene.angie``)."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+                       IntProperty, PointerProperty, StringProperty)
+
+from . import compat
+
+TAG_SOURCE = "angie_source"     # on generated strips: the id of their sound strip
+TAG_ROLE = "angie_role"         # "frames" | "overlay"
+TAG_JOB = "angie_job"           # id of the job that made them
+TAG_DIR = "angie_dir"           # the job's output folder (as given, may be //relative)
+TAG_FORMAT = "angie_format"     # "png" | "exr"
+TAG_SOUND_ID = "angie_id"       # on a sound strip: its id
+
+
+def generated_strips(scene, role: str | None = None, source: str | None = None):
+    ed = scene.sequence_editor if scene else None
+    if ed is None:
+        return []
+    out = []
+    for s in compat.all_strips(ed):
+        if s.get(TAG_JOB) is None:
+            continue
+        if role is not None and s.get(TAG_ROLE) != role:
+            continue
+        if source is not None and s.get(TAG_SOURCE) != source:
+            continue
+        out.append(s)
+    return out
+
+
+def _update_show_overlay(self, context):
+    scene = self.id_data
+    for s in generated_strips(scene, role="overlay"):
+        s.mute = not self.show_overlay
+
+
+def _redraw(self, context):
+    wm = getattr(context, "window_manager", None)
+    for win in (wm.windows if wm else []):
+        for area in win.screen.areas:
+            if area.type == "SEQUENCE_EDITOR":
+                area.tag_redraw()
+
+
+class ANGIE_PG_settings(bpy.types.PropertyGroup):
+    sound_strip: StringProperty(
+        name="Sound Strip",
+        description="Sound strip that drives the gestures (empty: the active sound strip)",
+        default="")
+    image_source: EnumProperty(
+        name="Image", description="Where the reference picture comes from",
+        items=[("FILE", "File", "A picture file on disk"),
+               ("IMAGE", "Image", "An image datablock of this file")],
+        default="FILE")
+    image_path: StringProperty(
+        name="Reference Image", description="Picture of the speaker (PNG, JPEG, EXR, TIFF)",
+        subtype="FILE_PATH", default="", options=compat.PATH_OPTIONS)
+    image: PointerProperty(name="Reference Image", type=bpy.types.Image,
+                           description="Image datablock with the picture of the speaker")
+    model_path: StringProperty(
+        name="Model", description="Model file (.safetensors); empty: the shipped sample model",
+        subtype="FILE_PATH", default="", options=compat.PATH_OPTIONS)
+    device: EnumProperty(
+        name="Device", items=[("AUTO", "Auto", "CUDA when available, else the CPU"),
+                              ("CPU", "CPU", "Always the CPU"),
+                              ("CUDA", "CUDA", "An NVIDIA GPU")],
+        default="AUTO")
+    seed: IntProperty(name="Seed", description="Seed of the sampling", default=0, min=0)
+    sampling: EnumProperty(
+        name="Sampling",
+        items=[("TOP1", "Top-1", "The most probable motion code (as in the paper)"),
+               ("SAMPLE", "Sample", "Sample codes with a temperature and top-k")],
+        default="TOP1")
+    temperature: FloatProperty(name="Temperature", default=1.0, min=0.01, max=10.0)
+    top_k: IntProperty(name="Top-K", description="Sample among the K most probable codes (0: all)",
+                       default=0, min=0, max=4096)
+    output_format: EnumProperty(
+        name="Format",
+        items=[("PNG", "PNG", "8-bit sRGB PNG frames"),
+               ("EXR", "OpenEXR", "Half-float scene-linear OpenEXR frames")],
+        default="PNG")
+    output_dir: StringProperty(
+        name="Output Folder",
+        description="Folder of the generated frames ('//' is the folder of the .blend)",
+        subtype="DIR_PATH", default="//angie/", options=compat.PATH_OPTIONS)
+    use_strip_subfolder: BoolProperty(
+        name="Subfolder per Strip",
+        description="Write each sound strip's result in a subfolder named after the strip",
+        default=True)
+    overlay: BoolProperty(name="Overlay Strip",
+                          description="Generate an overlay strip with the region ellipses",
+                          default=True)
+    show_overlay: BoolProperty(name="Show Overlay", description="Show the overlay strips",
+                               default=True, update=_update_show_overlay)
+    live_overlay: BoolProperty(name="Live Overlay",
+                               description="Draw the regions over the generated strip in the preview",
+                               default=False, update=_redraw)
+    overlay_width: FloatProperty(name="Line Width", default=2.0, min=0.5, max=20.0)
+    overlay_labels: BoolProperty(name="Labels", description="Draw each region's number",
+                                 default=False)
+    overlay_color_mode: EnumProperty(
+        name="Colours",
+        items=[("PALETTE", "Palette", "One hue per region"),
+               ("SINGLE", "Single", "The same colour for every region")],
+        default="PALETTE")
+    overlay_color: FloatVectorProperty(name="Colour", subtype="COLOR_GAMMA", size=4, min=0.0, max=1.0,
+                                       default=(1.0, 0.8, 0.1, 1.0))
+    overlay_opacity: FloatProperty(name="Opacity", default=1.0, min=0.0, max=1.0,
+                                   subtype="FACTOR")
+
+
+CLASSES = (ANGIE_PG_settings,)
+
+
+def register():
+    for c in CLASSES:
+        bpy.utils.register_class(c)
+    bpy.types.Scene.angie = PointerProperty(type=ANGIE_PG_settings)
+
+
+def unregister():
+    if hasattr(bpy.types.Scene, "angie"):
+        del bpy.types.Scene.angie
+    for c in reversed(CLASSES):
+        bpy.utils.unregister_class(c)

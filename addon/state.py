@@ -1,0 +1,62 @@
+"""Runtime state shared by the operators and the panel (plain Python, not saved).
+
+Only the main thread reads and writes it (the modal operators copy what their reader
+threads queued)."""
+from __future__ import annotations
+
+import time
+
+
+class JobState:
+    def __init__(self):
+        self.reset()
+
+    def reset(self):
+        self.running = False
+        self.kind = ""          # "generate" | "install"
+        self.scene = ""
+        self.strip = ""
+        self.stage = ""
+        self.done = 0
+        self.total = 0
+        self.eta_s = None
+        self.started = 0.0
+        self.cancel_requested = False
+        self.last_message = ""
+
+    def start(self, kind: str, scene: str = "", strip: str = ""):
+        self.reset()
+        self.running = True
+        self.kind = kind
+        self.scene = scene
+        self.strip = strip
+        self.started = time.monotonic()
+
+    def status_text(self) -> str:
+        """'ANGIE: frames 12/75, ETA 8 s' (or the current stage)."""
+        if self.kind == "install":
+            return f"ANGIE: {self.stage or 'installing'}"
+        if self.total:
+            eta = f", ETA {format_eta(self.eta_s)}" if self.eta_s is not None else ""
+            return f"ANGIE: frames {self.done}/{self.total}{eta}"
+        return f"ANGIE: {self.stage or 'starting'}"
+
+    def fraction(self) -> float:
+        return (self.done / self.total) if self.total else 0.0
+
+
+def format_eta(seconds) -> str:
+    if seconds is None:
+        return "?"
+    s = max(0, int(round(float(seconds))))
+    if s < 60:
+        return f"{s} s"
+    m, s = divmod(s, 60)
+    if m < 60:
+        return f"{m} min {s:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
+
+
+job = JobState()          # the generation job (one at a time)
+install = JobState()      # the dependency install

@@ -1,0 +1,296 @@
+"""``blender -c angie ...``: the add-on's command line (background mode).
+
+    blender -c angie generate --audio speech.wav --image speaker.png --out /tmp/job \\
+        [--model M.safetensors] [--fps 25] [--format png|exr] [--save job.blend] \\
+        [--render preview.mp4] [--worker-python /path/to/python]
+    blender -c angie generate --blend edit.blend --strip "Dialogue" --save edit.blend
+    blender -c angie env [--worker-python PY]
+
+``generate`` makes a new scene (or opens ``--blend``), adds the audio as a sound strip,
+runs the Generate operator synchronously, and optionally saves the .blend (paths made
+relative to it) and renders the sequencer to a movie (H.264 + AAC).  Exit status 0 on
+success, 2 with one line on stderr for bad input or a failed job, 1 for an internal
+error.
+"""
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+
+import bpy
+
+from ..addon import compat, env
+from .worker import one_line
+
+COMMAND_ID = "angie"
+_handle = None
+
+
+class CliError(Exception):
+    """One line for stderr; exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise CliError(f"{self.prog}: {message}")
+
+    def exit(self, status=0, message=None):
+        if message:
+            print(message, file=sys.stderr if status else sys.stdout)
+        raise _Exit(status)
+
+
+class _Exit(Exception):
+    def __init__(self, status):
+        self.status = status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="blender -c angie", description="ANGIE co-speech gestures, headless")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
+    g = sub.add_parser("generate", help="generate a gesture video into the sequencer")
+    g.add_argument("--audio", help="speech file; added as a sound strip to a new scene "
+                   "(or to --blend's scene)")
+    g.add_argument("--image", required=True, help="reference picture of the speaker")
+    g.add_argument("--out", help="output folder (frames/, overlay/, regions.json); default: "
+                   "the scene's setting, //angie/<strip>/")
+    g.add_argument("--model", help="model file (.safetensors); default: the sample model")
+    g.add_argument("--fps", type=float, default=None, help="frame rate of a new scene (default 25)")
+    g.add_argument("--format", choices=("png", "exr"), default="png")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--sampling", choices=("top1", "sample"), default="top1")
+    g.add_argument("--temperature", type=float, default=1.0)
+    g.add_argument("--top-k", type=int, default=0)
+    g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    g.add_argument("--no-overlay", action="store_true")
+    g.add_argument("--overlay-width", type=float, default=2.0)
+    g.add_argument("--overlay-labels", action="store_true")
+    g.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None,
+                   help="python of an environment with the dependencies "
+                   "(default: $ANGIE_WORKER_PYTHON, else the add-on preferences)")
+    g.add_argument("--blend", help="open this .blend instead of making a new scene")
+    g.add_argument("--strip", default="", help="sound strip of --blend to use (default: the "
+                   "active or only one)")
+    g.add_argument("--frame-start", type=int, default=1)
+    g.add_argument("--channel", type=int, default=1)
+    g.add_argument("--save", help="save the .blend here afterwards")
+    g.add_argument("--render", help="render the sequencer to this movie (.mp4, H.264 + AAC)")
+    e = sub.add_parser("env", help="which torch, which device, where it lives")
+    e.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None)
+    return p
+
+
+def _abs(path: str | None) -> str | None:
+    return os.path.abspath(os.path.expanduser(path)) if path else None
+
+
+def _set_worker_python(python: str | None) -> None:
+    if not python:
+        return
+    prefs = env.preferences()
+    if prefs is None:
+        raise CliError("the ANGIE add-on is not enabled")
+    prefs.env_mode = "EXISTING"
+    prefs.python_path = _abs(python)
+
+
+def _run_operator(sound_name: str) -> str:
+    try:
+        result = bpy.ops.angie.generate(sound_strip=sound_name)
+    except RuntimeError as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        msg = lines[0] if lines else "generation failed"
+        for prefix in ("Error: ", "Warning: "):
+            if msg.startswith(prefix):
+                msg = msg[len(prefix):]
+        raise CliError(msg) from None
+    if "FINISHED" not in result:
+        raise CliError("generation was cancelled")
+    return ""
+
+
+def _regions_size(folder: str) -> tuple[int, int] | None:
+    try:
+        with open(os.path.join(folder, "regions.json"), encoding="utf-8") as f:
+            head = f.read(4096)
+        # the header precedes the frames: parse just enough of it
+        i = head.find('"frames"')
+        data = json.loads(head[:i].rstrip().rstrip(",") + "}") if i > 0 else json.loads(head)
+        return int(data["width"]), int(data["height"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def save_blend(path: str) -> None:
+    """Save, with every path relative to the .blend (the folder can move as a whole)."""
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    backup = path + "1"
+    had_backup = os.path.exists(backup)
+    bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False)
+    bpy.ops.file.make_paths_relative()
+    bpy.ops.wm.save_mainfile(filepath=path, check_existing=False)
+    if not had_backup and os.path.exists(backup):
+        os.remove(backup)             # the backup of our own first save
+
+
+def render_movie(scene, path: str) -> str:
+    """Render the scene's sequencer (its frame range) to an H.264 + AAC movie."""
+    r = scene.render
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    compat.set_movie_output(r.image_settings)
+    r.ffmpeg.format = "MPEG4"
+    r.ffmpeg.codec = "H264"
+    r.ffmpeg.constant_rate_factor = "HIGH"
+    r.ffmpeg.audio_codec = "AAC"
+    r.ffmpeg.audio_channels = "STEREO"
+    r.ffmpeg.audio_mixrate = 48000
+    r.use_sequencer = True
+    r.use_file_extension = False
+    r.filepath = path
+    before = set(glob.glob(os.path.join(os.path.dirname(path), "*")))
+    bpy.ops.render.render(animation=True, scene=scene.name)
+    if os.path.isfile(path) and os.path.getsize(path) > 0:
+        return path
+    new = [p for p in glob.glob(os.path.join(os.path.dirname(path), "*")) if p not in before]
+    stem = os.path.splitext(os.path.basename(path))[0]
+    cand = [p for p in new if os.path.basename(p).startswith(stem)]
+    if cand:
+        os.replace(cand[0], path)
+        return path
+    raise CliError(f"the render wrote no movie at '{path}'")
+
+
+def cmd_generate(a) -> int:
+    if not a.audio and not a.blend:
+        raise CliError("generate: give --audio (a new scene) or --blend (an existing one)")
+    image = _abs(a.image)
+    if a.blend:
+        blend = _abs(a.blend)
+        if not os.path.isfile(blend):
+            raise CliError(f"the .blend '{blend}' does not exist")
+        bpy.ops.wm.open_mainfile(filepath=blend)
+        new_scene = False
+    else:
+        bpy.ops.wm.read_homefile(use_empty=True)
+        new_scene = True
+    scene = bpy.context.scene
+    if new_scene or a.fps:
+        compat.set_scene_fps(scene, a.fps or 25.0)
+    ed = scene.sequence_editor_create()
+    sound_name = a.strip
+    if a.audio:
+        audio = _abs(a.audio)
+        if not os.path.isfile(audio):
+            raise CliError(f"the audio file '{audio}' does not exist; check --audio")
+        name = os.path.splitext(os.path.basename(audio))[0] or "speech"
+        try:
+            sound = compat.top_strips(ed).new_sound(name, audio, a.channel, a.frame_start)
+        except RuntimeError as e:
+            raise CliError(f"the audio file '{audio}' cannot be opened as sound ({one_line(e)}); "
+                           "use a wav, flac, mp3 or ogg file") from None
+        if sound.frame_duration < 1:
+            raise CliError(f"the audio file '{audio}' holds no sound (zero length)")
+        sound_name = sound.name
+        if new_scene:
+            scene.frame_start = int(sound.frame_final_start)
+            scene.frame_end = int(sound.frame_final_end) - 1
+    s = scene.angie
+    s.sound_strip = ""
+    s.image_source = "FILE"
+    s.image_path = image
+    if a.model:
+        s.model_path = _abs(a.model)
+    if a.out:
+        s.output_dir = _abs(a.out)
+        s.use_strip_subfolder = False
+    s.output_format = a.format.upper()
+    s.seed = a.seed
+    s.sampling = "TOP1" if a.sampling == "top1" else "SAMPLE"
+    s.temperature = a.temperature
+    s.top_k = a.top_k
+    s.device = a.device.upper()
+    s.overlay = not a.no_overlay
+    s.overlay_width = a.overlay_width
+    s.overlay_labels = a.overlay_labels
+    _set_worker_python(a.worker_python)
+
+    _run_operator(sound_name)
+
+    gen = [g for g in compat.all_strips(scene.sequence_editor) if g.get("angie_role") == "frames"
+           and g.get("angie_sound_name") == (sound_name or g.get("angie_sound_name"))]
+    out_dir = bpy.path.abspath(gen[-1].get("angie_dir", "")) if gen else (a.out or "")
+    if new_scene:
+        size = _regions_size(out_dir) if out_dir else None
+        if size:
+            w, h = size
+            scene.render.resolution_x = w + (w % 2)      # H.264 needs even sizes
+            scene.render.resolution_y = h + (h % 2)
+            scene.render.resolution_percentage = 100
+        scene.view_settings.view_transform = "Standard"   # show the frames as they are
+        if gen:
+            scene.frame_start = int(gen[-1].frame_final_start)
+            scene.frame_end = int(gen[-1].frame_final_end) - 1
+    if a.save:
+        save_blend(_abs(a.save))
+    if a.render:
+        render_movie(scene, _abs(a.render))
+    n = len(gen[-1].elements) if gen else 0
+    parts = [f"angie: {n} frames in {out_dir}"]
+    if a.save:
+        parts.append(f"scene {_abs(a.save)}")
+    if a.render:
+        parts.append(f"preview {_abs(a.render)}")
+    print("; ".join(parts), flush=True)
+    return 0
+
+
+def cmd_env(a) -> int:
+    _set_worker_python(a.worker_python)
+    python, why = env.worker_python()
+    if why:
+        raise CliError(why)
+    st = env.env_status(python, wait=True)
+    if st["state"] != "ok":
+        raise CliError(st["message"])
+    print(st["message"])
+    return 0
+
+
+def cli_main(argv) -> int:
+    """The registered command: ``execute(argv) -> int``."""
+    try:
+        a = build_parser().parse_args(list(argv))
+        if a.command == "generate":
+            return cmd_generate(a)
+        if a.command == "env":
+            return cmd_env(a)
+        build_parser().print_help()
+        return 2
+    except _Exit as e:
+        return int(e.status or 0)
+    except CliError as e:
+        print(f"angie: error: {one_line(str(e))}", file=sys.stderr, flush=True)
+        return 2
+    except Exception as e:  # noqa: BLE001 - a command line answers with one line
+        print(f"angie: internal error: {type(e).__name__}: {one_line(str(e))}", file=sys.stderr,
+              flush=True)
+        return 1
+
+
+def register():
+    global _handle
+    if _handle is None and hasattr(bpy.utils, "register_cli_command"):
+        _handle = bpy.utils.register_cli_command(COMMAND_ID, cli_main)
+
+
+def unregister():
+    global _handle
+    if _handle is not None:
+        try:
+            bpy.utils.unregister_cli_command(_handle)
+        except ValueError:
+            pass
+        _handle = None

@@ -1,0 +1,49 @@
+"""The manifest, the zip, and the installed extension."""
+import os
+import subprocess
+import sys
+import zipfile
+
+import bpy
+
+from angie_bpy import PKG, ROOT, ZIP, addon_module
+
+
+def test_manifest_validates_with_blender_ext():
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "build_extension.py"),
+                           "validate"], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_zip_holds_the_addon_core_and_samples_but_no_tests():
+    with zipfile.ZipFile(ZIP) as z:
+        names = z.namelist()
+    for must in ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "addon/compat.py",
+                 "operators/__init__.py", "core/__init__.py", "core/cli.py", "pyproject.toml",
+                 "tools/pins.py"):
+        assert must in names, must
+    samples = [f for _d, _s, fs in os.walk(os.path.join(ROOT, "samples")) for f in fs
+               if not f.startswith(".")]
+    if samples:
+        assert any(n.startswith("samples/") for n in names)
+    for n in names:
+        assert not n.startswith(("tests/", ".ci/", ".venv", "docs/", "dist/", ".git", "out/")), n
+        assert "__pycache__" not in n and not n.endswith(".pyc"), n
+        assert n not in ("Makefile",), n
+        if n.startswith("tools/"):
+            assert n == "tools/pins.py", n
+
+
+def test_installed_as_an_extension_package():
+    mod = addon_module()
+    assert mod.__package__ == PKG
+    folder = os.path.dirname(mod.__file__)
+    user = os.environ["BLENDER_USER_RESOURCES"]
+    assert os.path.commonpath([folder, user]) == user          # the installed copy, not the repo
+    assert os.path.isfile(os.path.join(folder, "core", "cli.py"))
+    assert addon_module("addon.env").ADDON_DIR == folder
+    assert PKG in bpy.context.preferences.addons
+
+
+def test_blender_never_imports_torch():
+    assert "torch" not in sys.modules

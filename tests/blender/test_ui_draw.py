@@ -1,0 +1,129 @@
+"""The panel's and the preferences' draw code, run headless against a layout probe.
+
+Blender cannot draw panels in background mode, so each draw function is called with a
+probe in place of ``self.layout``: every layout method it calls must exist on
+bpy.types.UILayout, every property it shows must exist on the real data (RNA), and
+every operator it offers must be registered.  The data and context are the real ones."""
+import bpy
+import pytest
+
+from angie_bpy import PKG, addon_module, configure, needs_audio, new_scene, set_worker_python
+
+
+class Probe:
+    def __init__(self, log):
+        object.__setattr__(self, "log", log)
+        object.__setattr__(self, "enabled", True)
+
+    def __setattr__(self, name, value):
+        assert name in bpy.types.UILayout.bl_rna.properties, f"UILayout has no property '{name}'"
+        object.__setattr__(self, name, value)
+
+    def __getattr__(self, name):
+        rna = bpy.types.UILayout.bl_rna
+        if name not in rna.functions and not hasattr(bpy.types.UILayout, name):
+            raise AttributeError(f"UILayout has no '{name}'")
+
+        def call(*args, **kw):
+            self._check(name, args, kw)
+            self.log.append((name, args, kw, self.enabled))
+            return Probe(self.log) if name in {"row", "column", "box", "split", "column_flow",
+                                               "grid_flow"} else _OpProps()
+        return call
+
+    def _check(self, name, args, kw):
+        if name == "prop":
+            data, prop = args[0], args[1]
+            assert prop in data.bl_rna.properties, f"{type(data).__name__} has no '{prop}'"
+        elif name == "prop_search":
+            data, prop, sdata, sprop = args[:4]
+            assert prop in data.bl_rna.properties and sprop in sdata.bl_rna.properties
+        elif name == "template_ID":
+            assert args[1] in args[0].bl_rna.properties
+        elif name == "operator":
+            mod, op = args[0].split(".")
+            getattr(getattr(bpy.ops, mod), op).get_rna_type()    # KeyError if missing
+
+
+class _OpProps:
+    def __setattr__(self, k, v):
+        pass
+
+
+class Host:
+    """Stands in for a panel instance: the real data through ``target``, a probe as layout."""
+    def __init__(self, log, target=None):
+        object.__setattr__(self, "layout", Probe(log))
+        object.__setattr__(self, "_target", target)
+
+    def __getattr__(self, name):
+        return getattr(object.__getattribute__(self, "_target"), name)
+
+
+def _draw_all(log):
+    panel = addon_module("addon.panel")
+    for cls in panel.CLASSES:
+        if cls.poll(bpy.context):
+            cls.draw(Host(log), bpy.context)
+
+
+def _texts(log):
+    return [kw.get("text", "") for name, _a, kw, _e in log if name == "label"]
+
+
+@needs_audio
+def test_panel_draws_and_greys_out_generate_with_reasons(fresh, media, tmp_path):
+    log = []
+    set_worker_python(None)
+    _draw_all(log)
+    gen = [e for name, a, kw, e in log if name == "operator" and a[0] == "angie.generate"]
+    assert gen == [False]                                 # greyed out ...
+    texts = _texts(log)
+    assert any("No sound strip selected" in t for t in texts)       # ... with the reasons
+    assert any("Dependencies not installed" in t for t in texts)
+    assert any("Model missing" in t for t in texts)
+
+    scene, sound = new_scene(25, media["wav"])
+    model = tmp_path / "m.safetensors"
+    model.write_bytes(b"x")
+    configure(scene, media["png"], str(model), str(tmp_path / "out"))
+    set_worker_python()
+    scene.angie.sampling = "SAMPLE"
+    scene.angie.overlay_color_mode = "SINGLE"
+    log = []
+    _draw_all(log)
+    gen = [e for name, a, kw, e in log if name == "operator" and a[0] == "angie.generate"]
+    assert gen == [True]
+    assert any("Using 'speech'" in t for t in _texts(log))
+    # while a job runs: a progress bar with "frames done/total, ETA" instead of the button
+    state = addon_module("addon.state")
+    state.job.start("generate", scene.name, sound.name)
+    state.job.done, state.job.total, state.job.eta_s = 12, 50, 7.4
+    try:
+        log = []
+        _draw_all(log)
+    finally:
+        state.job.reset()
+    bars = [kw.get("text") for name, _a, kw, _e in log if name == "progress"]
+    assert bars == ["ANGIE: frames 12/50, ETA 7 s"]
+    assert not [a for name, a, kw, e in log if name == "operator" and a[0] == "angie.generate"]
+
+
+def test_preferences_draw(fresh):
+    prefs = bpy.context.preferences.addons[PKG].preferences
+    for mode in ("PRIVATE", "EXISTING"):
+        prefs.env_mode = mode
+        log = []
+        type(prefs).draw(Host(log, prefs), bpy.context)
+        ops = [a[0] for name, a, kw, e in log if name == "operator"]
+        assert "angie.check_dependencies" in ops
+        if mode == "PRIVATE":
+            assert "angie.install_dependencies" in ops
+            assert any("Online access is off" in t for t in _texts(log))
+
+
+def test_probe_catches_mistakes():
+    with pytest.raises(AttributeError):
+        Probe([]).no_such_layout_call()
+    with pytest.raises(AssertionError):
+        Probe([]).prop(bpy.context.scene, "no_such_property")
