@@ -1,0 +1,1104 @@
+"""Training of the three ANGIE stages (and the FGD motion autoencoder).
+
+    python -m core train --stage motion|vq|gpt|fgd --config tiny --data DATA --out RUN
+                         [--steps N] [--batch B] [--lr X] [--seed S]
+                         [--device auto|cpu|cuda] [--vgg19 FILE] [--ckpt-every N]
+                         [--threads N] [--from MODEL] [--refine-batch N --refine-frames F]
+    python -m core train --all --config tiny --data DATA --out RUN
+                         [--steps-motion N --steps-vq N --steps-gpt N --steps-fgd N]
+
+Stages
+------
+motion  MRAA self-reconstruction: the region predictor, flow predictor and generator
+        rebuild a driving frame from a source frame of the same clip (two frames drawn
+        uniformly from one clip drawn uniformly).  Losses (MRAA's weights):
+        * pyramid perceptual loss at scales 1, 0.5, 0.25, 0.125, weight 10 per term.
+          With `--vgg19 FILE` (a local torchvision-layout VGG19 state dict in
+          safetensors: `features.<i>.weight/bias`) it is MRAA's: L1 between VGG19
+          features relu1_1, relu2_1, relu3_1, relu4_1, relu5_1 of the ImageNet-
+          normalised images, summed over slices and scales; scales smaller than 16 px
+          are left out (relu5_1 sits behind four 2x poolings).  Without it (the
+          default, no download) it is, per scale, the L1 of the images plus the L1 of
+          their horizontal and vertical differences (image gradients), each weight 10.
+        * equivariance of shift and of affine (MRAA), weight 10 each: the driving
+          frame is warped by a random affine + thin-plate-spline transform T (sigma
+          affine 0.05, sigma TPS 0.005, 5 x 5 control points, MRAA's defaults), with
+          transformed(z) = driving(T(z)); its regions must map back:
+          |mu_drv - T(mu_tr)| and |I - A_drv^-1 J_T(mu_tr) A_tr| (sign-fixed).
+        Adam lr 2e-4, betas (0.5, 0.999); lr x 0.1 at 60 % and 90 % of the steps
+        (MRAA's milestones 60/90 of 100 epochs).
+vq      The frozen stage-1 region predictor (eval mode) extracts mu, Lp of every frame
+        of the training videos (cached in RUN/motion_cache.npz, keyed by the stage-1
+        weights and the dataset); clips of T frames give d_mu, d_L (regions.to_deltas),
+        the loss is the model's (VQMotion.forward).  Adam, betas (0.9, 0.999): the
+        paper's lr 3e-5 for the paper preset; other presets default to 3e-4 (the tiny
+        model has far fewer steps to learn in).  Dead-code reset every 100 steps
+        (VQMotion.reset_dead_codes, threshold 1 hit; --vq-reset-every), rank 0's reset
+        broadcast to every rank under DDP.  --vq-traj-weight W (default 0, the paper's
+        loss only) adds W x the L1 between the cumulative sums of decoded and GT deltas
+        (the trajectory the pattern is built from): with weak motion the paper's loss
+        alone leaves a per-frame bias whose cumulative sum drifts (the sample model
+        uses W = 1).
+gpt     Codes of the frozen VQ for each training clip, onset features pooled to the
+        code rate: the GPT's cross-entropy (CoSpeechGPT.loss).  Motion refinement in
+        the same stage: the pattern is the cumulative sum, from the clip's first GT
+        frame, of the VQ-decoded deltas of the GT codes, the target is GT - pattern,
+        the loss the L1 of MotionRefiner (weight REFINE_WEIGHT = 1; the two networks
+        share no parameter, so with Adam the weight only sets the printed total).
+        Adam lr 3e-4 (not given by the paper; Bailando's GPT lr).  The refiner's
+        per-frame audio encoder dominates the cost on a CPU, so --refine-batch N and
+        --refine-frames F let it train on the first N clips of each batch, each on a
+        random window of F frames (default: every clip, whole); its BiLSTM runs over
+        sequences of any length, at inference over the whole speech.
+fgd     The motion autoencoder of the FGD / Diversity metrics
+        (core.metrics.train_motion_ae) on the training videos' region trajectories
+        (mu and Lp, (T, K, 5)) from the same cache.  It has no checkpoints (it is
+        short); it is deterministic for a seed.
+
+In the vq and gpt stages a clip's start is its dataset start (stride cfg.clip_stride)
+plus a random offset below the stride (kept inside the video): every window of the
+training videos can be seen, not only the 1-in-32 ones.
+
+Determinism, checkpoints, resume
+--------------------------------
+The initial weights are a function of --seed; before step s every random choice
+(which clips and frames, the TPS transform, dropout, dead-code resets) is drawn from
+generators seeded by (seed, stage, s, rank), so a run is a pure function of its
+options.  Every --ckpt-every steps (and at the end) RUN/<stage>/ckpt.safetensors is
+written atomically (temp file + os.replace): the stage's weights and buffers, Adam's
+state flattened to tensors (optim.<param index>.<name>), the RNG states as uint8
+tensors, the step and the options in the metadata; no pickle anywhere.  A run that
+finds that file continues from it (options must match; --steps may grow), so
+kill -9 and starting again gives the weights a straight run gives.  At the end
+RUN/<stage>.safetensors holds the stage's weights (models.angie.save_model with
+stages=[stage]), which the next stage loads (load_model(..., stages_required=...)).
+
+Devices: --device auto takes the GPU when torch sees one.  Under torchrun (RANK,
+WORLD_SIZE, LOCAL_RANK in the environment) the trainable networks are wrapped in
+DistributedDataParallel (backend nccl on GPUs, gloo on the CPU); each rank draws its
+own batch of --batch clips (the global batch is world_size x batch); only rank 0
+writes files; BatchNorm and VQ buffers are taken from rank 0.
+
+For tests only: ANGIE_TRAIN_PAUSE_AT=N makes the process sleep in the middle of step
+N + 1 (after its backward pass, before the optimizer step), so that a test can kill -9
+it there; ANGIE_TRAIN_RANK_DUMP=1 makes every rank write RUN/<stage>/rank<r>.safetensors.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .config import ModelConfig, load_config
+from .errors import AngieInputError
+
+STAGE_ORDER = ("motion", "vq", "gpt", "fgd")
+STAGE_ID = {s: i for i, s in enumerate(STAGE_ORDER)}
+NEEDS = {"motion": (), "vq": ("motion",), "gpt": ("motion", "vq"), "fgd": ("motion",)}
+DEFAULT_STEPS = {"motion": 20000, "vq": 20000, "gpt": 20000, "fgd": 2000}
+DEFAULT_BATCH = {"motion": 8, "vq": 32, "gpt": 32, "fgd": 32}
+PYRAMID_SCALES = (1.0, 0.5, 0.25, 0.125)
+PERCEPTUAL_WEIGHT = 10.0
+EQUIVARIANCE_WEIGHT = 10.0
+REFINE_WEIGHT = 1.0
+VQ_RESET_EVERY = 100
+TPS = {"sigma_affine": 0.05, "sigma_tps": 0.005, "points_tps": 5}
+CKPT_FORMAT = "angie-train-ckpt"
+
+
+def default_lr(stage: str, cfg: ModelConfig) -> float:
+    if stage == "motion":
+        return 2e-4
+    if stage == "vq":
+        return 3e-5 if cfg.name == "paper" else 3e-4
+    if stage == "gpt":
+        return 3e-4
+    return 1e-3
+
+
+def lr_factor(stage: str, step: int, total: int) -> float:
+    if stage == "motion":
+        f = 1.0
+        for m in (0.6, 0.9):
+            if step >= int(m * total):
+                f *= 0.1
+        return f
+    return 1.0
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt_time(s: float) -> str:
+    s = max(0, int(s))
+    if s >= 3600:
+        return f"{s // 3600}h{(s % 3600) // 60:02d}m"
+    if s >= 60:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s}s"
+
+
+# ============================================================================ distributed
+
+class Dist:
+    """The torchrun environment (or a single process)."""
+
+    def __init__(self, device_name: str):
+        from .pipeline import resolve_device
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local = int(os.environ.get("LOCAL_RANK", "0"))
+        dev = resolve_device(device_name)
+        if self.world > 1:
+            import torch.distributed as dist
+            if dev.type == "cuda":
+                torch.cuda.set_device(self.local)
+                dev = torch.device("cuda", self.local)
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        self.device = dev
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.active:
+            import torch.distributed as dist
+            dist.barrier()
+
+    def broadcast_(self, tensors) -> None:
+        if self.active:
+            import torch.distributed as dist
+            for t in tensors:
+                dist.broadcast(t.data, 0)
+
+    def close(self) -> None:
+        if self.active:
+            import torch.distributed as dist
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+def step_seed(seed: int, stage: str, step: int, rank: int) -> int:
+    return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, STAGE_ID[stage], int(step), int(rank)])
+               .generate_state(1)[0])
+
+
+# ============================================================================ losses (motion)
+
+VGG19_LAYERS = [64, 64, "M", 128, 128, "M", 256, 256, 256, 256, "M", 512, 512, 512, 512, "M",
+                512, 512, 512, 512, "M"]
+# MRAA's slices of torchvision's vgg19().features: relu1_1, relu2_1, relu3_1, relu4_1, relu5_1
+VGG19_SLICES = ((0, 2), (2, 7), (7, 12), (12, 21), (21, 30))
+
+
+class VGG19Features(nn.Module):
+    """torchvision's VGG19 `features[:30]`, built here (torchvision is not needed), returning
+    the five MRAA slices; weights from a local safetensors state dict."""
+
+    def __init__(self):
+        super().__init__()
+        layers, c = [], 3
+        for v in VGG19_LAYERS:
+            if v == "M":
+                layers.append(nn.MaxPool2d(2, 2))
+            else:
+                layers += [nn.Conv2d(c, v, 3, padding=1), nn.ReLU(inplace=False)]
+                c = v
+        self.features = nn.Sequential(*layers[:30])
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1))
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    @classmethod
+    def from_file(cls, path: str) -> "VGG19Features":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+        if not os.path.isfile(path):
+            raise AngieInputError(f"--vgg19 '{path}' is not a file; give a VGG19 state dict in "
+                                  "safetensors format, or leave the option out for the fallback loss")
+        try:
+            sd = load_file(path)
+        except (SafetensorError, OSError, Exception) as e:  # noqa: BLE001
+            raise AngieInputError(f"--vgg19 '{path}' is not a readable safetensors file "
+                                  f"({type(e).__name__}); convert the torchvision weights to "
+                                  "safetensors (no pickle is ever loaded)") from None
+        m = cls()
+        own = m.features.state_dict()
+        got = {}
+        for k in own:
+            for cand in (f"features.{k}", k, f"vgg19.features.{k}"):
+                if cand in sd:
+                    got[k] = sd[cand]
+                    break
+        missing = [k for k in own if k not in got]
+        bad = [k for k in got if tuple(got[k].shape) != tuple(own[k].shape)]
+        if missing or bad:
+            raise AngieInputError(f"--vgg19 '{path}' is not a torchvision VGG19 state dict "
+                                  f"(missing {missing[:2]}, wrong shape {bad[:2]}); expected "
+                                  "features.0.weight (64, 3, 3, 3) ...")
+        m.features.load_state_dict({k: v.float() for k, v in got.items()})
+        return m.eval()
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = (x - self.mean) / self.std
+        out = []
+        for a, b in VGG19_SLICES:
+            for i in range(a, b):
+                x = self.features[i](x)
+            out.append(x)
+        return out
+
+
+class RandomTPS:
+    """MRAA's random transform (affine + thin-plate spline) for the equivariance losses.
+    warp(z) = A z + b + sum_i c_i r_i^2 log(r_i + 1e-6), r_i = |z - p_i|_1 (the TPS term
+    is added to both coordinates, as in MRAA/FOMM); the Jacobian is analytic."""
+
+    def __init__(self, bs: int, device, generator: torch.Generator, sigma_affine: float,
+                 sigma_tps: float, points_tps: int):
+        noise = torch.randn(bs, 2, 3, generator=generator) * sigma_affine
+        self.theta = (noise + torch.eye(2, 3)).to(device)
+        g = torch.linspace(-1.0, 1.0, points_tps)
+        cp = torch.stack([g.view(1, -1).expand(points_tps, -1), g.view(-1, 1).expand(-1, points_tps)], -1)
+        self.cp = cp.reshape(-1, 2).to(device)
+        self.c = (torch.randn(bs, 1, points_tps ** 2, generator=generator) * sigma_tps).to(device)
+
+    def warp(self, z: torch.Tensor) -> torch.Tensor:
+        """z (B, N, 2) -> (B, N, 2)."""
+        A, b = self.theta[:, :, :2], self.theta[:, :, 2]
+        out = torch.einsum("bij,bnj->bni", A, z) + b[:, None, :]
+        d = (z[:, :, None, :] - self.cp[None, None]).abs().sum(-1)         # (B, N, P)
+        f = (d ** 2 * torch.log(d + 1e-6) * self.c).sum(-1, keepdim=True)  # (B, N, 1)
+        return out + f
+
+    def jacobian(self, z: torch.Tensor) -> torch.Tensor:
+        """d warp / d z at z (B, N, 2) -> (B, N, 2, 2)."""
+        A = self.theta[:, :, :2]
+        diff = z[:, :, None, :] - self.cp[None, None]                      # (B, N, P, 2)
+        d = diff.abs().sum(-1)
+        gp = 2.0 * d * torch.log(d + 1e-6) + d ** 2 / (d + 1e-6)          # g'(d)
+        grad = ((self.c * gp)[..., None] * torch.sign(diff)).sum(2)        # (B, N, 2)
+        return A[:, None] + grad[:, :, None, :]
+
+    def transform_frame(self, frame: torch.Tensor) -> torch.Tensor:
+        from .regions import ALIGN_CORNERS, make_grid
+        b, _, h, w = frame.shape
+        grid = make_grid(h, w, frame.device, frame.dtype).reshape(1, h * w, 2).expand(b, -1, -1)
+        grid = self.warp(grid).view(b, h, w, 2)
+        return F.grid_sample(frame, grid, mode="bilinear", padding_mode="reflection",
+                             align_corners=ALIGN_CORNERS)
+
+
+def _grad_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    dxa, dxb = a[..., :, 1:] - a[..., :, :-1], b[..., :, 1:] - b[..., :, :-1]
+    dya, dyb = a[..., 1:, :] - a[..., :-1, :], b[..., 1:, :] - b[..., :-1, :]
+    return (dxa - dxb).abs().mean() + (dya - dyb).abs().mean()
+
+
+class MotionStage(nn.Module):
+    """Region predictor + flow + generator with MRAA's training losses."""
+
+    def __init__(self, model, vgg: VGG19Features | None = None):
+        super().__init__()
+        from .models.hourglass import AntiAliasInterpolation2d
+        self.region_predictor = model.region_predictor
+        self.flow = model.flow
+        self.generator = model.generator
+        self.vgg = vgg
+        size = model.cfg.image_size
+        scales = [s for s in PYRAMID_SCALES if vgg is None or size * s >= 16]
+        self.scales = scales
+        self.pyramid = nn.ModuleList(AntiAliasInterpolation2d(3, s) for s in scales)
+
+    def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS):
+        from .regions import inv2x2
+        src = self.region_predictor(source)
+        drv = self.region_predictor(driving)
+        out = self.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
+        pred = self.generator(source, out["flow"], out["occlusion"])
+        perc = pred.new_zeros(())
+        for down in self.pyramid:
+            p, g = down(pred), down(driving)
+            if self.vgg is not None:
+                fp, fg = self.vgg(p), self.vgg(g)
+                for a, b in zip(fp, fg):
+                    perc = perc + PERCEPTUAL_WEIGHT * (a - b.detach()).abs().mean()
+            else:
+                perc = perc + PERCEPTUAL_WEIGHT * ((p - g).abs().mean() + _grad_l1(p, g))
+        transformed = tps.transform_frame(driving)
+        tr = self.region_predictor(transformed)
+        eq_shift = (drv["mu"] - tps.warp(tr["mu"])).abs().mean()
+        a_tr = torch.matmul(tps.jacobian(tr["mu"]), tr["affine"])
+        value = torch.matmul(inv2x2(drv["affine"]), a_tr)
+        value = value * torch.sign(value[..., 0:1, 0:1])
+        eye = torch.eye(2, device=value.device, dtype=value.dtype)
+        eq_affine = (eye - value).abs().mean()
+        loss = perc + EQUIVARIANCE_WEIGHT * (eq_shift + eq_affine)
+        l1 = (pred.detach() - driving).abs().mean()
+        return loss, {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
+                      "eq_affine": eq_affine.detach(), "l1": l1}
+
+
+def trajectory_l1(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """L1 between the cumulative sums over time (B, C, T) of two delta streams, from
+    frame 1 on (frame 0's delta is ignored, as regions.from_deltas does): the error of
+    the motion pattern a decoded clip gives, drift included."""
+    return (torch.cumsum(recon[..., 1:], -1) - torch.cumsum(target[..., 1:], -1)).abs().mean()
+
+
+class VQStage(nn.Module):
+    def __init__(self, model, traj_weight: float = 0.0):
+        super().__init__()
+        self.vq = model.vq
+        self.traj_weight = float(traj_weight)
+
+    def forward(self, d_mu, d_L):
+        out = self.vq(d_mu, d_L)
+        p = out["parts"]
+        loss = out["loss"]
+        traj = trajectory_l1(out["recon_mu"], d_mu) + trajectory_l1(out["recon_L"], d_L)
+        if self.traj_weight:
+            loss = loss + self.traj_weight * traj
+        return loss, {"recon_mu": p["recon_mu"], "recon_L": p["recon_L"], "traj": traj.detach(),
+                      "ppl_mu": p["perplexity_mu"], "ppl_L": p["perplexity_L"]}
+
+
+class GPTStage(nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.gpt = model.gpt
+        self.refine = model.refine
+
+    def forward(self, codes_mu, codes_L, onset, mfcc, residual):
+        ce = self.gpt.loss(codes_mu, codes_L, onset)
+        ref = self.refine.loss(mfcc, residual)      # on the refinement windows (see make_batch)
+        return ce + REFINE_WEIGHT * ref, {"ce": ce.detach(), "refine_l1": ref.detach()}
+
+
+# ============================================================================ motion cache
+
+def _tensor_digest(tensors: dict) -> str:
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        t = tensors[k].detach().cpu().contiguous()
+        h.update(k.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.numpy().tobytes() if t.dtype != torch.bfloat16 else t.float().numpy().tobytes())
+    return h.hexdigest()
+
+
+def _dataset_digest(ds) -> str:
+    items = [(v["id"], v["n_frames"]) for v in ds.videos]
+    return hashlib.sha256(json.dumps([ds.data_dir and os.path.abspath(ds.data_dir), items]).encode()).hexdigest()
+
+
+@torch.no_grad()
+def extract_motion(model, ds, device, batch: int = 64, progress=None) -> dict:
+    """{video id: (mu (T, K, 2), Lp (T, K, 3))} of every frame by the region predictor."""
+    from .data import frames_to_tensor
+    rp = model.region_predictor
+    was = rp.training
+    rp.eval()
+    out = {}
+    total = sum(v["n_frames"] for v in ds.videos)
+    done = 0
+    t0 = time.monotonic()
+    last = 0.0
+    for vi, v in enumerate(ds.videos):
+        fr = ds.arrays(vi)[0]
+        mus, Ls = [], []
+        for a in range(0, fr.shape[0], batch):
+            x = frames_to_tensor(np.asarray(fr[a:a + batch]), device)
+            r = rp(x)
+            mus.append(r["mu"].float().cpu().numpy())
+            Ls.append(r["Lp"].float().cpu().numpy())
+            done += x.shape[0]
+            now = time.monotonic()
+            if progress and (now - last > 5.0 or done == total):
+                last = now
+                progress(done, total, now - t0)
+        out[v["id"]] = (np.concatenate(mus), np.concatenate(Ls))
+    rp.train(was)
+    return out
+
+
+def motion_cache(model, ds, run_dir: str, dist: Dist, key: str) -> dict:
+    """The cached motion of ds's videos (RUN/motion_cache.npz), extracted when missing or
+    made by other stage-1 weights or another dataset."""
+    path = os.path.join(run_dir, "motion_cache.npz")
+
+    def read():
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if str(z["key"]) != key:
+                    return None
+                return {v["id"]: (z[f"{v['id']}/mu"], z[f"{v['id']}/Lp"]) for v in ds.videos}
+        except (OSError, KeyError, ValueError):
+            return None
+
+    got = read() if os.path.exists(path) else None
+    if got is not None:
+        return got
+    if dist.main:
+        _log(f"train: extracting the motion of {len(ds.videos)} training videos with the stage-1 "
+             f"region predictor -> {path}")
+
+        def prog(done, total, el):
+            _log(f"train: motion extraction {done}/{total} frames ({done / max(el, 1e-9):.0f} fps)")
+        m = extract_motion(model, ds, dist.device, progress=prog)
+        arrays = {"key": np.array(key)}
+        for vid, (mu, Lp) in m.items():
+            arrays[f"{vid}/mu"] = mu
+            arrays[f"{vid}/Lp"] = Lp
+        tmp = path + f".tmp-{os.getpid()}.npz"
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    dist.barrier()
+    got = read()
+    if got is None:
+        raise RuntimeError(f"motion cache {path} could not be read back")
+    return got
+
+
+# ============================================================================ checkpoints
+
+def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for idx, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.{idx}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{idx}.{k}"] = v
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def _unflatten_optimizer(opt: torch.optim.Optimizer, tensors: dict, meta: dict) -> None:
+    state: dict = {}
+    for name, t in tensors.items():
+        if not name.startswith("optim."):
+            continue
+        _, idx, k = name.split(".", 2)
+        state.setdefault(int(idx), {})[k] = t
+    for key, v in meta.get("scalars", {}).items():
+        idx, k = key.split(".", 1)
+        state.setdefault(int(idx), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def _rng_tensors() -> dict:
+    out = {"rng.torch": torch.get_rng_state().clone()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["rng.cuda"] = torch.cuda.get_rng_state().clone()
+    st = np.random.get_state()
+    out["rng.numpy"] = torch.from_numpy(np.frombuffer(
+        json.dumps([st[0], st[1].tolist(), int(st[2]), int(st[3]), float(st[4])]).encode(),
+        np.uint8).copy())
+    return out
+
+
+def _restore_rng(tensors: dict) -> None:
+    if "rng.torch" in tensors:
+        torch.set_rng_state(tensors["rng.torch"].to(torch.uint8))
+    if "rng.cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["rng.cuda"].to(torch.uint8))
+    if "rng.numpy" in tensors:
+        a = json.loads(bytes(tensors["rng.numpy"].numpy()).decode())
+        np.random.set_state((a[0], np.array(a[1], np.uint32), a[2], a[3], a[4]))
+
+
+def save_train_ckpt(path: str, cfg: ModelConfig, stage: str, module_state: dict,
+                    opt: torch.optim.Optimizer, step: int, opts: dict) -> None:
+    from .checkpoint import save_checkpoint
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in module_state.items()}
+    ot, om = _flatten_optimizer(opt)
+    tensors.update(ot)
+    tensors.update(_rng_tensors())
+    extra = {"kind": CKPT_FORMAT, "stage": stage, "step": str(int(step)),
+             "options": json.dumps(opts, sort_keys=True), "optimizer": json.dumps(om)}
+    save_checkpoint(path, cfg, tensors, [stage], extra)
+
+
+def load_train_ckpt(path: str):
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    try:
+        with safe_open(path, framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(path)
+    except Exception as e:  # noqa: BLE001
+        raise AngieInputError(f"training checkpoint '{path}' is damaged ({type(e).__name__}); "
+                              "delete it to start the stage again") from None
+    if meta.get("kind") != CKPT_FORMAT:
+        raise AngieInputError(f"'{path}' is not a training checkpoint of this trainer; delete it "
+                              "to start the stage again")
+    return meta, tensors
+
+
+# ============================================================================ the loop
+
+@torch.no_grad()
+def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
+    """GT motion (B, T, K, 2), (B, T, K, 3) -> (codes_mu, codes_L (B, T/8), residual
+    (B, T, K, 5)): the VQ codes of the motion's deltas and GT - pattern, the pattern being
+    the cumulative sum from the GT first frame of the VQ-decoded deltas of those codes
+    (what pipeline.predict_motion computes from codes before it adds the refinement)."""
+    from .regions import from_deltas
+    B, T, K = mu.shape[:3]
+    d_mu, d_L = StageRun._deltas(mu, Lp)
+    codes_mu, codes_L = vq.encode_codes(d_mu, d_L)
+    r_mu, r_L = vq.decode_codes(codes_mu, codes_L)
+    r_mu = r_mu.transpose(1, 2).reshape(B, T, K, 2)
+    r_L = r_L.transpose(1, 2).reshape(B, T, K, 3)
+    p_mu, p_L = from_deltas(r_mu, r_L, mu[:, 0], Lp[:, 0])
+    return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
+
+
+class StageRun:
+    """One stage: options, model, optimizer, resume, the step loop, the files."""
+
+    def __init__(self, stage: str, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
+                 lr: float, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
+                 init_from: str | None = None, log_every: float = 10.0,
+                 refine_batch: int | None = None, refine_frames: int | None = None,
+                 vq_reset_every: int = VQ_RESET_EVERY, vq_traj_weight: float = 0.0):
+        self.stage, self.cfg, self.data, self.run = stage, cfg, data, run
+        self.steps, self.batch, self.lr, self.seed = int(steps), int(batch), float(lr), int(seed)
+        self.dist, self.ckpt_every, self.vgg19 = dist, int(ckpt_every), vgg19
+        self.init_from = init_from
+        self.log_every = log_every
+        self.refine_batch = min(self.batch, int(refine_batch or self.batch))
+        self.refine_frames = min(cfg.clip_frames, int(refine_frames or cfg.clip_frames))
+        self.stage_dir = os.path.join(run, stage)
+        self.ckpt_path = os.path.join(self.stage_dir, "ckpt.safetensors")
+        self.final_path = os.path.join(run, f"{stage}.safetensors")
+        self.opts = {"stage": stage, "seed": self.seed, "batch": self.batch, "world_size": dist.world,
+                     "config": cfg.to_json(), "vgg19": bool(vgg19), "data": None}
+        self.vq_reset_every = int(vq_reset_every)
+        if stage == "gpt":
+            self.opts["refine"] = [self.refine_batch, self.refine_frames]
+        self.vq_traj_weight = float(vq_traj_weight)
+        if stage == "vq":
+            self.opts["vq_reset_every"] = self.vq_reset_every
+            self.opts["vq_traj_weight"] = self.vq_traj_weight
+
+    # --- models -------------------------------------------------------------------------
+    def build_model(self):
+        from .models.angie import Angie
+        from .models.angie import load_model
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            model = Angie(self.cfg)
+        self.opts["inputs"] = {}
+        for need in NEEDS[self.stage]:
+            path = self._stage_file(need)
+            self.opts["inputs"][need] = file_digest(path)
+            m = load_model(path, stages_required=[need])
+            if m.cfg.to_json() != self.cfg.to_json():
+                raise AngieInputError(f"'{path}' was trained with another config than "
+                                      f"'{self.cfg.name}'; train every stage with the same --config")
+            model.load_state_dict(m.stage_state([need]), strict=False)
+        return model.to(self.dist.device)
+
+    def _stage_file(self, need: str) -> str:
+        if self.init_from:
+            from .checkpoint import read_header
+            meta, _ = read_header(self.init_from)
+            if need in meta.get("stages", "").split(","):
+                return self.init_from
+        path = os.path.join(self.run, f"{need}.safetensors")
+        if not os.path.exists(path):
+            raise AngieInputError(f"stage '{self.stage}' needs the trained '{need}' stage: "
+                                  f"'{path}' does not exist; run `python -m core train --stage "
+                                  f"{need}` first (same --out) or give --from MODEL")
+        return path
+
+    # --- the run ------------------------------------------------------------------------
+    def execute(self) -> dict:
+        from .data import ClipDataset
+        if self.stage == "fgd":
+            return self._run_fgd()
+        ds = ClipDataset(self.data, "train", self.cfg)
+        if len(ds) == 0:
+            raise AngieInputError(f"dataset '{self.data}' has no training clips of "
+                                  f"{self.cfg.clip_frames} frames")
+        self.ds = ds
+        self.opts["data"] = _dataset_digest(ds)
+        model = self.build_model()
+        self.model = model
+        dev = self.dist.device
+        if self.stage == "motion":
+            vgg = VGG19Features.from_file(self.vgg19).to(dev) if self.vgg19 else None
+            module = MotionStage(model, vgg)
+            params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
+            opt = torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
+            stages = ["motion"]
+        elif self.stage == "vq":
+            self.motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
+            module = VQStage(model, self.vq_traj_weight)
+            params = list(module.parameters())
+            opt = torch.optim.Adam(params, lr=self.lr)
+            stages = ["vq"]
+        elif self.stage == "gpt":
+            self.motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
+            model.vq.eval()
+            for p in model.vq.parameters():
+                p.requires_grad_(False)
+            module = GPTStage(model)
+            params = list(module.parameters())
+            opt = torch.optim.Adam(params, lr=self.lr)
+            stages = ["gpt"]
+        else:
+            raise AngieInputError(f"unknown stage '{self.stage}'")
+        module.to(dev).train()
+        self.module, self.opt, self.stages = module, opt, stages
+        start = self._resume()
+        net = module
+        if self.dist.active:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+            net = DDP(module, device_ids=[dev.index] if dev.type == "cuda" else None)
+        self.net = net
+        info = self._loop(start)
+        self._finish()
+        return info
+
+    def _cache_key(self, model) -> str:
+        return hashlib.sha256((_tensor_digest(model.stage_state(["motion"])) + _dataset_digest(self.ds))
+                              .encode()).hexdigest()[:32]
+
+    def _state(self) -> dict:
+        return self.model.stage_state(self.stages)
+
+    def _resume(self) -> int:
+        if not os.path.exists(self.ckpt_path):
+            return 0
+        meta, tensors = load_train_ckpt(self.ckpt_path)
+        old = json.loads(meta.get("options", "{}"))
+        if old.get("inputs") != self.opts.get("inputs"):
+            if self.dist.main:
+                _log(f"train {self.stage}: {self.ckpt_path} was trained from other earlier-stage "
+                     "files; starting this stage over")
+            self.dist.barrier()
+            if self.dist.main:
+                os.remove(self.ckpt_path)
+            return 0
+        for k in ("stage", "seed", "batch", "world_size", "config", "vgg19", "data", "refine",
+                  "vq_reset_every", "vq_traj_weight"):
+            if old.get(k) != self.opts.get(k):
+                raise AngieInputError(f"'{self.ckpt_path}' was made with other options ({k}: "
+                                      f"{str(old.get(k))[:60]} vs {str(self.opts.get(k))[:60]}); use the "
+                                      f"same options to resume, or delete '{self.stage_dir}' to start over")
+        state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+        own = self._state()
+        if set(state) != set(own):
+            raise AngieInputError(f"'{self.ckpt_path}' does not match the model; delete it to start over")
+        missing, unexpected = self.model.load_state_dict(state, strict=False)
+        _unflatten_optimizer(self.opt, tensors, json.loads(meta["optimizer"]))
+        _restore_rng(tensors)
+        step = int(meta["step"])
+        if self.dist.main:
+            _log(f"train {self.stage}: resuming from {self.ckpt_path} at step {step}")
+        return step
+
+    def _save_ckpt(self, step: int) -> None:
+        self._sync_buffers()
+        if self.dist.main:
+            os.makedirs(self.stage_dir, exist_ok=True)
+            save_train_ckpt(self.ckpt_path, self.cfg, self.stage, self._state(), self.opt, step, self.opts)
+        self.dist.barrier()
+
+    def _sync_buffers(self) -> None:
+        if self.dist.active:
+            self.dist.broadcast_([b for b in self.module.buffers()])
+
+    def _finish(self) -> None:
+        from .models.angie import save_model
+        self._sync_buffers()
+        if os.environ.get("ANGIE_TRAIN_RANK_DUMP") == "1":
+            from safetensors.torch import save_file
+            os.makedirs(self.stage_dir, exist_ok=True)
+            save_file({k: v.detach().cpu().contiguous() for k, v in self._state().items()},
+                      os.path.join(self.stage_dir, f"rank{self.dist.rank}.safetensors"))
+        if self.dist.main:
+            save_model(self.model, self.final_path, stages=self.stages,
+                       extra={"trained_steps": str(self.steps), "seed": str(self.seed),
+                              "batch": str(self.batch), "world_size": str(self.dist.world),
+                              "final_loss": f"{self.last_loss:.6g}",
+                              "inputs": json.dumps(self.opts.get("inputs", {}), sort_keys=True)})
+            _log(f"train {self.stage}: wrote {self.final_path}")
+        self.dist.barrier()
+
+    # --- batches ------------------------------------------------------------------------
+    def _clip_starts(self, rng: np.random.Generator, n: int):
+        """n (video index, start) pairs: a random clip plus a random offset below the stride."""
+        ds = self.ds
+        ci = rng.integers(0, len(ds.clips), size=n)
+        off = rng.integers(0, ds.stride, size=n)
+        out = []
+        for c, o in zip(ci, off):
+            vi, s = ds.clips[int(c)]
+            s = min(s + int(o), ds.videos[vi]["n_frames"] - ds.T)
+            out.append((vi, s))
+        return out
+
+    def _motion_batch(self, picks):
+        T = self.ds.T
+        mu = np.stack([self.motion[self.ds.videos[vi]["id"]][0][s:s + T] for vi, s in picks])
+        Lp = np.stack([self.motion[self.ds.videos[vi]["id"]][1][s:s + T] for vi, s in picks])
+        dev = self.dist.device
+        return torch.from_numpy(mu).to(dev), torch.from_numpy(Lp).to(dev)
+
+    @staticmethod
+    def _deltas(mu, Lp):
+        from .regions import to_deltas
+        d_mu, d_L = to_deltas(mu, Lp)
+        B, T, K = mu.shape[:3]
+        return d_mu.reshape(B, T, 2 * K).transpose(1, 2).contiguous(), \
+            d_L.reshape(B, T, 3 * K).transpose(1, 2).contiguous()
+
+    def make_batch(self, step: int, rng: np.random.Generator, gen: torch.Generator):
+        dev = self.dist.device
+        if self.stage == "motion":
+            from .data import frames_to_tensor
+            src, drv = self.ds.frame_pairs(rng, self.batch)
+            tps = RandomTPS(self.batch, dev, gen, **TPS)
+            return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
+        picks = self._clip_starts(rng, self.batch)
+        mu, Lp = self._motion_batch(picks)
+        if self.stage == "vq":
+            return self._deltas(mu, Lp)
+        # gpt: codes of the frozen VQ, onset pooled to codes, MFCC, refinement target
+        from .audio import pool_to_codes
+        T = self.ds.T
+        codes_mu, codes_L, residual = refine_target(self.model.vq, mu, Lp)
+        # the refiner sees the first refine_batch clips, each on a random window of
+        # refine_frames frames (its BiLSTM runs over any length; this bounds the cost)
+        nb, nf = self.refine_batch, self.refine_frames
+        w0 = rng.integers(0, T - nf + 1, size=nb)
+        onset, mfcc = [], []
+        for j, (vi, s) in enumerate(picks):
+            _, mf, on = self.ds.arrays(vi)
+            onset.append(pool_to_codes(np.asarray(on[s:s + T]), self.cfg.vq.downsample))
+            if j < nb:
+                a = s + int(w0[j])
+                mfcc.append(np.asarray(mf[a:a + nf]))
+        residual = torch.stack([residual[j, int(w0[j]):int(w0[j]) + nf] for j in range(nb)])
+        onset = torch.from_numpy(np.stack(onset)).to(dev)
+        mfcc = torch.from_numpy(np.stack(mfcc)).to(dev)
+        return (codes_mu, codes_L, onset, mfcc, residual)
+
+    def _after_step(self, step: int, batch, gen: torch.Generator) -> None:
+        if self.stage == "vq" and (step + 1) % self.vq_reset_every == 0 and step + 1 < self.steps:
+            d_mu, d_L = batch
+            n_mu, n_L = self.model.vq.reset_dead_codes(d_mu, d_L, threshold=1.0, generator=gen)
+            if self.dist.active:     # rank 0's reset wins
+                vq = self.model.vq
+                self.dist.broadcast_([vq.quant_mu.codebook, vq.quant_L.codebook,
+                                      vq.quant_mu.usage, vq.quant_L.usage])
+            self.last_reset = (n_mu, n_L)
+
+    def _loop(self, start: int) -> dict:
+        self.last_loss = float("nan")
+        self.last_reset = None
+        pause_at = os.environ.get("ANGIE_TRAIN_PAUSE_AT")
+        pause_at = int(pause_at) if pause_at else None
+        if start >= self.steps:
+            if self.dist.main:
+                _log(f"train {self.stage}: already at step {start} of {self.steps}")
+            return {"steps": start, "resumed_at": start}
+        if self.dist.main:
+            n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
+            _log(f"train {self.stage}: steps {start + 1}..{self.steps}, batch {self.batch} x "
+                 f"{self.dist.world} rank(s), lr {self.lr:g}, {n / 1e6:.2f} M parameters, "
+                 f"device {self.dist.device}, {len(self.ds)} training clips")
+        t0 = time.monotonic()
+        last_log = t0
+        history = []
+        for step in range(start, self.steps):
+            s = step_seed(self.seed, self.stage, step, self.dist.rank)
+            torch.manual_seed(s)
+            rng = np.random.default_rng(s)
+            gen = torch.Generator().manual_seed(s)
+            for g in self.opt.param_groups:
+                g["lr"] = self.lr * lr_factor(self.stage, step, self.steps)
+            batch = self.make_batch(step, rng, gen)
+            loss, parts = self.net(*batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            if pause_at is not None and step == pause_at:
+                _log(f"train {self.stage}: pausing in step {step + 1} (ANGIE_TRAIN_PAUSE_AT)")
+                while True:
+                    time.sleep(1.0)
+            self.opt.step()
+            self._after_step(step, batch, gen)
+            lv = float(loss.detach())
+            if not math.isfinite(lv):
+                raise RuntimeError(f"train {self.stage}: the loss is {lv} at step {step + 1}; "
+                                   "lower --lr or check the data")
+            self.last_loss = lv
+            history.append(lv)
+            done = step + 1
+            if done % self.ckpt_every == 0 or done == self.steps:
+                self._save_ckpt(done)
+            now = time.monotonic()
+            if self.dist.main and (now - last_log >= self.log_every or done == self.steps
+                                   or done == start + 1):
+                last_log = now
+                ips = (done - start) / max(now - t0, 1e-9)
+                eta = (self.steps - done) / max(ips, 1e-9)
+                ptxt = " ".join(f"{k} {float(v):.4g}" for k, v in parts.items())
+                extra = ""
+                if self.last_reset is not None:
+                    extra = f" (last dead-code reset {self.last_reset[0]}+{self.last_reset[1]})"
+                _log(f"train {self.stage}: step {done}/{self.steps} loss {lv:.5g} ({ptxt}) "
+                     f"{ips:.2f} it/s ETA {_fmt_time(eta)}{extra}")
+        return {"steps": self.steps, "resumed_at": start, "history": history,
+                "seconds": time.monotonic() - t0}
+
+    # --- fgd --------------------------------------------------------------------------------
+    def _run_fgd(self) -> dict:
+        from .data import ClipDataset
+        try:
+            from .metrics import train_motion_ae
+        except ImportError:
+            raise AngieInputError("this version has no motion autoencoder (core.metrics."
+                                  "train_motion_ae); the fgd stage is not available") from None
+        ds = ClipDataset(self.data, "train", self.cfg)
+        self.ds = ds
+        model = self.build_model()
+        self.model = model
+        motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
+        if self.dist.main:
+            motions = [np.concatenate([mu, Lp], axis=-1) for mu, Lp in
+                       (motion[v["id"]] for v in ds.videos)]
+            t0 = time.monotonic()
+            last = [t0]
+
+            def progress(step, steps, loss):
+                now = time.monotonic()
+                if now - last[0] >= self.log_every or step == steps or step == 1:
+                    last[0] = now
+                    ips = step / max(now - t0, 1e-9)
+                    _log(f"train fgd: step {step}/{steps} loss {loss:.5g} {ips:.2f} it/s "
+                         f"ETA {_fmt_time((steps - step) / max(ips, 1e-9))}")
+            ae = train_motion_ae(motions, self.cfg, steps=self.steps, seed=self.seed,
+                                 progress=progress, batch_size=self.batch, lr=self.lr,
+                                 device=self.dist.device)
+            from .checkpoint import save_checkpoint
+            save_checkpoint(self.final_path, self.cfg, ae.state_for_file(), ["fgd"],
+                            {"trained_steps": str(self.steps), "seed": str(self.seed),
+                             "final_loss": f"{ae.loss_history[-1]:.6g}",
+                             "inputs": json.dumps(self.opts.get("inputs", {}), sort_keys=True)})
+            _log(f"train fgd: wrote {self.final_path}")
+        self.dist.barrier()
+        return {"steps": self.steps}
+
+
+# ============================================================================ assembly
+
+def fgd_available() -> bool:
+    try:
+        from .metrics import train_motion_ae  # noqa: F401
+        return True
+    except ImportError:
+        return False
+
+
+def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | None = None) -> list:
+    """RUN/motion, vq, gpt (+ fgd) .safetensors -> one model file; returns its stages.
+
+    The fgd autoencoder is included only when models.angie.load_model accepts it (the
+    stage 'fgd' is known to STAGES); otherwise it stays in RUN/fgd.safetensors."""
+    from .checkpoint import load_checkpoint, save_checkpoint
+    from .models import angie as A
+    model = None
+    for st in A.ALL_STAGES:
+        path = os.path.join(run, f"{st}.safetensors")
+        m = A.load_model(path, stages_required=[st])
+        if model is None:
+            model = m
+        else:
+            if m.cfg.to_json() != model.cfg.to_json():
+                raise AngieInputError(f"'{path}' was trained with another config; retrain it")
+            model.load_state_dict(m.stage_state([st]), strict=False)
+    stages = list(A.ALL_STAGES)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.stage_state(stages).items()}
+    fgd_path = os.path.join(run, "fgd.safetensors")
+    extra = dict(extra or {})
+    if include_fgd and os.path.exists(fgd_path) and "fgd" in A.STAGES:
+        _, ft, _ = load_checkpoint(fgd_path, stages_required=["fgd"])
+        tensors.update(ft)
+        stages.append("fgd")
+    save_checkpoint(out_path, model.cfg, tensors, stages, extra)
+    A.load_model(out_path, stages_required=list(A.ALL_STAGES))     # it must load
+    return stages
+
+
+# ============================================================================ command line
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m core train",
+                                description="Train one ANGIE stage, or all of them (--all); "
+                                            "see core/train.py for losses and options.")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--stage", choices=STAGE_ORDER)
+    g.add_argument("--all", action="store_true", help="motion, vq, gpt, fgd in order, then "
+                   "RUN/model.safetensors")
+    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON (default tiny)")
+    p.add_argument("--data", required=True, help="dataset folder written by `python -m core prepare`")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, stage files, model)")
+    p.add_argument("--steps", type=int, default=None, help="total steps of the stage")
+    p.add_argument("--batch", type=int, default=None, help="clips (or frame pairs) per step and rank")
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--vgg19", default=None, help="VGG19 weights (safetensors, torchvision layout) "
+                   "for MRAA's perceptual loss; default: the download-free fallback")
+    p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint interval in steps (default 500)")
+    p.add_argument("--from", dest="init_from", default=None,
+                   help="model file holding the earlier stages (default RUN/<stage>.safetensors)")
+    p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
+    for s in STAGE_ORDER:
+        p.add_argument(f"--steps-{s}", type=int, default=None)
+        p.add_argument(f"--batch-{s}", type=int, default=None)
+        p.add_argument(f"--lr-{s}", type=float, default=None)
+    p.add_argument("--no-fgd", action="store_true", help="--all without the fgd autoencoder")
+    p.add_argument("--refine-batch", type=int, default=None,
+                   help="gpt stage: clips of each batch the refiner trains on (default: all)")
+    p.add_argument("--refine-frames", type=int, default=None,
+                   help="gpt stage: frames of the random window the refiner sees per clip "
+                        "(default: the whole clip)")
+    p.add_argument("--vq-reset-every", type=int, default=VQ_RESET_EVERY,
+                   help=f"vq stage: steps between dead-code resets (default {VQ_RESET_EVERY})")
+    p.add_argument("--vq-traj-weight", type=float, default=0.0,
+                   help="vq stage: weight of an extra L1 on the cumulative sums (trajectories) "
+                        "of the decoded deltas (default 0: the paper's loss only)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
+    return p
+
+
+def _stage_opts(a, stage: str, cfg: ModelConfig):
+    steps = getattr(a, f"steps_{stage}") if a.all else None
+    steps = steps if steps is not None else (a.steps if a.steps is not None else DEFAULT_STEPS[stage])
+    batch = getattr(a, f"batch_{stage}") if a.all else None
+    batch = batch if batch is not None else (a.batch if a.batch is not None else DEFAULT_BATCH[stage])
+    lr = getattr(a, f"lr_{stage}") if a.all else None
+    lr = lr if lr is not None else (a.lr if a.lr is not None else default_lr(stage, cfg))
+    if steps < 1 or batch < 1 or not lr > 0:
+        raise AngieInputError(f"stage {stage}: steps, batch and lr must be positive")
+    return steps, batch, lr
+
+
+def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist) -> dict:
+    steps, batch, lr = _stage_opts(a, stage, cfg)
+    if a.ckpt_every < 1 or a.vq_reset_every < 1:
+        raise AngieInputError("--ckpt-every and --vq-reset-every must be at least 1")
+    r = StageRun(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
+                 vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
+                 refine_batch=a.refine_batch, refine_frames=a.refine_frames,
+                 vq_reset_every=a.vq_reset_every, vq_traj_weight=a.vq_traj_weight)
+    return r.execute()
+
+
+def main(argv: list[str]) -> int:
+    a = _parser().parse_args(argv)
+    cfg = load_config(a.config)
+    if a.threads is not None:
+        if a.threads < 1:
+            raise AngieInputError("--threads must be at least 1")
+        torch.set_num_threads(a.threads)
+    dist = Dist(a.device)
+    try:
+        if dist.main:
+            os.makedirs(a.out, exist_ok=True)
+        dist.barrier()
+        if not a.all:
+            if a.stage == "fgd" and not fgd_available():
+                raise AngieInputError("core.metrics has no train_motion_ae; the fgd stage is not available")
+            t0 = time.monotonic()
+            run_stage(a, a.stage, cfg, dist)
+            if dist.main:
+                _log(f"train {a.stage}: done in {_fmt_time(time.monotonic() - t0)}")
+            return 0
+        stages = [s for s in STAGE_ORDER if s != "fgd" or (not a.no_fgd and fgd_available())]
+        if "fgd" not in stages and dist.main and not a.no_fgd:
+            _log("train: core.metrics.train_motion_ae is not there; the fgd stage is left out")
+        times = {}
+        for st in stages:
+            t0 = time.monotonic()
+            steps, _, _ = _stage_opts(a, st, cfg)
+            final = os.path.join(a.out, f"{st}.safetensors")
+            if _stage_done(final, steps, st, a.out):
+                if dist.main:
+                    _log(f"train {st}: {final} is already trained ({steps} steps); skipped")
+                continue
+            run_stage(a, st, cfg, dist)
+            times[st] = time.monotonic() - t0
+            if dist.main:
+                _log(f"train {st}: done in {_fmt_time(times[st])}")
+        if dist.main:
+            out = os.path.join(a.out, "model.safetensors")
+            got = assemble(a.out, out, include_fgd="fgd" in stages,
+                           extra={"trained_by": "python -m core train --all",
+                                  "steps": json.dumps({s: _stage_opts(a, s, cfg)[0] for s in stages}),
+                                  "seed": str(a.seed)})
+            if "fgd" in stages and "fgd" not in got:
+                _log("train: the fgd autoencoder stays in RUN/fgd.safetensors: models.angie does "
+                     "not know the stage 'fgd' yet")
+            size = os.path.getsize(out) / 1e6
+            _log(f"train: wrote {out} ({size:.1f} MB, stages {', '.join(got)})")
+        dist.barrier()
+        return 0
+    finally:
+        dist.close()
+
+
+def file_digest(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for blk in iter(lambda: f.read(1 << 20), b""):
+            h.update(blk)
+    return h.hexdigest()[:32]
+
+
+def _stage_done(final: str, steps: int, stage: str, run: str) -> bool:
+    """RUN/<stage>.safetensors exists, was trained for `steps` steps, and from the stage
+    files that are in RUN now (a retrained earlier stage makes it stale)."""
+    if not os.path.exists(final):
+        return False
+    try:
+        from .checkpoint import read_header
+        meta, _ = read_header(final)
+        if int(meta.get("trained_steps", "-1")) != steps:
+            return False
+        inputs = json.loads(meta.get("inputs", "{}"))
+        for need in NEEDS[stage]:
+            p = os.path.join(run, f"{need}.safetensors")
+            if not os.path.exists(p) or inputs.get(need) != file_digest(p):
+                return False
+        return True
+    except (AngieInputError, ValueError, OSError):
+        return False
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main(sys.argv[1:]))

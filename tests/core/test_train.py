@@ -1,0 +1,258 @@
+"""`python -m core train`: every stage learns, resume after kill -9 is exact, two gloo
+ranks stay identical, `--all` assembles a loadable model.  Real files throughout (the
+mini synthetic dataset of test_data)."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from test_data import prepared_synth
+
+from core import train as T
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    _, d, cfg_path = prepared_synth(tmp_path_factory)
+    return d, cfg_path
+
+
+@pytest.fixture(scope="module")
+def run_dirs(tmp_path_factory):
+    return tmp_path_factory.mktemp("runs")
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _env(**extra):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    env["OMP_NUM_THREADS"] = "1"          # one thread each: fastest on a busy 2-core machine
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+def _train_cmd(stage, data, cfg, out, steps, *more):
+    return [sys.executable, "-m", "core", "train", "--stage", stage, "--config", cfg, "--data", data,
+            "--out", str(out), "--steps", str(steps), "--batch", "2", "--seed", "3",
+            "--device", "cpu", "--log-every", "0", *more]
+
+
+def _stage(stage, data, cfg_path, run, steps, batch=2, lr=None, **kw):
+    from core.config import load_config
+    cfg = load_config(cfg_path)
+    r = T.StageRun(stage, cfg, data, str(run), steps, batch, lr or T.default_lr(stage, cfg), 0,
+                   T.Dist("cpu"), ckpt_every=1000, log_every=1e9, **kw)
+    return r.execute()
+
+
+def _weights(path):
+    from safetensors.torch import load_file
+    return load_file(str(path))
+
+
+def test_tps_jacobian_is_the_derivative_of_the_warp():
+    g = torch.Generator().manual_seed(0)
+    tps = T.RandomTPS(3, "cpu", g, sigma_affine=0.2, sigma_tps=0.05, points_tps=5)
+    z = (torch.rand(3, 7, 2, generator=g, dtype=torch.float32) * 1.6 - 0.8).double()
+    tps.theta, tps.cp, tps.c = tps.theta.double(), tps.cp.double(), tps.c.double()
+    J = tps.jacobian(z)
+    num = torch.zeros_like(J)
+    eps = 1e-6
+    for j in range(2):
+        dz = torch.zeros_like(z)
+        dz[..., j] = eps
+        num[..., :, j] = (tps.warp(z + dz) - tps.warp(z - dz)) / (2 * eps)
+    assert torch.allclose(J, num, atol=1e-6)
+    # the identity transform leaves a frame unchanged
+    tps.theta = torch.eye(2, 3).expand(1, 2, 3)
+    tps.c = torch.zeros(1, 1, 25)
+    tps.cp = tps.cp.float()
+    img = torch.rand(1, 3, 8, 8, generator=g)
+    assert torch.allclose(tps.transform_frame(img), img, atol=1e-6)
+
+
+def test_every_stage_learns_a_tiny_overfit(data, run_dirs):
+    d, cfg = data
+    run = run_dirs / "learn"
+
+    def falls(h, n=4):
+        assert all(np.isfinite(h)), h
+        return np.mean(h[-n:]) < np.mean(h[:n])
+    h = _stage("motion", d, cfg, run, 16, batch=2, lr=1e-3)["history"]
+    assert falls(h), h
+    h = _stage("vq", d, cfg, run, 40, batch=8, lr=3e-3)["history"]
+    assert falls(h), h
+    assert os.path.exists(run / "motion_cache.npz")
+    h = _stage("gpt", d, cfg, run, 30, batch=8, lr=3e-3, refine_batch=2, refine_frames=16)["history"]
+    assert falls(h), h
+    for s in ("motion", "vq", "gpt"):
+        assert os.path.exists(run / f"{s}.safetensors")
+    from core.models.angie import load_model
+    m = load_model(str(run / "vq.safetensors"), stages_required=["vq"])
+    assert m.loaded_stages == ("vq",)
+
+
+def test_vgg19_perceptual_loss_from_a_local_file(data, tmp_path):
+    from safetensors.torch import save_file
+    d, cfg = data
+    torch.manual_seed(0)
+    vgg = T.VGG19Features()
+    path = str(tmp_path / "vgg19.safetensors")
+    save_file({f"features.{k}": v.contiguous() for k, v in vgg.features.state_dict().items()}, path)
+    loaded = T.VGG19Features.from_file(path)
+    x = torch.rand(1, 3, 32, 32)
+    assert [f.shape[1] for f in loaded(x)] == [64, 128, 256, 512, 512]
+    h = _stage("motion", d, cfg, tmp_path / "run", 1, batch=1, vgg19=path)["history"]
+    assert np.isfinite(h).all()
+    bad = str(tmp_path / "bad.safetensors")
+    save_file({"x": torch.zeros(1)}, bad)
+    from core.errors import AngieInputError
+    with pytest.raises(AngieInputError):
+        T.VGG19Features.from_file(bad)
+
+
+def test_resume_after_kill_9_equals_a_straight_run(data, run_dirs):
+    d, cfg = data
+    straight, killed = run_dirs / "straight", run_dirs / "killed"
+    r = subprocess.run(_train_cmd("motion", d, cfg, straight, 6, "--ckpt-every", "3"),
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    p = subprocess.Popen(_train_cmd("motion", d, cfg, killed, 6, "--ckpt-every", "3"),
+                         env=_env(ANGIE_TRAIN_PAUSE_AT=3), stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        t0 = time.time()
+        for line in p.stderr:
+            lines.append(line)
+            if "pausing in step 4" in line or time.time() - t0 > 240:
+                break
+        assert any("pausing in step 4" in x for x in lines), "".join(lines)
+        os.kill(p.pid, signal.SIGKILL)            # mid-step 4, after its backward pass
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == -signal.SIGKILL
+    assert not os.path.exists(killed / "motion.safetensors")
+    from safetensors import safe_open
+    with safe_open(str(killed / "motion" / "ckpt.safetensors"), "pt") as f:
+        assert f.metadata()["step"] == "3"
+    r = subprocess.run(_train_cmd("motion", d, cfg, killed, 6, "--ckpt-every", "3"),
+                       env=_env(), capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "resuming from" in r.stderr and "at step 3" in r.stderr
+    a, b = _weights(straight / "motion.safetensors"), _weights(killed / "motion.safetensors")
+    assert set(a) == set(b)
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5, rtol=0), k
+
+
+def test_ddp_two_gloo_ranks_end_identical(data, run_dirs):
+    """torchrun, 2 CPU processes, gloo: --all through every stage (VQ dead-code reset every
+    step), the ranks end each stage with identical weights and buffers."""
+    d, cfg = data
+    out = run_dirs / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "core", "train", "--all", "--config", cfg, "--data", d, "--out", str(out),
+           "--steps-motion", "2", "--steps-vq", "3", "--steps-gpt", "2", "--steps-fgd", "2",
+           "--batch", "1", "--batch-vq", "4", "--vq-reset-every", "1", "--refine-frames", "8",
+           "--device", "cpu", "--log-every", "0"]
+    r = subprocess.run(cmd, env=_env(ANGIE_TRAIN_RANK_DUMP=1), capture_output=True, text=True,
+                       timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "batch 1 x 2 rank(s)" in r.stderr
+    from core.config import load_config
+    from core.models.angie import Angie, load_model
+    torch.manual_seed(0)
+    init = Angie(load_config(cfg))
+    for stage in ("motion", "vq", "gpt"):
+        w0 = _weights(out / stage / "rank0.safetensors")
+        w1 = _weights(out / stage / "rank1.safetensors")
+        assert set(w0) == set(w1) and w0
+        for k in w0:
+            assert torch.equal(w0[k], w1[k]), (stage, k)
+        final = _weights(out / f"{stage}.safetensors")
+        for k in w0:
+            assert torch.equal(final[k], w0[k]), (stage, k)
+        ref = init.stage_state([stage])
+        assert any(not torch.equal(ref[k], w0[k]) for k in w0 if ref[k].is_floating_point()), stage
+    load_model(str(out / "model.safetensors"))
+
+
+def test_all_assembles_a_loadable_model(data, run_dirs):
+    from core.models.angie import ALL_STAGES, load_model
+    d, cfg = data
+    out = run_dirs / "all"
+    rc = T.main(["--all", "--config", cfg, "--data", d, "--out", str(out), "--seed", "1",
+                 "--steps-motion", "2", "--steps-vq", "3", "--steps-gpt", "2", "--steps-fgd", "3",
+                 "--batch", "2", "--refine-batch", "1", "--refine-frames", "8", "--log-every", "0",
+                 "--device", "cpu"])
+    assert rc == 0
+    m = load_model(str(out / "model.safetensors"), stages_required=list(ALL_STAGES))
+    assert set(m.loaded_stages) >= set(ALL_STAGES)
+    if T.fgd_available():
+        assert os.path.exists(out / "fgd.safetensors")
+        from core.models.angie import STAGES
+        if "fgd" in STAGES:                  # the motion autoencoder travels with the model
+            assert "fgd" in m.loaded_stages
+            full = load_model(str(out / "model.safetensors"), stages_required=["fgd"])
+            assert full.fgd_ae.scale.abs().sum() > 0
+    # stages already trained are skipped on a second --all
+    t0 = time.time()
+    assert T.main(["--all", "--config", cfg, "--data", d, "--out", str(out), "--seed", "1",
+                   "--steps-motion", "2", "--steps-vq", "3", "--steps-gpt", "2", "--steps-fgd", "3",
+                   "--batch", "2", "--refine-batch", "1", "--refine-frames", "8", "--log-every", "0",
+                   "--device", "cpu"]) == 0
+    assert time.time() - t0 < 30
+
+
+def test_refinement_target_matches_inference_pattern():
+    """GT = pattern + residual, with the pattern computed exactly as pipeline.predict_motion
+    does from codes (VQ decode + cumulative sum from the first frame)."""
+    from core.config import tiny
+    from core.models.angie import Angie
+    from core.pipeline import GenerateOptions, predict_motion
+    cfg = tiny()
+    torch.manual_seed(0)
+    model = Angie(cfg).eval()
+    g = torch.Generator().manual_seed(1)
+    K, n = cfg.num_regions, cfg.clip_frames
+    mu = torch.cumsum(torch.randn(2, n, K, 2, generator=g) * 0.01, 1)
+    Lp = 0.2 + torch.cumsum(torch.randn(2, n, K, 3, generator=g) * 0.002, 1)
+    codes_mu, codes_L, res = T.refine_target(model.vq, mu, Lp)
+    assert codes_mu.shape == (2, n // 8) and res.shape == (2, n, K, 5)
+    onset = np.zeros((n // 8, cfg.audio.onset_dim), np.float32)
+    mfcc = np.zeros((n, 28, 12), np.float32)
+    m = predict_motion(model, mfcc, onset, mu[0, 0], Lp[0, 0], GenerateOptions(refine=False),
+                       codes=(codes_mu[:1], codes_L[:1]))
+    torch.testing.assert_close(m.mu + res[0, ..., :2], mu[0], atol=1e-5, rtol=0)
+    from core.regions import positive_L      # inference constrains the pattern's L
+    torch.testing.assert_close(m.Lp, positive_L(Lp[0] - res[0, ..., 2:]), atol=1e-5, rtol=0)
+
+
+def test_trajectory_l1_measures_drift_of_decoded_deltas():
+    d = torch.zeros(1, 2, 9)
+    d[..., 1:] = 0.01                              # steady motion: the trajectory grows
+    assert T.trajectory_l1(d, d) == 0
+    # a constant per-frame bias of 0.001 is small per frame but drifts along the clip
+    drift = T.trajectory_l1(d + 0.001, d)
+    assert abs(float(drift) - 0.001 * 4.5) < 1e-7          # mean of 0.001 * (1..8)
+    assert drift > (d + 0.001 - d).abs().mean()
+    # frame 0's delta is ignored, as regions.from_deltas ignores it
+    e = d.clone()
+    e[..., 0] = 5.0
+    assert T.trajectory_l1(e, d) == 0

@@ -1,0 +1,151 @@
+"""`make sample-model`: retrain the shipped sample model from scratch, fixed seeds.
+
+    python tools/make_sample_model.py [--work out/sample-model] [--minutes 6] [--threads 1]
+
+1. `python -m core synth`: 2 speakers x --minutes minutes in 20 s clips, 64 px, seed 0;
+2. `python -m core prepare --config tiny` (split seed 0: 10 % of the clips, spread over
+   both speakers, are held out as the test split);
+3. `python -m core train --all --config tiny` with the step counts below (chosen so the
+   whole run takes about 30-40 minutes on a 2-core CPU), seed 0, motion lr 1e-3 and the
+   VQ trajectory term (see LR, VQ_TRAJ_WEIGHT);
+4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
+   to samples/models/angie-tiny.safetensors (<= 25 MB);
+5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
+   held-out clip) and samples/speaker.png (that clip's first frame at model resolution).
+
+Prints the time every step took and writes WORK/timings.json.  Steps whose outputs are
+there are redone only with --fresh (training resumes from its checkpoints anyway).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+STEPS = {"motion": 1000, "vq": 1500, "gpt": 500, "fgd": 600}
+BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
+# Deviations from the trainer's defaults, for a model that gets ~1000 motion steps:
+# motion lr 1e-3 (MRAA's 2e-4 leaves the regions large blobs after 1000 steps), and the
+# VQ's extra trajectory L1 (with the paper's loss alone the decoded deltas of this data
+# drift: their cumulative sum is 3.5x further from the GT than a still pose).
+LR = {"motion": 1e-3}
+VQ_TRAJ_WEIGHT = 1.0
+REFINE = {"batch": 4, "frames": 32}
+SEED = 0
+MAX_MB = 25.0
+
+
+def run(cmd, env=None):
+    print("+ " + " ".join(cmd), file=sys.stderr, flush=True)
+    r = subprocess.run(cmd, cwd=ROOT, env=env)
+    if r.returncode:
+        raise SystemExit(f"make_sample_model: step failed (exit {r.returncode}): {' '.join(cmd)}")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--work", default=os.path.join(ROOT, "out", "sample-model"))
+    p.add_argument("--minutes", type=float, default=6.0, help="synthetic minutes per speaker")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads of the trainer (1 is fastest on a busy 2-core machine)")
+    p.add_argument("--demo-seconds", type=float, default=10.0)
+    p.add_argument("--fresh", action="store_true", help="delete WORK first")
+    for s in STEPS:
+        p.add_argument(f"--steps-{s}", type=int, default=STEPS[s])
+    p.add_argument("--device", default="auto")
+    p.add_argument("--ship-dir", default=os.path.join(ROOT, "samples"),
+                   help="where models/angie-tiny.safetensors, speech.wav, speaker.png go "
+                        "(default samples/)")
+    a = p.parse_args(argv)
+    py = sys.executable
+    work = os.path.abspath(a.work)
+    if a.fresh and os.path.isdir(work):
+        shutil.rmtree(work)
+    os.makedirs(work, exist_ok=True)
+    synth, data, runs = (os.path.join(work, n) for n in ("synth", "data", "run"))
+    env = dict(os.environ, OMP_NUM_THREADS=str(a.threads), PYTHONPATH=ROOT)
+    times = {}
+    t_all = time.monotonic()
+
+    def step(name, fn):
+        t0 = time.monotonic()
+        fn()
+        times[name] = round(time.monotonic() - t0, 1)
+        print(f"make_sample_model: {name} took {times[name]:.0f} s "
+              f"({times[name] / 60:.1f} min)", file=sys.stderr, flush=True)
+
+    if not os.path.exists(os.path.join(synth, "manifest.json")):
+        step("synth", lambda: run([py, "-m", "core", "synth", "--out", synth, "--speakers", "2",
+                                   "--minutes", str(a.minutes), "--seed", str(SEED), "--size", "64",
+                                   "--clip-seconds", "20"], env))
+    step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
+                                 "--config", "tiny", "--seed", str(SEED)], env))
+    train = [py, "-m", "core", "train", "--all", "--config", "tiny", "--data", data, "--out", runs,
+             "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
+             "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
+             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
+    for s, lr in LR.items():
+        train += [f"--lr-{s}", str(lr)]
+    for s in STEPS:
+        train += [f"--steps-{s}", str(getattr(a, f"steps_{s}")), f"--batch-{s}", str(BATCH[s])]
+    step("train", lambda: run(train, env))
+
+    # --- ship it -----------------------------------------------------------------------
+    def ship():
+        import numpy as np
+        import soundfile as sf
+        ship = os.path.abspath(a.ship_dir)
+        models = os.path.join(ship, "models")
+        os.makedirs(models, exist_ok=True)
+        dst = os.path.join(models, "angie-tiny.safetensors")
+        shutil.copyfile(os.path.join(runs, "model.safetensors"), dst + ".tmp")
+        os.replace(dst + ".tmp", dst)
+        mb = os.path.getsize(dst) / 1e6
+        if mb > MAX_MB:
+            raise SystemExit(f"make_sample_model: {dst} is {mb:.1f} MB, over {MAX_MB} MB")
+        from core.checkpoint import read_header
+        stages = read_header(dst)[0].get("stages", "").split(",")
+        fgd = os.path.join(runs, "fgd.safetensors")
+        if "fgd" not in stages and os.path.exists(fgd):      # older models.angie: ship it beside
+            shutil.copyfile(fgd, os.path.join(models, "angie-tiny.fgd.safetensors"))
+        with open(os.path.join(data, "index.json")) as f:
+            idx = json.load(f)
+        test = [v for v in idx["videos"] if v["split"] == "test"]
+        v = test[0]
+        vdir = os.path.join(data, "videos", v["id"])
+        wave, sr = sf.read(os.path.join(vdir, "audio.wav"), dtype="float32")
+        wave = wave[:int(a.demo_seconds * sr)]
+        sf.write(os.path.join(ship, "speech.wav"), wave, sr, subtype="PCM_16")
+        frame = np.load(os.path.join(vdir, "frames.npy"), mmap_mode="r")[0]
+        import OpenImageIO as oiio
+        path = os.path.join(ship, "speaker.png")
+        out = oiio.ImageOutput.create(path)
+        out.open(path, oiio.ImageSpec(frame.shape[1], frame.shape[0], 3, oiio.UINT8))
+        out.write_image(np.ascontiguousarray(frame))
+        out.close()
+        info = {"model": os.path.relpath(dst, ROOT), "model_mb": round(mb, 2), "stages": stages,
+                "speech": os.path.join(ship, "speech.wav"), "speaker": path,
+                "held_out_clip": v["id"], "speech_seconds": round(len(wave) / sr, 2)}
+        print(f"make_sample_model: shipped {json.dumps(info)}", file=sys.stderr, flush=True)
+        times["ship_info"] = info
+    step("ship", ship)
+    times["total"] = round(time.monotonic() - t_all, 1)
+    times["settings"] = {"minutes_per_speaker": a.minutes, "steps": {s: getattr(a, f"steps_{s}") for s in STEPS},
+                         "batch": BATCH, "lr": LR, "vq_traj_weight": VQ_TRAJ_WEIGHT,
+                         "refine": REFINE, "threads": a.threads, "seed": SEED}
+    with open(os.path.join(work, "timings.json"), "w") as f:
+        json.dump(times, f, indent=1)
+    for k, v in times.items():
+        if isinstance(v, (int, float)):
+            print(f"make_sample_model: {k:8s} {v:7.0f} s ({v / 60:.1f} min)", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
