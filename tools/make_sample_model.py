@@ -6,8 +6,8 @@
 2. `python -m core prepare --config tiny` (split seed 0: 10 % of the clips, spread over
    both speakers, are held out as the test split);
 3. `python -m core train --all --config tiny` with the step counts below (chosen so the
-   whole run takes about 30-40 minutes on a 2-core CPU), seed 0, motion lr 1e-3 and the
-   VQ trajectory term (see LR, VQ_TRAJ_WEIGHT);
+   whole run takes about 30-40 minutes on a 2-core CPU), seed 0, the trainer's default
+   learning rates and the paper's VQ loss (see LR, VQ_TRAJ_WEIGHT);
 4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
    to samples/models/angie-tiny.safetensors (<= 25 MB);
 5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
@@ -30,12 +30,12 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 STEPS = {"motion": 1000, "vq": 1500, "gpt": 500, "fgd": 600}
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
-# Deviations from the trainer's defaults, for a model that gets ~1000 motion steps:
-# motion lr 1e-3 (MRAA's 2e-4 leaves the regions large blobs after 1000 steps), and the
-# VQ's extra trajectory L1 (with the paper's loss alone the decoded deltas of this data
-# drift: their cumulative sum is 3.5x further from the GT than a still pose).
-LR = {"motion": 1e-3}
-VQ_TRAJ_WEIGHT = 1.0
+# The shipped model uses the trainer's defaults (MRAA's motion lr 2e-4, the paper's VQ
+# loss).  Knobs tried but not shipped (a run was not finished): motion lr 1e-3 (tighter
+# regions after 150 steps) and --vq-traj-weight 1 (an L1 on the integrated trajectory
+# against the drift of the decoded deltas).
+LR: dict = {}
+VQ_TRAJ_WEIGHT = 0.0
 REFINE = {"batch": 4, "frames": 32}
 SEED = 0
 MAX_MB = 25.0
