@@ -8,7 +8,8 @@ Loading
 FLAC, OGG, MP3 through libsndfile; anything else, e.g. M4A/AAC or Opus, through PyAV)
 to float32 mono at 16 kHz: channels are averaged, the rate is converted with soxr
 (`soxr_hq`).  Every unusable input raises `AngieInputError` with one line naming the
-file and what to do.  Non-finite samples (NaN/inf in a float WAV) are replaced by 0.
+file and what to do.  Non-finite samples (NaN/inf in a float WAV) are replaced by 0 and
+samples beyond +-1000 (60 dB over full scale, only float files can hold them) are clipped.
 
 Video frames
 ------------
@@ -91,6 +92,7 @@ __all__ = [
 ]
 
 _EPS = 1e-8
+_MAX_AMPLITUDE = 1000.0        # float samples are clipped here (60 dB over full scale)
 _SILENCE_PEAK = 1e-5          # below one 16-bit quantisation step: digital silence
 _AMIN = 1e-10                  # power floor before the log (librosa's amin)
 _TEMPO_MIN_BPM = 40.0
@@ -150,8 +152,14 @@ def _decode_soundfile(path: str):
     return data, int(rate)
 
 
-def _decode_av(path: str):
-    """(mono samples (n,) float32, rate) through PyAV/FFmpeg; raises AngieInputError."""
+def _decode_av(path: str, max_seconds: Optional[float] = None, too_long=None):
+    """(mono samples (n,) float32, rate) through PyAV/FFmpeg; raises AngieInputError.
+
+    Frames are converted to packed float ("flt", one plane): PyAV's planar frames of
+    more than 8 channels expose a plane too many and `to_ndarray` reads out of bounds
+    (a segfault).  Decoding stops with `too_long(seconds)` as soon as more than
+    `max_seconds` have been decoded, so a file whose header hides its length is never
+    decoded whole into memory."""
     try:
         import av
     except ImportError:  # pragma: no cover - av is a dependency
@@ -168,16 +176,28 @@ def _decode_av(path: str):
         if not container.streams.audio:
             raise _bad(path, "has no audio stream", "choose a file that contains sound")
         stream = container.streams.audio[0]
-        resampler = av.AudioResampler(format="fltp")     # keep layout and rate
+        if stream.codec_context is None:       # FFmpeg has no decoder: PyAV would segfault
+            raise _bad(path, "uses an audio codec that cannot be decoded", _FIX_FORMAT)
+        resampler = av.AudioResampler(format="flt")      # packed; keep layout and rate
+        n_done = 0
+
+        def add(f) -> None:
+            nonlocal rate, n_done
+            rate = rate or f.sample_rate
+            ch = max(1, len(f.layout.channels))
+            a = np.asarray(f.to_ndarray(), np.float32).reshape(-1)
+            a = a[:(a.size // ch) * ch].reshape(-1, ch)
+            chunks.append(a.mean(axis=1, dtype=np.float32) if ch > 1 else a[:, 0].copy())
+            n_done += a.shape[0]
+            if max_seconds is not None and rate and n_done / rate > max_seconds:
+                raise too_long(n_done / rate)
+
         try:
             for frame in container.decode(stream):
                 for f in resampler.resample(frame):
-                    a = f.to_ndarray()
-                    rate = rate or f.sample_rate
-                    chunks.append(np.asarray(a, np.float32).reshape(a.shape[0], -1).mean(0))
+                    add(f)
             for f in resampler.resample(None):
-                a = f.to_ndarray()
-                chunks.append(np.asarray(a, np.float32).reshape(a.shape[0], -1).mean(0))
+                add(f)
         except AngieInputError:
             raise
         except Exception:
@@ -221,10 +241,11 @@ def load_audio(path, sr: int = 16000, max_seconds: Optional[float] = None) -> np
     got = _decode_soundfile(path)
     if got is not None:
         data, rate = got
-        wave = data.mean(axis=1, dtype=np.float64).astype(np.float32) if data.shape[1] > 1 \
-            else data[:, 0]
+        with np.errstate(invalid="ignore", over="ignore"):      # inf - inf: NaN, zeroed below
+            wave = data.mean(axis=1, dtype=np.float64).astype(np.float32) if data.shape[1] > 1 \
+                else data[:, 0]
     else:
-        wave, rate = _decode_av(path)
+        wave, rate = _decode_av(path, max_seconds, too_long)
 
     if wave.size == 0:
         raise _bad(path, "contains no samples", "choose an audio file that contains sound")
@@ -234,6 +255,8 @@ def load_audio(path, sr: int = 16000, max_seconds: Optional[float] = None) -> np
         raise too_long(wave.size / rate)
     wave = np.nan_to_num(np.ascontiguousarray(wave, np.float32), nan=0.0, posinf=0.0,
                          neginf=0.0)
+    # float files may hold any finite value; 1e38 would overflow the resampler to inf/NaN
+    np.clip(wave, -_MAX_AMPLITUDE, _MAX_AMPLITUDE, out=wave)
     if rate != sr:
         import librosa
         wave = librosa.resample(wave, orig_sr=rate, target_sr=sr, res_type="soxr_hq")

@@ -32,10 +32,17 @@ RESERVED_KEYS = ("format", "format_version", "config", "stages")
 _FIX = "use a model trained by this add-on"
 
 
+def _show(value, limit: int = 100) -> str:
+    """A name or value from the file, for a message: one line (control characters
+    escaped), at most `limit` characters."""
+    text = json.dumps(value if isinstance(value, str) else repr(value))[1:-1]
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _pickle_refusal(path: str) -> AngieInputError:
     return AngieInputError(
         f"model file '{path}' is a pickle file; pickles can run code when loaded and are "
-        "never opened; convert it to safetensors (python -m core convert is not provided) "
+        "never opened; save its weights as .safetensors with the program that made it, "
         f"or {_FIX}")
 
 
@@ -92,7 +99,7 @@ def read_header(path) -> tuple[dict, dict]:
         raise AngieInputError(not_st)
     try:
         header = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):   # [[[[... nests too deep
         raise AngieInputError(f"model file '{path}' is not a safetensors model file (its "
                               f"header is not JSON); {_FIX}") from None
     if not isinstance(header, dict):
@@ -107,13 +114,13 @@ def read_header(path) -> tuple[dict, dict]:
     entries: dict[str, tuple[str, tuple, int]] = {}
     spans = []
     for name, e in header.items():
-        bad = f"model file '{path}' has a malformed entry for tensor '{name}'; {_FIX}"
+        bad = f"model file '{path}' has a malformed entry for tensor '{_show(name)}'; {_FIX}"
         if not isinstance(e, dict):
             raise AngieInputError(bad)
         dtype, shape, offs = e.get("dtype"), e.get("shape"), e.get("data_offsets")
-        if dtype not in DTYPE_SIZES:
-            raise AngieInputError(f"model file '{path}' stores tensor '{name}' as "
-                                  f"unsupported dtype {dtype!r}; {_FIX}")
+        if not isinstance(dtype, str) or dtype not in DTYPE_SIZES:    # [..] is unhashable
+            raise AngieInputError(f"model file '{path}' stores tensor '{_show(name)}' as "
+                                  f"unsupported dtype '{_show(dtype)}'; {_FIX}")
         if (not isinstance(shape, list) or len(shape) > 16
                 or not all(type(d) is int and d >= 0 for d in shape)):
             raise AngieInputError(bad)
@@ -128,11 +135,11 @@ def read_header(path) -> tuple[dict, dict]:
         if begin < 0 or end < begin:
             raise AngieInputError(bad)
         if end > data_len:
-            raise AngieInputError(f"model file '{path}' is truncated (tensor '{name}' ends at "
+            raise AngieInputError(f"model file '{path}' is truncated (tensor '{_show(name)}' ends at "
                                   f"byte {end} of {data_len} data bytes); copy or download "
                                   "it again")
         if end - begin != nbytes:
-            raise AngieInputError(f"model file '{path}' is damaged: tensor '{name}' has shape "
+            raise AngieInputError(f"model file '{path}' is damaged: tensor '{_show(name)}' has shape "
                                   f"{tuple(shape)} ({nbytes} bytes) but {end - begin} bytes of "
                                   f"data; {_FIX}")
         entries[name] = (dtype, tuple(shape), nbytes)
@@ -141,11 +148,11 @@ def read_header(path) -> tuple[dict, dict]:
     pos = 0
     for begin, end, name in sorted(spans):
         if begin < pos:
-            raise AngieInputError(f"model file '{path}' is damaged: tensor '{name}' overlaps "
+            raise AngieInputError(f"model file '{path}' is damaged: tensor '{_show(name)}' overlaps "
                                   f"another tensor's data; {_FIX}")
         if begin > pos:
             raise AngieInputError(f"model file '{path}' is damaged: a gap in the data before "
-                                  f"tensor '{name}'; {_FIX}")
+                                  f"tensor '{_show(name)}'; {_FIX}")
         pos = end
     if pos != data_len:
         raise AngieInputError(f"model file '{path}' is damaged: {data_len - pos} bytes after "
@@ -221,14 +228,14 @@ def check_metadata(path: str, meta: dict, stages_required=None) -> tuple[ModelCo
     """Format, version, config and stages from the metadata -> (cfg, stages)."""
     fmt = meta.get("format")
     if fmt != FORMAT:
-        what = f"format '{fmt}'" if fmt else "no format tag"
+        what = f"format '{_show(fmt)}'" if fmt else "no format tag"
         raise AngieInputError(f"model file '{path}' is a safetensors file but not an ANGIE "
                               f"model ({what}); {_FIX}")
     ver = meta.get("format_version", "")
     try:
         v = int(ver)
     except ValueError:
-        raise AngieInputError(f"model file '{path}' has an unknown format version {ver!r}; "
+        raise AngieInputError(f"model file '{path}' has an unknown format version '{_show(ver)}'; "
                               f"{_FIX}") from None
     if v > FORMAT_VERSION:
         raise AngieInputError(f"model file '{path}' was written by a newer version of the "
@@ -239,14 +246,15 @@ def check_metadata(path: str, meta: dict, stages_required=None) -> tuple[ModelCo
     try:
         cfg = ModelConfig.from_json(meta.get("config", ""))
     except AngieInputError as e:
-        raise AngieInputError(f"model file '{path}': {e}") from None
-    except (ValueError, TypeError, AttributeError) as e:
+        raise AngieInputError(f"model file '{path}': {_show(str(e), 200)}") from None
+    except (ValueError, TypeError, AttributeError, ZeroDivisionError, KeyError, OverflowError,
+            RecursionError) as e:
         raise AngieInputError(f"model file '{path}' has an unreadable config "
                               f"({type(e).__name__}); {_FIX}") from None
     stages = [s for s in meta.get("stages", "").split(",") if s]
     missing = [s for s in (stages_required or []) if s not in stages]
     if missing:
-        have = ", ".join(stages) or "none"
+        have = _show(", ".join(stages), 120) or "none"
         raise AngieInputError(f"model file '{path}' lacks the trained stage(s) "
                               f"{', '.join(missing)} (it has: {have}); train those stages "
                               "or choose a complete model")
@@ -259,13 +267,13 @@ def check_expected(path: str, entries: dict, expected: dict) -> None:
     for name, shape in expected.items():
         shape = tuple(int(d) for d in shape)
         if name not in entries:
-            problems.append(f"it has no tensor '{name}' {_shape(shape)} that the config expects")
+            problems.append(f"it has no tensor '{_show(name)}' {_shape(shape)} that the config expects")
         elif entries[name][1] != shape:
-            problems.append(f"{name} is {_shape(entries[name][1])} but the config expects "
+            problems.append(f"{_show(name)} is {_shape(entries[name][1])} but the config expects "
                             f"{_shape(shape)}")
     for name in entries:
         if name not in expected:
-            problems.append(f"it has a tensor '{name}' {_shape(entries[name][1])} that the "
+            problems.append(f"it has a tensor '{_show(name)}' {_shape(entries[name][1])} that the "
                             "config does not have")
     if problems:
         more = f" (and {len(problems) - 1} more differences)" if len(problems) > 1 else ""

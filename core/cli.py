@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import sys
 import traceback
 
@@ -47,6 +48,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"angie: unknown command '{name}'\n\n{usage()}", file=sys.stderr)
         return 2
     as_json = _json_mode(rest)
+    if name in ("infer", "bench"):
+        # before torch (and its OpenMP) is loaded: idle OpenMP threads sleep instead of
+        # spinning, so a machine busy with other work (Blender, another job) does not make
+        # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         module = importlib.import_module(COMMANDS[name][0])
         return int(module.main(rest) or 0)

@@ -167,13 +167,24 @@ class ModelConfig:
         return cls.from_dict(json.loads(s))
 
     def validate(self) -> None:
-        if self.clip_frames % self.vq.downsample:
+        # a model file's config drives work done before its tensors are checked (the audio
+        # features run while the model loads): keep the audio numbers in a sane range
+        a = self.audio
+        if not 8000 <= a.sample_rate <= 96000:
+            raise AngieInputError(f"audio.sample_rate {a.sample_rate} is outside 8000..96000 Hz")
+        for name in ("fps", "n_cepstra", "n_filters", "n_fft", "mfcc_window", "onset_hop",
+                     "tempogram_win", "onset_lag", "n_chroma", "n_tempo_bins"):
+            if not 1 <= getattr(a, name) <= 65536:
+                raise AngieInputError(f"audio.{name} {getattr(a, name)} is outside 1..65536")
+        if not (0 < a.mfcc_win_ms <= 1000 and 0 < a.mfcc_step_ms <= 1000):
+            raise AngieInputError("audio.mfcc_win_ms and mfcc_step_ms must be in (0, 1000]")
+        if self.vq.downsample < 1 or self.clip_frames % self.vq.downsample:
             raise AngieInputError(f"clip_frames {self.clip_frames} must be a multiple of "
                                   f"the VQ downsampling {self.vq.downsample}")
-        if self.gpt.n_embd % self.gpt.n_head:
-            raise AngieInputError("gpt.n_embd must be divisible by gpt.n_head")
-        if self.image_size % 4:
-            raise AngieInputError("image_size must be a multiple of 4")
+        if self.gpt.n_head < 1 or self.gpt.n_embd % self.gpt.n_head:
+            raise AngieInputError("gpt.n_embd must be divisible by gpt.n_head (at least 1)")
+        if self.image_size < 4 or self.image_size % 4:
+            raise AngieInputError("image_size must be a positive multiple of 4")
 
 
 def paper() -> ModelConfig:

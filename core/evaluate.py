@@ -20,8 +20,10 @@ GT                      the real motion.  FGD is 0 by definition (the paper's 0.
                         of the sorted list) is reported beside it as
                         "gt_fgd_halves" for scale.
 ANGIE                   `pipeline.predict_motion`: GPT top-1 codes from the rest code,
-                        VQ decoder, cumulative sum from the reference, + refinement.
+                        VQ decoder, cumulative sum from the reference with the drift
+                        anchor (GenerateOptions.anchor_s, 1 s), + refinement.
 ANGIE w/o refinement    the same codes, refinement off (GenerateOptions.refine=False).
+ANGIE w/o drift anchor  the same codes, the paper's plain cumulative sum (anchor_s=0).
 ANGIE w/o quantization  a continuous regression of the same motion (the paper's
                         ablation): `ContinuousRegressor`, per frame onset features and
                         the mean and standard deviation over the MFCC window ->
@@ -78,7 +80,7 @@ from . import metrics as Mx
 from .errors import AngieInputError
 
 ROWS = ("GT", "ANGIE", "ANGIE w/o refinement", "ANGIE w/o quantization", "random codes",
-        "mismatched audio")
+        "mismatched audio", "ANGIE w/o drift anchor")
 NOQUANT_STEPS = 600
 NOQUANT_BATCH = 16
 NOQUANT_LR = 1e-3
@@ -346,6 +348,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     # --- generated motion -------------------------------------------------------------
     opts = GenerateOptions(seed=seed, refine=True, device=str(dev))
     opts_noref = GenerateOptions(seed=seed, refine=False, device=str(dev))
+    opts_noanchor = GenerateOptions(seed=seed, refine=True, anchor_s=0.0, device=str(dev))
     rows_motion: dict[str, list] = {r: [] for r in ROWS if r != "GT"}
     perm = derangement(ds.clips, T, np.random.default_rng(seed + 7))
     rest_mu, rest_L = model.vq.rest_codes(T)
@@ -364,6 +367,8 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
         codes = (m.codes_mu[None], m.codes_L[None])
         rows_motion["ANGIE w/o refinement"].append(
             as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noref, codes=codes)))
+        rows_motion["ANGIE w/o drift anchor"].append(   # the paper's plain cumulative sum
+            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noanchor, codes=codes)))
         n_codes = m.codes_mu.shape[0]
         rc_mu = torch.randint(0, M_mu, (1, n_codes), generator=gen)
         rc_L = torch.randint(0, M_L, (1, n_codes), generator=gen)

@@ -177,13 +177,25 @@ def to_deltas(mu: torch.Tensor, Lp: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 def from_deltas(d_mu: torch.Tensor, d_L: torch.Tensor, mu0: torch.Tensor,
-                Lp0: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                Lp0: torch.Tensor, decay: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Inverse of `to_deltas`: x[:, 0] = x0 exactly, x[:, j] = x0 + sum_{1<=i<=j} d[:, i].
     d[:, 0] is ignored (it is 0 by construction).  mu0 (B, K, 2), Lp0 (B, K, 3).
-    The L returned is not constrained: `L_to_cov` applies `positive_L`."""
+    The L returned is not constrained: `L_to_cov` applies `positive_L`.
+
+    decay < 1 is the drift anchor of long generations (not in the paper): the offset
+    from x0 follows y_j = decay * y_{j-1} + d_j, so errors of decoded deltas fade with a
+    time constant of -1 / ln(decay) frames instead of accumulating.  decay = 1 is the
+    paper's cumulative sum."""
     def integrate(d, x0):
         steps = torch.cat([torch.zeros_like(d[:, :1]), d[:, 1:]], dim=1)
-        return x0.unsqueeze(1) + torch.cumsum(steps, dim=1)
+        if decay >= 1.0:
+            return x0.unsqueeze(1) + torch.cumsum(steps, dim=1)
+        y = torch.zeros_like(steps[:, 0])
+        out = []
+        for j in range(steps.shape[1]):
+            y = decay * y + steps[:, j]
+            out.append(y)
+        return x0.unsqueeze(1) + torch.stack(out, dim=1)
     return integrate(d_mu, mu0), integrate(d_L, Lp0)
 
 

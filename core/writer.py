@@ -169,6 +169,9 @@ class SequenceWriter:
             spec = oiio.ImageSpec(w, h, c, "half")
             spec.attribute("compression", "zip")
             spec.attribute("oiio:ColorSpace", "lin_rec709")
+            # OpenImageIO stamps EXR headers with the current time unless DateTime is
+            # set; empty leaves it out, so the same frame gives the same bytes
+            spec.attribute("DateTime", "")
         spec.channelnames = ("R", "G", "B", "A")[:c]
         spec.alpha_channel = 3 if c == 4 else -1
         out = oiio.ImageOutput.create(self.fmt)

@@ -71,13 +71,18 @@ class FlowPredictor(nn.Module):
 
     def forward_prepared(self, prep: dict, driving_regions: dict) -> dict:
         """-> dict(flow (B, h, w, 2), mask (B, K + 1, h, w), occlusion (B, 1, h, w))."""
+        return self.forward_motions(prep, driving_regions, self.sparse_motions(prep, driving_regions))
+
+    def forward_motions(self, prep: dict, driving_regions: dict, motions: torch.Tensor) -> dict:
+        """`forward_prepared` with the sparse motions (B, K + 1, h, w, 2) given (the
+        renderer computes them frame by frame: their small per-region tensors go through
+        vectorised transcendental functions whose last bits depend on the batch)."""
         mu_d, cov_d = driving_regions["mu"], driving_regions["cov"]
         b, k = mu_d.shape[:2]
         src = _expand(prep["image"], b)
         c, h, w = src.shape[1:]
         heat = R.gaussian_heatmap(mu_d, cov_d, h, w) - _expand(prep["gaussian"], b)
         heat = torch.cat([torch.zeros_like(heat[:, :1]), heat], dim=1)            # (B, K+1, h, w)
-        motions = self.sparse_motions(prep, driving_regions)                        # (B, K+1, h, w, 2)
         rep = src.unsqueeze(1).expand(b, k + 1, c, h, w).reshape(b * (k + 1), c, h, w)
         deformed = F.grid_sample(rep, motions.reshape(b * (k + 1), h, w, 2), mode="bilinear",
                                  padding_mode="zeros", align_corners=R.ALIGN_CORNERS)

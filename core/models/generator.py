@@ -68,13 +68,28 @@ class Generator(nn.Module):
                     occs[size] = o
             return flows[size], occs.get(size)
 
+        # the deepest feature is warped twice (before the bottleneck, and as the skip of
+        # the first up block) with the same flow: at inference the first result is reused,
+        # and the blends work in place on the fresh warps (the same values either way)
+        reuse = self.skips and not torch.is_grad_enabled()
+        warped_deep = []
+
         def apply(skip, previous):
             f, o = at(tuple(skip.shape[2:]))
-            warped = R.warp(skip, f)
+            shared = False
+            if warped_deep and skip is encoded[-1]:
+                warped = warped_deep.pop()
+            else:
+                warped = R.warp(skip, f)
+                if reuse and skip is encoded[-1] and previous is None:
+                    warped_deep.append(warped)
+                    shared = True
             if o is None:
                 return warped
             if previous is None:
                 return warped * o
+            if reuse and not shared:          # inference: the same blend, in place
+                return warped.mul_(o).add_(previous * (1.0 - o))
             return warped * o + previous * (1.0 - o)
 
         out = apply(encoded[-1], None)

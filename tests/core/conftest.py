@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("OMP_NUM_THREADS", "2")
+# idle OpenMP threads sleep instead of spinning (as the worker does, see core/cli.py): on a
+# machine busy with other work, spinning threads make torch several times slower
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def write_wav(path, signal, sr=16000):

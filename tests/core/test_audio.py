@@ -213,10 +213,7 @@ def test_load_formats(tmp_path, name, sr, ch, fmt, subtype):
 
 def test_load_mp3(tmp_path):
     p = tmp_path / "a.mp3"
-    try:
-        sf.write(str(p), _tone(44100, 1.5), 44100, format="MP3")
-    except Exception:
-        pytest.skip("libsndfile here cannot write MP3")
+    sf.write(str(p), _tone(44100, 1.5), 44100, format="MP3")   # libsndfile >= 1.1 writes MP3
     y = A.load_audio(p)
     assert y.dtype == np.float32 and abs(len(y) / SR - 1.5) < 0.1
 

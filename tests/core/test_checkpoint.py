@@ -123,7 +123,7 @@ def test_pickles_are_never_opened(pickle_files, no_unpickling, no_allocation):
     tmp_path = pickle_files
     for name in ("model.pt", "disguised.safetensors", "plain.safetensors", "ok_name.ckpt"):
         msg = refused(tmp_path / name, "is a pickle file; pickles can run code when loaded "
-                                       "and are never opened; convert it to safetensors")
+                                       "and are never opened; save its weights as .safetensors")
         assert "use a model trained by this add-on" in msg
         with pytest.raises(AngieInputError, match="pickle"):
             read_header(tmp_path / name)

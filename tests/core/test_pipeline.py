@@ -1,18 +1,26 @@
-"""End to end: a randomly initialised tiny model from a real audio file to written frames."""
+"""End to end: a randomly initialised tiny model from a real audio file to written frames.
+
+Full jobs are few (each costs seconds on a busy 2-core machine): the module's 25 fps job
+with overlay, its rerun with another batch size, one fractional-rate EXR job with a
+forced frame count, and the two command-line runs.  Frame counts at other rates are
+checked on the counting function the job uses."""
+import errno
 import hashlib
 import json
 import os
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import OpenImageIO as oiio
 import pytest
 import torch
 
-from core.pipeline import (GenerateOptions, Motion, audio_frames_needed, parse_fps,
-                           resample_motion, run_job)
-from core.errors import AngieInputError
+from core.audio import audio_duration, load_audio
+from core.errors import AngieCancelled, AngieInputError
+from core.pipeline import (FrameRenderer, GenerateOptions, Motion, audio_frames_needed, output_frames,
+                           parse_fps, refine_residuals, resample_motion, run_job)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -49,27 +57,99 @@ def test_end_to_end_writes_frames_overlay_regions(job):
     assert not [n for n in os.listdir(os.path.dirname(out)) if ".partial" in n]
 
 
-def test_same_seed_gives_identical_frames(job, tmp_path, speech_wav, speaker_png, tiny_model):
+def test_same_seed_gives_identical_frames_whatever_the_batch(job, tmp_path, speech_wav, speaker_png,
+                                                              tiny_model):
     out, _ = job
     again = str(tmp_path / "again")
-    run_job(speech_wav, speaker_png, tiny_model, again, GenerateOptions(fps=25, seed=3))
+    # another batch size (3, with a last batch of 1): the frames must not change by one bit
+    run_job(speech_wav, speaker_png, tiny_model, again, GenerateOptions(fps=25, seed=3, batch_size=3))
     assert _digest(os.path.join(out, "frames")) == _digest(os.path.join(again, "frames"))
     assert _digest(os.path.join(out, "overlay")) == _digest(os.path.join(again, "overlay"))
+    with open(os.path.join(out, "regions.json"), "rb") as a, open(os.path.join(again, "regions.json"), "rb") as b:
+        assert a.read() == b.read()
 
 
-@pytest.mark.parametrize("fps,expected", [(24, 53), (30, 66), (60, 132), (30000 / 1001, 66)])
-def test_frame_count_follows_fps(fps, expected, tmp_path, speech_wav, speaker_png, tiny_model):
+@pytest.mark.parametrize("fps,expected", [(24, 53), (25, 55), (30, 66), (60, 132), (30000 / 1001, 66)])
+def test_frame_count_follows_fps(fps, expected, speech_wav):
+    # the count run_job uses (the 25 fps job above and the fractional one below run it in full)
+    duration = audio_duration(load_audio(speech_wav, 16000), 16000)
+    assert output_frames(duration, fps) == expected
+    assert output_frames(duration, fps, frames=70) == 70
+
+
+def test_forced_frame_count_fractional_fps_exr(tmp_path, speech_wav, speaker_png, tiny_model):
+    # more frames than the audio covers, at 29.97 fps, as EXR, without the overlay
     res = run_job(speech_wav, speaker_png, tiny_model, str(tmp_path / "o"),
-                  GenerateOptions(fps=fps, overlay=False, fmt="exr"))
-    assert res["frames"] == expected
-    files = os.listdir(tmp_path / "o" / "frames")
-    assert len(files) == expected and files[0].endswith(".exr")
+                  GenerateOptions(fps=30000 / 1001, frames=70, overlay=False, fmt="exr"))
+    assert res["frames"] == 70 and res["fps"] == pytest.approx(29.97002997)
+    files = sorted(os.listdir(tmp_path / "o" / "frames"))
+    assert len(files) == 70 and files[0] == "frame_000001.exr" and files[-1] == "frame_000070.exr"
+    assert not (tmp_path / "o" / "overlay").exists()
+    reg = json.load(open(tmp_path / "o" / "regions.json"))
+    assert reg["n_frames"] == 70 and len(reg["frames"]) == 70 and reg["fps"] == pytest.approx(29.97002997)
 
 
-def test_forced_frame_count(tmp_path, speech_wav, speaker_png, tiny_model):
-    res = run_job(speech_wav, speaker_png, tiny_model, str(tmp_path / "o"),
-                  GenerateOptions(fps=25, frames=70, overlay=False))
-    assert res["frames"] == 70 and len(os.listdir(tmp_path / "o" / "frames")) == 70
+def test_batched_rendering_equals_frame_by_frame(tiny_model):
+    from core.models.angie import load_model
+    from core.regions import L_to_cov
+    model = load_model(tiny_model)
+    torch.manual_seed(1)
+    source = torch.rand(1, 3, 64, 64)
+    r = FrameRenderer(model, source)
+    mu = r.mu0[None] + 0.05 * torch.randn(5, 10, 2)
+    Lp = r.Lp0[None] + 0.01 * torch.randn(5, 10, 3)
+    batched = r.render(mu, Lp)
+    with torch.no_grad():                    # the naive way: everything again for each frame
+        naive = []
+        for i in range(5):
+            reg = model.region_predictor(source)
+            prep = model.flow.prepare_source(source, reg)
+            out = model.flow.forward_prepared(prep, {"mu": mu[i:i + 1], "cov": L_to_cov(Lp[i:i + 1])})
+            naive.append(model.generator.decode(model.generator.encode(source), out["flow"], out["occlusion"]))
+    assert torch.equal(batched, torch.cat(naive))
+    assert sum(r.invariance.verdicts().values()) > 0
+    assert "forward" not in model.generator.final.__dict__        # the networks are left as they were
+
+
+def test_refine_in_chunks_matches_whole(tiny_model):
+    from core.models.angie import load_model
+    refiner = load_model(tiny_model).refine
+    torch.manual_seed(2)
+    m = torch.randn(1, 40, 28, 12)
+    with torch.inference_mode():
+        whole = refiner(m)
+        assert torch.equal(refine_residuals(refiner, m, chunk=40), whole)
+        assert torch.allclose(refine_residuals(refiner, m, chunk=16), whole, atol=1e-5)
+
+
+def test_writer_error_reaches_the_job_and_keeps_the_previous_result(tmp_path, speech_wav, speaker_png,
+                                                                     tiny_model, monkeypatch):
+    from core.writer import SequenceWriter
+    out = str(tmp_path / "o")
+    run_job(speech_wav, speaker_png, tiny_model, out, GenerateOptions(fps=25, frames=6, overlay=False))
+    before = _digest(os.path.join(out, "frames"))
+    calls = []
+
+    def full(self, path, array):
+        calls.append(path)
+        if len(calls) > 5:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return original(self, path, array)
+    original = SequenceWriter._write_file
+    monkeypatch.setattr(SequenceWriter, "_write_file", full)
+    with pytest.raises(AngieInputError, match="disk full"):
+        run_job(speech_wav, speaker_png, tiny_model, out, GenerateOptions(fps=25, frames=40, overlay=False))
+    assert _digest(os.path.join(out, "frames")) == before
+    assert not [n for n in os.listdir(tmp_path) if ".partial" in n]
+
+
+def test_cancel_leaves_nothing(tmp_path, speech_wav, speaker_png, tiny_model):
+    cancel = threading.Event()
+    cancel.set()
+    with pytest.raises(AngieCancelled):
+        run_job(speech_wav, speaker_png, tiny_model, str(tmp_path / "o"),
+                GenerateOptions(fps=25, frames=8, overlay=False), cancel=cancel)
+    assert os.listdir(tmp_path) == []
 
 
 def test_resample_time_mapping():
@@ -94,13 +174,15 @@ def test_cli_infer_json_progress(tmp_path, speech_wav, speaker_png, tiny_model):
     out = tmp_path / "cli out ü"
     r = subprocess.run([sys.executable, "-m", "core", "infer", "--audio", speech_wav, "--image", speaker_png,
                         "--model", tiny_model, "--out", str(out), "--fps", "25", "--frames", "12",
-                        "--progress", "json"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+                        "--batch-size", "5", "--progress", "json"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     events = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [e["name"] for e in events if e["event"] == "stage"] == ["load", "features", "motion"]
     assert events[-1]["event"] == "done" and events[-1]["frames"] == 12
     prog = [e for e in events if e["event"] == "progress"]
-    assert prog and prog[-1]["done"] == prog[-1]["total"] == 12
-    assert len(os.listdir(out / "frames")) == 12
+    assert [e["done"] for e in prog] == [5, 10, 12] and prog[-1]["total"] == 12
+    assert len(os.listdir(out / "frames")) == 12 and len(os.listdir(out / "overlay")) == 12
 
 
 def test_cli_bad_input_is_one_line(tmp_path, speaker_png, tiny_model):

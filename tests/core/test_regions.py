@@ -244,3 +244,24 @@ def test_warp_identity_and_shift():
     # a batch-1 input broadcast against B flows
     one = R.warp(x[:1], torch.cat([ident[:1], shifted[:1]]))
     assert torch.allclose(one[0], x[0], atol=1e-6) and torch.allclose(one[1], out[0], atol=1e-6)
+
+
+def test_drift_anchor_decay_bounds_accumulated_error():
+    """decay < 1 (the pipeline's drift anchor) keeps a constant delta error bounded by
+    d / (1 - decay) instead of growing linearly; decay = 1 is the exact cumulative sum."""
+    B, T, K = 1, 400, 3
+    d_mu = torch.full((B, T, K, 2), 0.01, dtype=torch.float64)
+    d_L = torch.zeros(B, T, K, 3, dtype=torch.float64)
+    mu0 = torch.zeros(B, K, 2, dtype=torch.float64)
+    Lp0 = torch.ones(B, K, 3, dtype=torch.float64)
+    from_deltas = R.from_deltas
+    plain, _ = from_deltas(d_mu, d_L, mu0, Lp0)
+    same, _ = from_deltas(d_mu, d_L, mu0, Lp0, decay=1.0)
+    assert torch.equal(plain, same)
+    assert plain[0, -1, 0, 0].item() == pytest.approx(0.01 * (T - 1))
+    decay = 0.96
+    anchored, L = from_deltas(d_mu, d_L, mu0, Lp0, decay=decay)
+    assert torch.equal(anchored[:, 0], mu0) and torch.equal(L[:, 0], Lp0)
+    assert anchored[0, 1, 0, 0].item() == pytest.approx(0.01)          # first step unchanged
+    assert anchored.max().item() <= 0.01 / (1 - decay) + 1e-12
+    assert anchored[0, -1, 0, 0].item() == pytest.approx(0.01 / (1 - decay), rel=1e-3)

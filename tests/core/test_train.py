@@ -237,7 +237,7 @@ def test_refinement_target_matches_inference_pattern():
     assert codes_mu.shape == (2, n // 8) and res.shape == (2, n, K, 5)
     onset = np.zeros((n // 8, cfg.audio.onset_dim), np.float32)
     mfcc = np.zeros((n, 28, 12), np.float32)
-    m = predict_motion(model, mfcc, onset, mu[0, 0], Lp[0, 0], GenerateOptions(refine=False),
+    m = predict_motion(model, mfcc, onset, mu[0, 0], Lp[0, 0], GenerateOptions(refine=False, anchor_s=0.0),
                        codes=(codes_mu[:1], codes_L[:1]))
     torch.testing.assert_close(m.mu + res[0, ..., :2], mu[0], atol=1e-5, rtol=0)
     from core.regions import positive_L      # inference constrains the pattern's L
