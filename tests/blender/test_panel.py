@@ -23,6 +23,9 @@ def _has(reasons, text):
 def test_reasons_no_sound_missing_model_missing_dependencies(fresh, media, tmp_path):
     set_worker_python(None)             # private environment, not installed
     r = _reasons()
+    assert not _has(r, "Model missing")  # the default is the shipped sample model
+    bpy.context.scene.angie.model_path = str(tmp_path / "missing.safetensors")
+    r = _reasons()
     assert _has(r, "No sound strip selected")
     assert _has(r, "Choose a reference image")
     assert _has(r, "Model missing")

@@ -75,6 +75,7 @@ def _texts(log):
 def test_panel_draws_and_greys_out_generate_with_reasons(fresh, media, tmp_path):
     log = []
     set_worker_python(None)
+    bpy.context.scene.angie.model_path = str(tmp_path / "missing.safetensors")
     _draw_all(log)
     gen = [e for name, a, kw, e in log if name == "operator" and a[0] == "angie.generate"]
     assert gen == [False]                                 # greyed out ...
