@@ -241,3 +241,56 @@ def test_make_generate_end_to_end_25fps_with_render(fresh, media, tiny_model, tm
     assert bad.returncode != 0
     lines = bad.stderr.strip().splitlines()
     assert len(lines) == 1 and "missing.wav" in lines[0]
+
+
+def _bad_case(kind, tmp_path, tiny_model):
+    """(attribute owner, attribute, bad value, text the message must name)."""
+    if kind == "sound-file-missing":
+        return "sound", "filepath", str(tmp_path / "gone.wav"), "gone.wav"
+    if kind == "sound-not-audio":
+        p = tmp_path / "notes.wav"
+        p.write_text("these are my notes, not audio")
+        return "sound", "filepath", str(p), "notes.wav"
+    if kind == "model-truncated":
+        p = tmp_path / "half.safetensors"
+        with open(tiny_model, "rb") as f:
+            data = f.read()
+        p.write_bytes(data[: len(data) // 2])
+        return "settings", "model_path", str(p), "half.safetensors"
+    if kind == "model-pickle":
+        p = tmp_path / "weights.pth"
+        p.write_bytes(b"\x80\x04\x95 pickle payload")
+        return "settings", "model_path", str(p), "weights.pth"
+    if kind == "output-under-a-file":
+        f = tmp_path / "a_file"
+        f.write_text("x")
+        return "settings", "output_dir", str(f / "out"), "a_file"
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["sound-file-missing", "sound-not-audio", "model-truncated",
+                                  "model-pickle", "output-under-a-file"])
+def test_operator_refuses_bad_input_and_keeps_everything(job24, tmp_path, tiny_model, kind):
+    """Issue 7 through the operator: one line, CANCELLED (RuntimeError from bpy.ops in
+    background mode), no strip added or changed, the previous result untouched."""
+    scene = _scene(job24)
+    before = sorted((s.name, s.channel, s.frame_final_start, s.frame_final_end, s.get("angie_job"))
+                    for s in _all(scene))
+    counts = _counts(job24["out"], "png")
+    owner, attr, value, named = _bad_case(kind, tmp_path, tiny_model)
+    strips = {s.name: s for s in _all(scene)}
+    target = strips[job24["sound"]].sound if owner == "sound" else scene.angie
+    good = getattr(target, attr)
+    setattr(target, attr, value)
+    try:
+        with pytest.raises(RuntimeError) as err:
+            bpy.ops.angie.generate()
+    finally:
+        setattr(target, attr, good)
+    msg = str(err.value).strip()
+    assert named in msg and "Traceback" not in msg, msg
+    assert len(msg.splitlines()) == 1, msg
+    scene = _scene(job24)
+    assert sorted((s.name, s.channel, s.frame_final_start, s.frame_final_end, s.get("angie_job"))
+                  for s in _all(scene)) == before
+    assert _counts(job24["out"], "png") == counts
