@@ -63,3 +63,14 @@ def tiny_model(tmp_path_factory):
     path = str(tmp_path_factory.mktemp("model") / "tiny.safetensors")
     save_model(Angie(tiny()), path)
     return path
+
+
+@pytest.fixture
+def one_thread():
+    """Tiny networks: with 2 intra-op threads on a busy machine every small op waits for
+    the other thread, ten times slower than one thread."""
+    import torch
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -8,14 +8,7 @@ from core.config import paper, tiny
 from core.models.gpt import CoSpeechGPT
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """These networks are tiny: with 2 intra-op threads on a busy machine every small
-    op waits for the other thread, ten times slower than one thread."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _model(seed=0):
