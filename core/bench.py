@@ -23,11 +23,16 @@ a CPU.  What is measured (JSON keys):
   decoder) counted with torch.utils.flop_counter; `gflop_per_job` the once-per-job
   networks for the 10 s speech (reference regions and encoding, GPT, VQ decoder,
   refinement; the LSTM is not counted).
-* `utilisation`: gflop_per_frame x the frame rate of the real frame loop (networks with
-  writing overlapped, `pipeline.stream_frames`) / `peak_gflops`, the machine's peak
-  measured in this run: the best median rate of a large fp32 matmul and two large 3x3
-  convolutions (contiguous and channels-last) with all threads, measured before and
-  after the timed runs.
+* `utilisation`: the networks' achieved GFLOP/s in the real frame loop (networks with
+  writing overlapped, `pipeline.stream_frames`) / the machine's peak measured in this
+  run, the better of a large fp32 matmul and a large 3x3 convolution (contiguous or
+  channels-last) with all threads.  On a machine shared with other work the peak a
+  moment ago says little about this moment, so the loop is run once more with the
+  best peak kernel run after every batch: each batch's GFLOP/s is divided by the peak
+  measured right after it, and `utilisation` is the median (`utilisation_batches`).
+  `utilisation_vs_best_peak` = gflop_per_frame x `fps_frames` / `peak_gflops` (the best
+  median rate seen in the run, before and after the timed runs) is the stricter
+  number; on an idle machine the two agree.
 * `speedup_vs_naive`: the wall time of a naive frame loop (frame by frame; the reference's
   regions, flow inputs and encoding recomputed for every frame; no batching, no
   overlap: each frame written before the next is rendered) / that of the real frame
@@ -140,28 +145,33 @@ def _write_png(path, img):
 
 
 # --------------------------------------------------------------------------- peak
-def measure_peak(device, quick: bool = False) -> dict:
-    """GFLOP/s of a large fp32 matmul and of two large 3x3 convolutions (contiguous and
-    channels-last), each the median of several runs with all threads."""
+def peak_kernels(device) -> dict:
+    """name -> (fn, flops): a large fp32 matmul and a large 3x3 convolution, contiguous
+    and channels-last."""
     import torch
     import torch.nn.functional as F
-    reps = 3 if quick else 5
     gpu = device.type == "cuda"
     n = 8192 if gpu else 2048
-    res = {}
+    a = torch.randn(n, n, device=device)
+    b = torch.randn(n, n, device=device)
+    shape = (32, 256, 64, 64) if gpu else (2, 256, 64, 64)
+    x = torch.randn(*shape, device=device)
+    w = torch.randn(256, 256, 3, 3, device=device)
+    conv_flops = 2.0 * shape[0] * 256 * 256 * 9 * shape[2] * shape[3]
+    xc = x.contiguous(memory_format=torch.channels_last)
+    wc = w.contiguous(memory_format=torch.channels_last)
+    return {"matmul": (lambda: a @ b, 2.0 * n ** 3),
+            "conv3x3": (lambda: F.conv2d(x, w, padding=1), conv_flops),
+            "conv3x3_channels_last": (lambda: F.conv2d(xc, wc, padding=1), conv_flops)}
+
+
+def measure_peak(device, quick: bool = False, kernels=None) -> dict:
+    """GFLOP/s of each of `peak_kernels`, the median of several runs with all threads."""
+    import torch
+    reps = 3 if quick else 5
+    kernels = kernels or peak_kernels(device)
     with torch.inference_mode():
-        a = torch.randn(n, n, device=device)
-        b = torch.randn(n, n, device=device)
-        res["matmul"] = _rate(lambda: a @ b, 2.0 * n ** 3, reps, device)
-        shape = (32, 256, 64, 64) if gpu else (2, 256, 64, 64)
-        x = torch.randn(*shape, device=device)
-        w = torch.randn(256, 256, 3, 3, device=device)
-        flops = 2.0 * shape[0] * 256 * 256 * 9 * shape[2] * shape[3]
-        res["conv3x3"] = _rate(lambda: F.conv2d(x, w, padding=1), flops, reps, device)
-        xc = x.contiguous(memory_format=torch.channels_last)
-        wc = w.contiguous(memory_format=torch.channels_last)
-        res["conv3x3_channels_last"] = _rate(lambda: F.conv2d(xc, wc, padding=1), flops, reps, device)
-    return res
+        return {name: _rate(fn, flops, reps, device) for name, (fn, flops) in kernels.items()}
 
 
 def _rate(fn, flops, reps, device) -> float:
@@ -362,7 +372,8 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
     opts = GenerateOptions(fps=25.0, seed=0, batch_size=batch, device=str(dev))
 
     quick = n_frames <= 16 and S <= 64
-    peaks = [measure_peak(dev, quick)]
+    kernels = peak_kernels(dev)
+    peaks = [measure_peak(dev, quick, kernels)]
     log(f"bench: peak {max(peaks[0].values()):.1f} GFLOP/s ({', '.join(f'{k} {v:.1f}' for k, v in peaks[0].items())})")
 
     # audio features, GPT, refinement
@@ -484,9 +495,37 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
     log(f"bench: end to end {res['frames']} frames in {t_job:.2f} s: {fps_e2e:.2f} fps")
 
     if not quick:
-        peaks.append(measure_peak(dev))
+        peaks.append(measure_peak(dev, False, kernels))
     peak = max(max(p.values()) for p in peaks)
-    utilisation = gflop_frame * fps_frames / peak
+    utilisation_best = gflop_frame * fps_frames / peak
+
+    # utilisation, robust to a machine whose load changes: the real frame loop once more,
+    # the peak kernel (the best one above) run after every batch; each batch's achieved
+    # rate is divided by the peak measured right after it
+    best = max(peaks[0], key=peaks[0].get)
+    probe_fn, probe_flops = kernels[best]
+    marks, probes = [], []
+
+    def probe(start, imgs):
+        _sync(dev)
+        marks.append((time.perf_counter(), imgs.shape[0]))
+        with torch.inference_mode():
+            probes.append(probe_flops / _timed(probe_fn, dev)[0] / 1e9)
+        marks.append((time.perf_counter(), 0))
+    d = os.path.join(work, "utilisation")
+    os.makedirs(d)
+    with torch.inference_mode():
+        probe_fn()
+    marks.append((time.perf_counter(), 0))
+    stream_frames(d, renderer, mu_all, Lp_all, opts, on_frames=probe)
+    ratios = []
+    for i in range(1, len(marks) - 1, 2):
+        dt, nb = marks[i][0] - marks[i - 1][0], marks[i][1]
+        ratios.append(gflop_frame * nb / dt / probes[i // 2])
+    utilisation = _median(ratios)
+    log(f"bench: utilisation {100 * utilisation:.0f}% batch by batch against the peak kernel ({best}) "
+        f"run after each batch (median {_median(probes):.1f} GFLOP/s); {100 * utilisation_best:.0f}% "
+        f"of the best peak of the run")
 
     # memory of whole jobs, tiny preset
     log("bench: memory of whole jobs (tiny) ...")
@@ -526,6 +565,9 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         "peak_gflops": peak,
         "peak_runs": peaks,
         "utilisation": utilisation,
+        "utilisation_batches": ratios,
+        "utilisation_probe_gflops": probes,
+        "utilisation_vs_best_peak": utilisation_best,
         "speedup_vs_naive": speedup,
         "real_s": real_s,
         "naive_s": naive_s,
@@ -601,8 +643,9 @@ def table(r: dict) -> str:
         ("frame loop", f"{r['fps_frames']:.2f} fps (naive {r['fps_naive']:.2f} fps)"),
         ("network FLOPs", f"{r['gflop_per_frame']:.3f} GFLOP/frame "
                           f"(+ {r['gflop_per_job_10s']:.2f} GFLOP per 10 s job)"),
-        ("achieved / peak", f"{r['achieved_gflops']:.1f} / {r['peak_gflops']:.1f} GFLOP/s = "
-                            f"{100 * r['utilisation']:.0f}% utilisation"),
+        ("utilisation", f"{100 * r['utilisation']:.0f}% (batch by batch against the peak measured "
+                        f"beside it; {r['achieved_gflops']:.1f} / {r['peak_gflops']:.1f} GFLOP/s = "
+                        f"{100 * r['utilisation_vs_best_peak']:.0f}% of the run's best peak)"),
         ("speed-up vs naive", f"{r['speedup_vs_naive']:.2f}x (max |diff| {r['naive_max_abs_diff']:.3g}, "
                               f"PNGs equal: {r['naive_png_equal']})"),
         ("peak RSS, tiny, 10 s / 120 s", f"{r['peak_rss_mb_10s']:.0f} / {r['peak_rss_mb_120s']:.0f} MB "

@@ -160,7 +160,7 @@ def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.
     K = model.cfg.num_regions
     n_native = mfcc.shape[0]
     if codes is None:
-        onset = torch.from_numpy(np.ascontiguousarray(onset_codes)).float().to(dev)[None]
+        onset = torch.from_numpy(np.require(onset_codes, np.float32, ['C', 'W'])).to(dev)[None]
         n_codes = onset.shape[1]
         first_mu, first_L = model.vq.rest_codes(1)
         gen = torch.Generator(device="cpu").manual_seed(int(opts.seed))
@@ -184,7 +184,7 @@ def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.
     decay = math.exp(-1.0 / (opts.anchor_s * NATIVE_FPS)) if opts.anchor_s > 0 else 1.0
     mu, Lp = from_deltas(d_mu, d_L, mu0[None], Lp0[None], decay=decay)
     if opts.refine:
-        m = torch.from_numpy(np.ascontiguousarray(mfcc)).float().to(dev)[None]
+        m = torch.from_numpy(np.require(mfcc, np.float32, ['C', 'W'])).to(dev)[None]   # a copy only if read-only
         res = refine_residuals(model.refine, m)                     # (1, T, K, 5)
         mu = mu + res[..., :2]
         Lp = Lp + res[..., 2:]

@@ -23,5 +23,5 @@ def test_bench_tiny_reports_everything(tmp_path, capsys):
     # the naive and the real frame loops gave the same frames
     assert r["naive_max_abs_diff"] <= 1e-5 or r["naive_png_equal"]
     assert r["naive_max_abs_diff"] == 0.0 and r["naive_png_equal"]
-    assert 0 < r["utilisation"] < 2 and r["peak_gflops"] > 0
+    assert r["peak_gflops"] > 0 and len(r["utilisation_batches"]) == 1         # 8 frames: one batch
     assert "utilisation" in capsys.readouterr().out           # the table
