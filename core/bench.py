@@ -125,23 +125,14 @@ def synthetic_reference(size: int, seed: int = 0) -> np.ndarray:
 
 
 def _write_wav(path, wave, sr=16000):
-    import wave as wavmod
-    pcm = (np.clip(wave, -1, 1) * 32767).astype("<i2")
-    with wavmod.open(str(path), "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(sr)
-        w.writeframes(pcm.tobytes())
+    import soundfile as sf
+    sf.write(str(path), np.clip(wave, -1, 1), sr, subtype="PCM_16")
     return str(path)
 
 
 def _write_png(path, img):
-    import OpenImageIO as oiio
-    out = oiio.ImageOutput.create(str(path))
-    out.open(str(path), oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8"))
-    out.write_image(np.ascontiguousarray(img))
-    out.close()
-    return str(path)
+    from .synth import write_png
+    return write_png(str(path), np.ascontiguousarray(img))
 
 
 # --------------------------------------------------------------------------- peak

@@ -698,7 +698,8 @@ def _check_size(size):
         raise AngieInputError(f"--size {size} must be an integer of at least 16")
 
 
-def _write_png(path: str, img: np.ndarray):
+def write_png(path: str, img: np.ndarray) -> str:
+    """An 8-bit RGB image (H, W, 3) as PNG (fast zlib level); raises on any failure."""
     import OpenImageIO as oiio
     out = oiio.ImageOutput.create(path)
     if out is None:
@@ -707,6 +708,7 @@ def _write_png(path: str, img: np.ndarray):
     spec.attribute("png:compressionLevel", 1)     # 3-4x faster than 6, files ~10 % larger
     if not out.open(path, spec) or not out.write_image(img) or not out.close():
         raise RuntimeError(f"OpenImageIO failed writing {path}: {out.geterror()}")
+    return path
 
 
 def _write_clip(job: dict) -> dict:
@@ -726,7 +728,7 @@ def _write_clip(job: dict) -> dict:
     r = _Renderer(style, job["size"])
     for k0, chunk in r.frames(J):
         for k, img in enumerate(chunk, start=k0):
-            _write_png(os.path.join(fdir, f"{k + 1:06d}.png"), img)
+            write_png(os.path.join(fdir, f"{k + 1:06d}.png"), img)
     sf.write(os.path.join(d, "audio.wav"), audio, SAMPLE_RATE, subtype="PCM_16")
     with open(os.path.join(d, "meta.json"), "w", encoding="utf-8") as f:
         json.dump(_meta_json(meta), f)
