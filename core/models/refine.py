@@ -13,12 +13,23 @@ well (a conv stack without non-linearities would collapse into one linear map). 
 channel counts and linear widths come from RefineConfig (paper: (64, 128, 256, 256,
 512) and (2048, 256, 128)); the flatten size is computed from them and the input size.
 The last layer starts small, so a fresh refiner adds almost nothing to the motion.
+
+Normalisation (buffers set by the trainer with `set_normalisation`, saved with the
+weights): the MFCC input is standardised per cepstrum; the output is in units of
+`res_scale` (K * 5), the per-channel standard deviation of the training residuals,
+and the L1 loss is measured in those units (the residuals are about 1e-3 grid units).
+
+Loss (an addition to the paper's L1 on the residuals): the L1 of the residuals' frame-
+to-frame differences is added (weight VELOCITY_WEIGHT).  The VQ decodes 8 frames per
+code and smears the timing of the strokes (the speed minima of its decoded ground-truth
+motion lie within a frame of an audio onset for 14 % of the onsets, against 40 % for
+the real motion); the velocity term makes the refiner restore that timing, which the
+positional L1 alone, dominated by slow offsets, hardly rewards.
 """
 from __future__ import annotations
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from ..config import ModelConfig, RefineConfig
 
@@ -65,6 +76,10 @@ class AudioEncoder(nn.Module):
         return self.fc(self.conv(x).flatten(1))
 
 
+#: weight of the velocity term of the refinement loss (see MotionRefiner.loss)
+VELOCITY_WEIGHT = 1.0
+
+
 class MotionRefiner(nn.Module):
     """MFCC windows (B, T, window, n_mfcc) -> residuals (B, T, K, 5) = (d mu 2, d Lp 3)."""
 
@@ -83,11 +98,22 @@ class MotionRefiner(nn.Module):
         # by the trainer (set_normalisation) and saved with the weights
         self.register_buffer("mfcc_mean", torch.zeros(self.n_mfcc))
         self.register_buffer("mfcc_std", torch.ones(self.n_mfcc))
+        self.register_buffer("res_scale", torch.ones(self.K * 5))
 
     @torch.no_grad()
-    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor,
+                          res_std: torch.Tensor | None = None) -> None:
+        """MFCC mean and std per cepstrum (n_mfcc,); residual std per channel (K * 5,)."""
         self.mfcc_mean.copy_(torch.as_tensor(mean, dtype=self.mfcc_mean.dtype))
         self.mfcc_std.copy_(torch.as_tensor(std, dtype=self.mfcc_std.dtype).clamp_min(1e-6))
+        if res_std is not None:
+            self.res_scale.copy_(torch.as_tensor(res_std, dtype=self.res_scale.dtype).reshape(-1)
+                                 .clamp_min(1e-6))
+
+    def head(self, h: torch.Tensor) -> torch.Tensor:
+        """BiLSTM states (B, T, 2 * lstm_hidden) -> residuals (B, T, K, 5) in grid units."""
+        B, T = h.shape[:2]
+        return (self.out(h) * self.res_scale).view(B, T, self.K, 5)
 
     def forward(self, mfcc: torch.Tensor) -> torch.Tensor:
         if mfcc.dim() != 4 or mfcc.shape[2:] != (self.window, self.n_mfcc):
@@ -96,11 +122,18 @@ class MotionRefiner(nn.Module):
         mfcc = (mfcc - self.mfcc_mean) / self.mfcc_std
         f = self.encoder(mfcc.reshape(B * T, 1, self.window, self.n_mfcc)).view(B, T, -1)
         h, _ = self.lstm(f)
-        return self.out(h).view(B, T, self.K, 5)
+        return self.head(h)
 
     def loss(self, mfcc: torch.Tensor, target_residual: torch.Tensor) -> torch.Tensor:
-        """L1 between the predicted and the target residuals (B, T, K, 5)."""
-        return F.l1_loss(self.forward(mfcc), target_residual)
+        """L1 between the predicted and the target residuals (B, T, K, 5), in units of
+        res_scale, plus VELOCITY_WEIGHT x the L1 of their frame-to-frame differences (the
+        velocity of the refined motion against the real one's)."""
+        scale = self.res_scale.view(self.K, 5)
+        err = (self.forward(mfcc) - target_residual) / scale
+        loss = err.abs().mean()
+        if VELOCITY_WEIGHT and err.shape[1] > 1:
+            loss = loss + VELOCITY_WEIGHT * (err[:, 1:] - err[:, :-1]).abs().mean()
+        return loss
 
     @staticmethod
     def split(residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,6 +20,15 @@ distance is what the nearest-neighbour lookup minimises, so the codebook term mo
 entry towards the mean of the encoder outputs assigned to it.  The codebook is learnt by
 this explicit term (no EMA codebook), as in the paper.
 
+Addition the paper does not mention: per-channel normalisation.  Region deltas are
+small (about 1e-3 grid units per frame in the tiny model) and differ between channels;
+fed raw, the reconstruction term is three orders below the codebook terms and the
+codebook learns nothing (the decoded motion of ground-truth codes was no better than
+standing still).  `scale_mu` (2K) and `scale_L` (3K) are buffers, the standard deviation
+of each delta channel over the training motion (`set_normalisation`, called by the
+trainer, saved with the weights): the encoder reads d / scale, the decoder's output is
+multiplied back by scale, and the reconstruction L1 is measured in the normalised units.
+
 Addition the paper does not mention: dead-code reset.  Each Quantizer counts how often
 each entry is assigned (`hits` since the last reset, and `usage`, an exponential moving
 average of per-batch counts, for monitoring); both are registered buffers, so they are
@@ -150,6 +159,22 @@ class VQMotion(nn.Module):
         self.quant_L = Quantizer(v.codebook_size, v.code_dim)
         self.dec_mu = _decoder(v.code_dim, v.hidden, 2 * self.K)
         self.dec_L = _decoder(v.code_dim, v.hidden, 3 * self.K)
+        # per-channel standard deviation of the deltas (see the module docstring)
+        self.register_buffer("scale_mu", torch.ones(2 * self.K))
+        self.register_buffer("scale_L", torch.ones(3 * self.K))
+
+    #: smallest per-channel scale: a channel that never moves is not blown up
+    SCALE_FLOOR = 1e-6
+
+    @torch.no_grad()
+    def set_normalisation(self, std_mu: torch.Tensor, std_L: torch.Tensor) -> None:
+        """Per-channel standard deviations (2K,), (3K,) of the training deltas."""
+        self.scale_mu.copy_(torch.as_tensor(std_mu, dtype=self.scale_mu.dtype).clamp_min(self.SCALE_FLOOR))
+        self.scale_L.copy_(torch.as_tensor(std_L, dtype=self.scale_L.dtype).clamp_min(self.SCALE_FLOOR))
+
+    def normalise(self, d_mu: torch.Tensor, d_L: torch.Tensor):
+        """Deltas (B, C, T) in grid units -> the normalised units the networks read."""
+        return d_mu / self.scale_mu[:, None], d_L / self.scale_L[:, None]
 
     def _check(self, d_mu: torch.Tensor, d_L: torch.Tensor) -> None:
         if d_mu.dim() != 3 or d_mu.shape[1] != 2 * self.K:
@@ -162,8 +187,9 @@ class VQMotion(nn.Module):
 
     # --- the three stages ---------------------------------------------------------------
     def encode(self, d_mu: torch.Tensor, d_L: torch.Tensor):
-        """-> (z_e_mu, z_e_L), each (B, l, T / 8)."""
-        return self.enc_mu(d_mu), self.enc_L(d_L)
+        """Deltas in grid units -> (z_e_mu, z_e_L), each (B, l, T / 8)."""
+        n_mu, n_L = self.normalise(d_mu, d_L)
+        return self.enc_mu(n_mu), self.enc_L(n_L)
 
     def quantize(self, z_e_mu: torch.Tensor, z_e_L: torch.Tensor):
         """-> (codes_mu, codes_L, z_q_mu, z_q_L): codes (B, T') long, z_q (B, l, T') with
@@ -173,8 +199,9 @@ class VQMotion(nn.Module):
         return codes_mu, codes_L, z_q_mu, z_q_L
 
     def decode(self, z_q_mu: torch.Tensor, z_q_L: torch.Tensor):
-        """(B, l, T') each -> (d_mu (B, 2K, 8T'), d_L (B, 3K, 8T'))."""
-        return self.dec_mu(z_q_mu), self.dec_L(z_q_L)
+        """(B, l, T') each -> (d_mu (B, 2K, 8T'), d_L (B, 3K, 8T')) in grid units."""
+        return (self.dec_mu(z_q_mu) * self.scale_mu[:, None],
+                self.dec_L(z_q_L) * self.scale_L[:, None])
 
     def decode_codes(self, codes_mu: torch.Tensor, codes_L: torch.Tensor):
         """Codes (B, T') each -> (d_mu (B, 2K, 8T'), d_L (B, 3K, 8T'))."""
@@ -197,8 +224,10 @@ class VQMotion(nn.Module):
         codes_mu, z_q_mu, cb_mu, cm_mu = self.quant_mu(z_e_mu)
         codes_L, z_q_L, cb_L, cm_L = self.quant_L(z_e_L)
         recon_mu, recon_L = self.decode(z_q_mu, z_q_L)
-        rec_mu = F.l1_loss(recon_mu, d_mu)
-        rec_L = F.l1_loss(recon_L, d_L)
+        n_mu, n_L = self.normalise(d_mu, d_L)
+        r_mu, r_L = self.normalise(recon_mu, recon_L)
+        rec_mu = F.l1_loss(r_mu, n_mu)        # in the normalised units
+        rec_L = F.l1_loss(r_L, n_L)
         loss = (rec_mu + cb_mu + self.beta * cm_mu) + (rec_L + cb_L + self.beta * cm_L)
         parts = {
             "recon_mu": rec_mu.detach(), "codebook_mu": cb_mu.detach(), "commit_mu": cm_mu.detach(),
@@ -206,7 +235,8 @@ class VQMotion(nn.Module):
             "perplexity_mu": Quantizer.perplexity(codes_mu, self.M),
             "perplexity_L": Quantizer.perplexity(codes_L, self.M),
         }
-        return {"recon_mu": recon_mu, "recon_L": recon_L, "codes_mu": codes_mu,
+        return {"recon_mu": recon_mu, "recon_L": recon_L, "norm_recon_mu": r_mu,
+                "norm_recon_L": r_L, "norm_mu": n_mu, "norm_L": n_L, "codes_mu": codes_mu,
                 "codes_L": codes_L, "loss": loss, "parts": parts}
 
     def loss(self, d_mu: torch.Tensor, d_L: torch.Tensor) -> torch.Tensor:
@@ -222,23 +252,3 @@ class VQMotion(nn.Module):
         n_mu = self.quant_mu.reset_dead_codes(Quantizer.flatten(z_mu), threshold, generator)
         n_L = self.quant_L.reset_dead_codes(Quantizer.flatten(z_L), threshold, generator)
         return n_mu, n_L
-
-    # --- generation -------------------------------------------------------------------------
-    @torch.no_grad()
-    def rest_codes(self, T: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The codes the encoder assigns to the first T frames (default cfg.clip_frames) of
-        an all-zero input (no motion): (code_mu, code_L), each (ceil(T / 8),) long.
-
-        The zero clip is at least cfg.clip_frames long, so code 0 sees the encoder's zero
-        padding on its left only, as the first code of every training clip does;
-        `rest_codes(1)[k][0]` is the first code of a generated sequence."""
-        T = self.cfg.clip_frames if T is None else int(T)
-        if T <= 0:
-            raise ValueError(f"T must be positive, got {T}")
-        n = -(-T // self.downsample)
-        frames = max(n, -(-self.cfg.clip_frames // self.downsample)) * self.downsample
-        p = self.quant_mu.codebook
-        zero_mu = torch.zeros(1, 2 * self.K, frames, device=p.device, dtype=p.dtype)
-        zero_L = torch.zeros(1, 3 * self.K, frames, device=p.device, dtype=p.dtype)
-        z_mu, z_L = self.encode(zero_mu, zero_L)
-        return self.quant_mu.lookup(z_mu)[0, :n], self.quant_L.lookup(z_L)[0, :n]

@@ -92,3 +92,20 @@ def test_refiner_overfits_a_tiny_batch():
         opt.step()
         losses.append(loss.item())
     assert losses[-1] < 0.8 * losses[0]
+
+
+def test_refiner_normalisation_units():
+    """set_normalisation standardises the MFCC input and puts the output (and the loss)
+    in units of the residuals' standard deviation."""
+    cfg = tiny()
+    torch.manual_seed(0)
+    r = MotionRefiner(cfg)
+    g = torch.Generator().manual_seed(3)
+    mfcc = torch.randn(2, 6, 28, 12, generator=g)
+    target = torch.randn(2, 6, cfg.num_regions, 5, generator=g)
+    base, base_loss = r(mfcc), r.loss(mfcc, target)
+    mean, std = torch.randn(12, generator=g), torch.rand(12, generator=g) + 0.5
+    res = torch.full((cfg.num_regions * 5,), 1e-3)
+    r.set_normalisation(mean, std, res)
+    torch.testing.assert_close(r(mfcc * std + mean), base * 1e-3)
+    torch.testing.assert_close(r.loss(mfcc * std + mean, target * 1e-3), base_loss)

@@ -97,7 +97,7 @@ def test_dead_code_reset_changes_only_dead_entries():
     assert "usage" in q.state_dict() and "hits" in q.state_dict()
 
 
-def test_vq_reset_and_rest_codes():
+def test_vq_reset_and_encode_codes_do_not_count():
     cfg = tiny()
     torch.manual_seed(0)
     vq = VQMotion(cfg).train()
@@ -107,16 +107,30 @@ def test_vq_reset_and_rest_codes():
     assert 0 < n_mu < cfg.vq.codebook_size and 0 < n_L < cfg.vq.codebook_size
     vq.eval()
     hits = vq.quant_mu.hits.clone()
-    r_mu, r_L = vq.rest_codes(96)
-    assert r_mu.shape == (12,) and r_L.shape == (12,) and r_mu.dtype == torch.long
-    assert torch.equal(vq.quant_mu.hits, hits)     # generation-time lookups do not count
-    r_mu2, _ = vq.rest_codes()
-    assert r_mu2.shape == (cfg.codes_per_clip,)
-    first_mu, first_L = vq.rest_codes(1)          # the first code of a generated sequence
-    assert first_mu.shape == (1,) and first_mu[0] == r_mu[0] and first_L[0] == r_L[0]
-    assert vq.rest_codes(20)[0].shape == (3,)
-    long_mu, _ = vq.rest_codes(200)
-    assert long_mu.shape == (25,) and long_mu[0] == r_mu[0]
-    K = cfg.num_regions
-    c_mu, c_L = vq.encode_codes(torch.zeros(1, 2 * K, 96), torch.zeros(1, 3 * K, 96))
-    assert torch.equal(c_mu[0], r_mu) and torch.equal(c_L[0], r_L)
+    c_mu, c_L = vq.encode_codes(d_mu, d_L)
+    assert c_mu.shape == (2, cfg.codes_per_clip) and c_L.dtype == torch.long
+    assert torch.equal(vq.quant_mu.hits, hits)     # the GPT's targets do not count as use
+
+
+def test_normalisation_makes_the_vq_scale_free():
+    """Deltas a thousand times smaller with a scale a thousand times smaller give the
+    same codes, losses and (scaled) reconstructions."""
+    cfg = tiny()
+    torch.manual_seed(0)
+    vq = VQMotion(cfg)
+    d_mu, d_L = _batch(cfg)
+    s_mu = torch.rand(2 * cfg.num_regions) + 0.5
+    s_L = torch.rand(3 * cfg.num_regions) + 0.5
+    vq.set_normalisation(s_mu, s_L)
+    a = vq(d_mu * s_mu[:, None], d_L * s_L[:, None])
+    vq.set_normalisation(s_mu * 1e-3, s_L * 1e-3)
+    b = vq(d_mu * s_mu[:, None] * 1e-3, d_L * s_L[:, None] * 1e-3)
+    assert torch.equal(a["codes_mu"], b["codes_mu"]) and torch.equal(a["codes_L"], b["codes_L"])
+    torch.testing.assert_close(a["loss"], b["loss"])
+    torch.testing.assert_close(a["recon_mu"] * 1e-3, b["recon_mu"])
+    # decode_codes is in grid units, i.e. multiplied by the scale
+    r_mu, _ = vq.decode_codes(b["codes_mu"], b["codes_L"])
+    torch.testing.assert_close(r_mu, b["recon_mu"])
+    assert vq.state_dict()["scale_mu"].shape == (2 * cfg.num_regions,)
+    vq.set_normalisation(torch.zeros(2 * cfg.num_regions), torch.zeros(3 * cfg.num_regions))
+    assert float(vq.scale_mu.min()) >= 0.99 * VQMotion.SCALE_FLOOR   # a still channel is not blown up
