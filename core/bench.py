@@ -375,11 +375,9 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
 
     def gpt_time(onset):
         o = torch.from_numpy(np.ascontiguousarray(onset)).float().to(dev)[None]
-        first_mu, first_L = model.vq.rest_codes(1)
         with torch.inference_mode(), gpt_threads(dev):       # as predict_motion runs it
             c = time.process_time()
-            wall = _timed(lambda: model.gpt.generate(o, first_mu.to(dev).reshape(1), first_L.to(dev).reshape(1),
-                                                     greedy=True), dev)[0]
+            wall = _timed(lambda: model.gpt.generate(o, greedy=True), dev)[0]
             return wall, time.process_time() - c
     gpt_time(onset10[:4])                                    # warm-up
     # interleaved (10 s, 120 s, 10 s, ...), so that a change in the machine's load hits both

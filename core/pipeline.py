@@ -4,9 +4,10 @@ The steps follow the paper (section 3):
 1. audio features at the model's native 25 fps: MFCC windows (28 x 12 per frame) and
    onset features pooled to the code rate (one code per 8 frames);
 2. the reference image's regions (mu, L) by the motion estimator, once per job;
-3. the Co-Speech GPT picks d_mu and d_L codes from the onset features (top-1 as in
-   the paper, or seeded sampling); the first code is the VQ's rest code (the code
-   of "no motion"), so every video starts from the reference pose;
+3. the Co-Speech GPT picks d_mu and d_L codes from the onset features and the
+   reference regions (top-1 as in the paper, or seeded sampling), the first code
+   included (it follows the GPT's start token); the motion starts at the reference
+   pose, since the deltas are summed from it;
 4. the VQ decoder turns codes into d_mu, d_L; a cumulative sum from the reference
    regions gives the motion pattern; the refinement network adds per-frame residuals
    from the MFCC (the rhythmic part);
@@ -47,6 +48,7 @@ import torch
 
 from . import audio as audio_mod
 from .errors import AngieCancelled, AngieInputError
+from .regions import ANCHOR_S
 
 NATIVE_FPS = 25
 
@@ -62,7 +64,7 @@ class GenerateOptions:
     device: str = "auto"
     batch_size: int | None = None       # frames per network batch (default by device)
     refine: bool = True                 # add the rhythmic refinement residuals
-    anchor_s: float = 1.0               # drift anchor time constant (s); 0 = the paper's plain sum
+    anchor_s: float = ANCHOR_S          # drift anchor time constant (s); 0 = the paper's plain sum
     fmt: str = "png"                    # "png" (sRGB 8-bit) or "exr" (half, scene-linear)
     overlay: bool = True
     overlay_width: float = 2.0
@@ -150,25 +152,26 @@ def gpt_threads(device):
 
 @torch.inference_mode()
 def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.Tensor,
-                   Lp0: torch.Tensor, opts: GenerateOptions, codes=None) -> Motion:
+                   Lp0: torch.Tensor, opts: GenerateOptions, codes=None,
+                   ref_condition: bool = True) -> Motion:
     """The motion of the paper: GPT codes -> VQ decoder -> cumulative sum from the
     reference regions (mu0 (K,2), Lp0 (K,3)) -> + refinement residuals.
 
-    `codes` = (codes_mu, codes_L) replaces the GPT (ablations, ground truth)."""
-    from .regions import from_deltas, positive_L
+    `codes` = (codes_mu, codes_L) replaces the GPT (ablations, ground truth);
+    ref_condition=False gives the GPT the mean reference instead of mu0, Lp0 (ablation)."""
+    from .regions import anchor_decay, from_deltas, positive_L
     dev = mu0.device
     K = model.cfg.num_regions
     n_native = mfcc.shape[0]
     if codes is None:
         onset = torch.from_numpy(np.require(onset_codes, np.float32, ['C', 'W'])).to(dev)[None]
         n_codes = onset.shape[1]
-        first_mu, first_L = model.vq.rest_codes(1)
         gen = torch.Generator(device="cpu").manual_seed(int(opts.seed))
         with gpt_threads(dev):
             codes_mu, codes_L = model.gpt.generate(
-                onset, first_mu.to(dev).reshape(1), first_L.to(dev).reshape(1),
-                temperature=opts.temperature, top_k=opts.top_k,
-                greedy=(opts.sampling == "top1"), generator=gen)
+                onset, temperature=opts.temperature, top_k=opts.top_k,
+                greedy=(opts.sampling == "top1"), generator=gen,
+                ref=torch.cat([mu0, Lp0], -1)[None] if ref_condition else None)
         codes_mu, codes_L = codes_mu[:, :n_codes], codes_L[:, :n_codes]
     else:
         codes_mu, codes_L = (c.to(dev) for c in codes)
@@ -181,7 +184,7 @@ def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.
         d_mu = torch.cat([d_mu, d_mu.new_zeros(1, pad, K, 2)], 1)
         d_L = torch.cat([d_L, d_L.new_zeros(1, pad, K, 3)], 1)
     d_mu, d_L = d_mu[:, :n_native], d_L[:, :n_native]
-    decay = math.exp(-1.0 / (opts.anchor_s * NATIVE_FPS)) if opts.anchor_s > 0 else 1.0
+    decay = anchor_decay(opts.anchor_s, NATIVE_FPS)
     mu, Lp = from_deltas(d_mu, d_L, mu0[None], Lp0[None], decay=decay)
     if opts.refine:
         m = torch.from_numpy(np.require(mfcc, np.float32, ['C', 'W'])).to(dev)[None]   # a copy only if read-only
@@ -209,7 +212,7 @@ def refine_residuals(refiner, mfcc: torch.Tensor, chunk: int = REFINE_CHUNK) -> 
     W, M, D = refiner.window, refiner.n_mfcc, refiner.encoder.out_dim
     feats = [refiner.encoder(x[:, a:a + chunk].reshape(-1, 1, W, M)).view(B, -1, D) for a in range(0, T, chunk)]
     h, _ = refiner.lstm(torch.cat(feats, dim=1))
-    return refiner.out(h).view(B, T, refiner.K, 5)
+    return refiner.head(h)
 
 
 def resample_motion(motion: Motion, n_out: int, fps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -811,7 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: fp32 on the CPU, bf16 (or fp16) autocast on a GPU")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: every core)")
     p.add_argument("--no-refine", dest="refine", action="store_false", help="skip the motion refinement")
-    p.add_argument("--anchor-s", type=float, default=1.0,
+    p.add_argument("--anchor-s", type=float, default=ANCHOR_S,
                    help="drift anchor: decoded motion relaxes to the reference pose with this time "
                         "constant in seconds (0: the paper's plain cumulative sum)")
     p.add_argument("--no-overlay", dest="overlay", action="store_false")

@@ -16,6 +16,8 @@ exists and is unique).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -174,6 +176,23 @@ def to_deltas(mu: torch.Tensor, Lp: torch.Tensor) -> tuple[torch.Tensor, torch.T
     def d(x):
         return torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1)
     return d(mu), d(Lp)
+
+
+#: the drift anchor's default time constant, seconds (GenerateOptions.anchor_s and the
+#: pattern the refinement is trained against).  Measured with the sample model on
+#: held-out speech of one speaker (4 test videos, 80 s, one reference): the mean
+#: distance of the regions from the reference pose over 10 s at 0, 30, 60 and 90 s, in
+#: grid units x 1e-3: ground truth 15-17; the plain sum 16, 52, 97, 196 (drifts away);
+#: 1 s 12-13; 4 s 13-19; 6 s 13-24; 10 s 14-34.  On 4 s clips the anchor costs a little
+#: FGD (0.84 at 6 s, 0.23 without), so the longest time constant that keeps minutes of
+#: speech within about 1.5x of the real range was taken.
+ANCHOR_S = 6.0
+
+
+def anchor_decay(anchor_s: float, fps: float) -> float:
+    """The per-frame `decay` of `from_deltas` for a drift anchor of time constant
+    anchor_s seconds at fps frames per second; 1 (the paper's plain sum) for anchor_s <= 0."""
+    return math.exp(-1.0 / (anchor_s * fps)) if anchor_s > 0 else 1.0
 
 
 def from_deltas(d_mu: torch.Tensor, d_L: torch.Tensor, mu0: torch.Tensor,

@@ -30,20 +30,27 @@ motion  MRAA self-reconstruction: the region predictor, flow predictor and gener
 vq      The frozen stage-1 region predictor (eval mode) extracts mu, Lp of every frame
         of the training videos (cached in RUN/motion_cache.npz, keyed by the stage-1
         weights and the dataset); clips of T frames give d_mu, d_L (regions.to_deltas),
-        the loss is the model's (VQMotion.forward).  Adam, betas (0.9, 0.999): the
+        the loss is the model's (VQMotion.forward), in units of the per-channel
+        standard deviation of the training deltas (`delta_std`, set once before the
+        first step and saved as the VQ's scale buffers).  Adam, betas (0.9, 0.999): the
         paper's lr 3e-5 for the paper preset; other presets default to 3e-4 (the tiny
         model has far fewer steps to learn in).  Dead-code reset every 100 steps
         (VQMotion.reset_dead_codes, threshold 1 hit; --vq-reset-every), rank 0's reset
         broadcast to every rank under DDP.  --vq-traj-weight W (default 0, the paper's
         loss only) adds W x the L1 between the cumulative sums of decoded and GT deltas
-        (the trajectory the pattern is built from): with weak motion the paper's loss
-        alone leaves a per-frame bias whose cumulative sum drifts (the sample model
-        uses W = 1).
+        (the trajectory the pattern is built from, in the same normalised units): the
+        paper's per-frame loss alone leaves a small per-frame bias whose cumulative sum
+        drifts (the sample model uses W = 1).
 gpt     Codes of the frozen VQ for each training clip, onset features pooled to the
-        code rate: the GPT's cross-entropy (CoSpeechGPT.loss).  Motion refinement in
-        the same stage: the pattern is the cumulative sum, from the clip's first GT
-        frame, of the VQ-decoded deltas of the GT codes, the target is GT - pattern,
-        the loss the L1 of MotionRefiner (weight REFINE_WEIGHT = 1; the two networks
+        code rate, the clip's first-frame regions as the reference condition (its
+        standardisation, `ref_stats`, set once before the first step): the GPT's
+        cross-entropy (CoSpeechGPT.loss, start token first).  Motion refinement in
+        the same stage: the pattern is the drift-anchored sum (regions.ANCHOR_S, as
+        inference uses by default), from the clip's first GT frame, of the VQ-decoded
+        deltas of the GT codes, the target is GT - pattern, the loss the L1 of
+        MotionRefiner in units of the targets' per-channel standard deviation, with the
+        MFCC standardised per cepstrum (both measured on the training data before the
+        first step, `_refine_normalisation`; weight REFINE_WEIGHT = 1; the two networks
         share no parameter, so with Adam the weight only sets the printed total).
         Adam lr 3e-4 (not given by the paper; Bailando's GPT lr).  The refiner's
         per-frame audio encoder dominates the cost on a CPU, so --refine-batch N and
@@ -373,7 +380,8 @@ class VQStage(nn.Module):
         out = self.vq(d_mu, d_L)
         p = out["parts"]
         loss = out["loss"]
-        traj = trajectory_l1(out["recon_mu"], d_mu) + trajectory_l1(out["recon_L"], d_L)
+        traj = (trajectory_l1(out["norm_recon_mu"], out["norm_mu"])
+                + trajectory_l1(out["norm_recon_L"], out["norm_L"]))
         if self.traj_weight:
             loss = loss + self.traj_weight * traj
         return loss, {"recon_mu": p["recon_mu"], "recon_L": p["recon_L"], "traj": traj.detach(),
@@ -386,8 +394,8 @@ class GPTStage(nn.Module):
         self.gpt = model.gpt
         self.refine = model.refine
 
-    def forward(self, codes_mu, codes_L, onset, mfcc, residual):
-        ce = self.gpt.loss(codes_mu, codes_L, onset)
+    def forward(self, codes_mu, codes_L, onset, ref, mfcc, residual):
+        ce = self.gpt.loss(codes_mu, codes_L, onset, ref)
         ref = self.refine.loss(mfcc, residual)      # on the refinement windows (see make_batch)
         return ce + REFINE_WEIGHT * ref, {"ce": ce.detach(), "refine_l1": ref.detach()}
 
@@ -553,6 +561,28 @@ def load_train_ckpt(path: str):
     return meta, tensors
 
 
+def ref_stats(motion: dict, ds) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and std (5K,) of the regions (mu, Lp) of every frame of ds's
+    videos: the standardisation of the GPT's reference condition."""
+    x = np.concatenate([np.concatenate([np.asarray(motion[v["id"]][0], np.float64),
+                                        np.asarray(motion[v["id"]][1], np.float64)], -1)
+                        .reshape(len(motion[v["id"]][0]), -1) for v in ds.videos])
+    return torch.from_numpy(x.mean(0)).float(), torch.from_numpy(x.std(0)).float()
+
+
+def delta_std(motion: dict, ds) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel standard deviation of the frame-to-frame deltas of the cached motion
+    of ds's videos: (2K,) for d_mu, (3K,) for d_L, in the channel order of
+    StageRun._deltas (region-major).  The VQ's normalisation."""
+    d_mu, d_L = [], []
+    for v in ds.videos:
+        mu, Lp = motion[v["id"]]
+        d_mu.append(np.diff(np.asarray(mu, np.float64), axis=0).reshape(len(mu) - 1, -1))
+        d_L.append(np.diff(np.asarray(Lp, np.float64), axis=0).reshape(len(Lp) - 1, -1))
+    return (torch.from_numpy(np.concatenate(d_mu).std(axis=0)).float(),
+            torch.from_numpy(np.concatenate(d_L).std(axis=0)).float())
+
+
 # ============================================================================ the loop
 
 @torch.no_grad()
@@ -560,15 +590,17 @@ def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
     """GT motion (B, T, K, 2), (B, T, K, 3) -> (codes_mu, codes_L (B, T/8), residual
     (B, T, K, 5)): the VQ codes of the motion's deltas and GT - pattern, the pattern being
     the cumulative sum from the GT first frame of the VQ-decoded deltas of those codes
-    (what pipeline.predict_motion computes from codes before it adds the refinement)."""
-    from .regions import from_deltas
+    (what pipeline.predict_motion computes from codes before it adds the refinement),
+    with the drift anchor inference uses by default (regions.ANCHOR_S)."""
+    from .data import NATIVE_FPS
+    from .regions import ANCHOR_S, anchor_decay, from_deltas
     B, T, K = mu.shape[:3]
     d_mu, d_L = StageRun._deltas(mu, Lp)
     codes_mu, codes_L = vq.encode_codes(d_mu, d_L)
     r_mu, r_L = vq.decode_codes(codes_mu, codes_L)
     r_mu = r_mu.transpose(1, 2).reshape(B, T, K, 2)
     r_L = r_L.transpose(1, 2).reshape(B, T, K, 3)
-    p_mu, p_L = from_deltas(r_mu, r_L, mu[:, 0], Lp[:, 0])
+    p_mu, p_L = from_deltas(r_mu, r_L, mu[:, 0], Lp[:, 0], decay=anchor_decay(ANCHOR_S, NATIVE_FPS))
     return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
 
 
@@ -653,6 +685,7 @@ class StageRun:
             stages = ["motion"]
         elif self.stage == "vq":
             self.motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
+            model.vq.set_normalisation(*delta_std(self.motion, ds))
             module = VQStage(model, self.vq_traj_weight)
             params = list(module.parameters())
             opt = torch.optim.Adam(params, lr=self.lr)
@@ -662,6 +695,8 @@ class StageRun:
             model.vq.eval()
             for p in model.vq.parameters():
                 p.requires_grad_(False)
+            model.refine.set_normalisation(*self._refine_normalisation(model))
+            model.gpt.set_normalisation(*ref_stats(self.motion, ds))
             module = GPTStage(model)
             params = list(module.parameters())
             opt = torch.optim.Adam(params, lr=self.lr)
@@ -679,6 +714,25 @@ class StageRun:
         info = self._loop(start)
         self._finish()
         return info
+
+    @torch.no_grad()
+    def _refine_normalisation(self, model):
+        """MFCC mean and std per cepstrum over the training videos, and the per-channel
+        std of the refinement targets over every training clip (the refiner's units)."""
+        s1 = s2 = 0.0
+        n = 0
+        for vi in range(len(self.ds.videos)):
+            mf = np.asarray(self.ds.arrays(vi)[1], np.float64).reshape(-1, self.cfg.audio.n_mfcc)
+            s1, s2, n = s1 + mf.sum(0), s2 + (mf * mf).sum(0), n + len(mf)
+        mean = s1 / n
+        std = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
+        res = []
+        clips = list(self.ds.clips)
+        for a in range(0, len(clips), 64):
+            mu, Lp = self._motion_batch(clips[a:a + 64])
+            res.append(refine_target(model.vq, mu, Lp)[2].flatten(0, 1).cpu())
+        res_std = torch.cat(res).flatten(1).std(dim=0)
+        return torch.from_numpy(mean).float(), torch.from_numpy(std).float(), res_std
 
     def _cache_key(self, model) -> str:
         return hashlib.sha256((_tensor_digest(model.stage_state(["motion"])) + _dataset_digest(self.ds))
@@ -803,7 +857,8 @@ class StageRun:
         residual = torch.stack([residual[j, int(w0[j]):int(w0[j]) + nf] for j in range(nb)])
         onset = torch.from_numpy(np.stack(onset)).to(dev)
         mfcc = torch.from_numpy(np.stack(mfcc)).to(dev)
-        return (codes_mu, codes_L, onset, mfcc, residual)
+        ref = torch.cat([mu[:, 0], Lp[:, 0]], dim=-1)        # (B, K, 5) the clips' first frames
+        return (codes_mu, codes_L, onset, ref, mfcc, residual)
 
     def _after_step(self, step: int, batch, gen: torch.Generator) -> None:
         if self.stage == "vq" and (step + 1) % self.vq_reset_every == 0 and step + 1 < self.steps:
@@ -831,7 +886,7 @@ class StageRun:
                  f"device {self.dist.device}, {len(self.ds)} training clips")
         t0 = time.monotonic()
         last_log = t0
-        history = []
+        history, parts_history = [], []
         for step in range(start, self.steps):
             s = step_seed(self.seed, self.stage, step, self.dist.rank)
             torch.manual_seed(s)
@@ -855,6 +910,7 @@ class StageRun:
                                    "lower --lr or check the data")
             self.last_loss = lv
             history.append(lv)
+            parts_history.append({k: float(v) for k, v in parts.items()})
             done = step + 1
             if done % self.ckpt_every == 0 or done == self.steps:
                 self._save_ckpt(done)
@@ -871,7 +927,7 @@ class StageRun:
                 _log(f"train {self.stage}: step {done}/{self.steps} loss {lv:.5g} ({ptxt}) "
                      f"{ips:.2f} it/s ETA {_fmt_time(eta)}{extra}")
         return {"steps": self.steps, "resumed_at": start, "history": history,
-                "seconds": time.monotonic() - t0}
+                "parts": parts_history, "seconds": time.monotonic() - t0}
 
     # --- fgd --------------------------------------------------------------------------------
     def _run_fgd(self) -> dict:

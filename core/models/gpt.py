@@ -14,21 +14,36 @@ tokens of all three streams at steps <= i and to nothing later.  Two heads (Laye
 Linear to M): d_mu logits from positions t..2t, d_L logits from 2t..3t; the outputs of
 the audio positions are discarded.
 
-Training shift (supplement eq. 3, Bailando): inputs codes[:, :-1], targets codes[:, 1:],
-audio condition onset[:, 1:], so the onset of step i+1 stands beside the codes of step
-i and the logits at step i predict the codes of step i+1.  A clip of T' = block_size
-codes gives block_size - 1 input steps, positions 0 .. block_size - 2.
+Reference condition (an addition to the paper): the regions of the reference frame
+(mu0, Lp0 of every region, (B, K, 5)), standardised per channel by buffers `ref_mean`,
+`ref_std` (set by the trainer from the training motion, saved with the weights), go
+through Linear(5K, n_embd) and are added to every audio token.  The paper trains one
+model per speaker; a model trained on several speakers otherwise has only the voice to
+tell whose gestures to make, and no way to know where the arms of the picture it
+animates are (a raised hand in the reference comes down).  Training uses each clip's
+first frame, which is what the reference is at inference (the motion starts there).
+`ref=None` stands for the mean reference (zeros after standardisation).
 
-Generation (`generate`): the first codes are given (the VQ's rest codes, see
-VQMotion.rest_codes), then step by step with a KV cache: step i feeds the three tokens
-(audio_{i+1}, mu_i, L_i) at stream position i; they attend to the cache and to each
-other, so n codes cost n - 1 incremental steps and the result equals recomputing the
+Start token and training shift (supplement eq. 3, Bailando, plus a start token): both
+code vocabularies have one extra entry, START = M.  Input position j holds the codes of
+step j-1 (START at j = 0) and, beside them, the onset features of step j; the logits at
+position j predict the codes of step j.  A clip of T' = block_size codes is one window
+of T' positions: inputs [START, codes[:, :-1]], targets codes, audio onset.  So the
+first code of a sequence is predicted from the audio and the reference like every
+other (Bailando is given its first code; a fixed first code, such as the code of no
+motion, starts every generation from a pose-less standstill that real clips rarely
+begin with).  Clip starts in training are random frames of the videos, so START is
+followed by codes from anywhere in a gesture.
+
+Generation (`generate`): step by step with a KV cache: step j feeds the three tokens
+(audio_j, mu_{j-1}, L_{j-1}) at stream position j; they attend to the cache and to
+each other, so n codes cost n incremental steps and the result equals recomputing the
 whole sequence at every step.  Longer sequences run in overlapping windows of
-block_size codes (block_size - 1 input steps, exactly what training sees) with hop
-block_size // 2: each new window re-feeds the last block_size - hop generated codes as
-its prefix (positions restart at 0; the prefix goes through in one batched forward) and
-generates the next hop codes, so the first codes of a window are conditioned on the
-previous ones and there is no jump at the joins.  The total cost is linear in n.
+block_size codes with hop block_size // 2: each new window starts with START and
+re-feeds the last block_size - hop generated codes as its prefix (positions restart at
+0; the prefix goes through in one batched forward) and generates the next hop codes,
+so the first codes of a window are conditioned on the previous ones and there is no
+jump at the joins.  The total cost is linear in n.
 """
 from __future__ import annotations
 
@@ -108,8 +123,13 @@ class CoSpeechGPT(nn.Module):
         self.onset_dim = cfg.audio.onset_dim if onset_dim is None else onset_dim
         self.n_embd = g.n_embd
         self.cond_emb = nn.Linear(self.onset_dim, g.n_embd)
-        self.tok_emb_mu = nn.Embedding(self.M, g.n_embd)
-        self.tok_emb_L = nn.Embedding(self.M, g.n_embd)
+        self.K = cfg.num_regions
+        self.ref_emb = nn.Linear(5 * self.K, g.n_embd)
+        self.register_buffer("ref_mean", torch.zeros(5 * self.K))
+        self.register_buffer("ref_std", torch.ones(5 * self.K))
+        self.START = self.M                   # the start token of both code streams
+        self.tok_emb_mu = nn.Embedding(self.M + 1, g.n_embd)
+        self.tok_emb_L = nn.Embedding(self.M + 1, g.n_embd)
         self.pos_emb = nn.Parameter(torch.zeros(1, 3 * g.block_size, g.n_embd))
         self.drop = nn.Dropout(g.dropout)
         self.blocks = nn.ModuleList([Block(g.n_embd, g.n_head, g.dropout) for _ in range(g.n_layer)])
@@ -133,18 +153,38 @@ class CoSpeechGPT(nn.Module):
         elif isinstance(m, nn.Embedding):
             nn.init.normal_(m.weight, std=0.02)
 
+    @torch.no_grad()
+    def set_normalisation(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Per-channel mean and std (5K,) of the reference regions (mu 2, Lp 3 per region)."""
+        self.ref_mean.copy_(torch.as_tensor(mean, dtype=self.ref_mean.dtype).reshape(-1))
+        self.ref_std.copy_(torch.as_tensor(std, dtype=self.ref_std.dtype).reshape(-1).clamp_min(1e-6))
+
+    def ref_embedding(self, ref: torch.Tensor | None, B: int) -> torch.Tensor:
+        """Reference regions (B, K, 5) (or (K, 5), or None) -> (B, 1, n_embd)."""
+        w = self.ref_emb.weight
+        if ref is None:
+            return self.ref_emb.bias.view(1, 1, -1).expand(B, 1, -1)
+        ref = torch.as_tensor(ref).to(device=w.device, dtype=w.dtype)
+        if ref.dim() == 2:
+            ref = ref[None]
+        if ref.dim() != 3 or ref.shape[1:] != (self.K, 5) or ref.shape[0] not in (1, B):
+            raise ValueError(f"ref must be ({B}, {self.K}, 5), got {tuple(ref.shape)}")
+        x = (ref.reshape(ref.shape[0], -1) - self.ref_mean) / self.ref_std
+        return self.ref_emb(x).unsqueeze(1).expand(B, 1, -1)
+
     # --- the transformer over one (part of a) sequence -----------------------------------
     def _embed(self, codes_mu: torch.Tensor, codes_L: torch.Tensor, onset: torch.Tensor,
-               start: int) -> tuple[torch.Tensor, torch.Tensor]:
+               start: int, ref_e: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Tokens of stream positions start .. start+t-1 -> x (B, 3t, C) in the order
-        [audio, mu, L], and the step index of each token (3t,)."""
+        [audio, mu, L], and the step index of each token (3t,); ref_e (B, 1, C) is the
+        reference embedding added to the audio tokens."""
         t = codes_mu.shape[1]
         bs = self.block_size
         if start + t > bs:
             raise ValueError(f"at most block_size = {bs} steps per window, "
                              f"got positions up to {start + t - 1}")
         pos = torch.arange(start, start + t, device=codes_mu.device)
-        a = self.cond_emb(onset) + self.pos_emb[:, pos]
+        a = self.cond_emb(onset) + ref_e + self.pos_emb[:, pos]
         m = self.tok_emb_mu(codes_mu) + self.pos_emb[:, bs + pos]
         ll = self.tok_emb_L(codes_L) + self.pos_emb[:, 2 * bs + pos]
         return self.drop(torch.cat([a, m, ll], dim=1)), pos.repeat(3)
@@ -163,24 +203,32 @@ class CoSpeechGPT(nn.Module):
         t = x.shape[1] // 3
         return self.head_mu(x[:, t:2 * t]), self.head_L(x[:, 2 * t:])
 
-    def forward(self, codes_mu: torch.Tensor, codes_L: torch.Tensor, onset: torch.Tensor):
-        """codes (B, t) long, onset (B, t, onset_dim) aligned with them (the condition of
-        step i+1 beside the codes of step i), t <= block_size.
-        -> (logits_mu, logits_L), each (B, t, M); position i predicts the codes of step i+1."""
+    def forward(self, codes_mu: torch.Tensor, codes_L: torch.Tensor, onset: torch.Tensor,
+                ref: torch.Tensor | None = None):
+        """Input codes (B, t) long (position j: the codes of step j-1, START at j = 0),
+        onset (B, t, onset_dim) of steps 0..t-1, t <= block_size; ref (B, K, 5) the
+        reference regions (None: the mean reference).
+        -> (logits_mu, logits_L), each (B, t, M); position j predicts the codes of step j."""
         B, t = codes_mu.shape
         if codes_L.shape != (B, t) or onset.shape != (B, t, self.onset_dim):
             raise ValueError(f"expected codes (B, t) and onset (B, t, {self.onset_dim}); got "
                              f"{tuple(codes_mu.shape)}, {tuple(codes_L.shape)}, {tuple(onset.shape)}")
-        x, steps = self._embed(codes_mu, codes_L, onset, 0)
+        x, steps = self._embed(codes_mu, codes_L, onset, 0, self.ref_embedding(ref, B))
         return self._run(x, steps)
 
-    def loss(self, codes_mu: torch.Tensor, codes_L: torch.Tensor, onset: torch.Tensor) -> torch.Tensor:
+    def shifted(self, codes: torch.Tensor) -> torch.Tensor:
+        """Codes (B, t) of steps 0..t-1 -> the input codes (B, t): START, codes[:, :-1]."""
+        start = torch.full_like(codes[:, :1], self.START)
+        return torch.cat([start, codes[:, :-1]], dim=1)
+
+    def loss(self, codes_mu: torch.Tensor, codes_L: torch.Tensor, onset: torch.Tensor,
+             ref: torch.Tensor | None = None) -> torch.Tensor:
         """Supplement eq. 3 on whole clips: codes (B, T') and onset (B, T', D) of the same
-        steps.  Mean over the T' - 1 predicted steps of CE(d_mu) + CE(d_L), so about
-        2 log M at initialisation."""
-        logits_mu, logits_L = self.forward(codes_mu[:, :-1], codes_L[:, :-1], onset[:, 1:])
-        ce_mu = F.cross_entropy(logits_mu.reshape(-1, self.M), codes_mu[:, 1:].reshape(-1))
-        ce_L = F.cross_entropy(logits_L.reshape(-1, self.M), codes_L[:, 1:].reshape(-1))
+        steps, ref (B, K, 5) the clips' first-frame regions.  Mean over the T' steps of
+        CE(d_mu) + CE(d_L), so about 2 log M at initialisation."""
+        logits_mu, logits_L = self.forward(self.shifted(codes_mu), self.shifted(codes_L), onset, ref)
+        ce_mu = F.cross_entropy(logits_mu.reshape(-1, self.M), codes_mu.reshape(-1))
+        ce_L = F.cross_entropy(logits_L.reshape(-1, self.M), codes_L.reshape(-1))
         return ce_mu + ce_L
 
     # --- generation --------------------------------------------------------------------------
@@ -198,32 +246,35 @@ class CoSpeechGPT(nn.Module):
         return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
 
     def _window(self, mu: torch.Tensor, L: torch.Tensor, onset: torch.Tensor, g: int, known: int,
-                end: int, pick, use_cache: bool) -> None:
+                end: int, pick, use_cache: bool, ref_e: torch.Tensor, ref) -> None:
         """Fill codes g+known .. end-1 of `mu`, `L` (in place), the codes g .. g+known-1
-        being known.  Input position j holds codes g+j and onset g+j+1."""
+        being known.  Input position j holds codes g+j-1 (START at j = 0) and onset g+j."""
+        inp_mu, inp_L = self.shifted(mu[:, g:end]), self.shifted(L[:, g:end])
         if use_cache:
             cache = KVCache(len(self.blocks))
-            if known >= 2:   # the prefix except its last code, in one batched call
-                x, steps = self._embed(mu[:, g:g + known - 1], L[:, g:g + known - 1],
-                                       onset[:, g + 1:g + known], 0)
+            if known >= 1:   # the prefix, in one batched call (its logits are known codes)
+                x, steps = self._embed(inp_mu[:, :known], inp_L[:, :known], onset[:, g:g + known], 0, ref_e)
                 self._run(x, steps, cache)
-            for j in range(known - 1, end - g - 1):
-                x, steps = self._embed(mu[:, g + j:g + j + 1], L[:, g + j:g + j + 1],
-                                       onset[:, g + j + 1:g + j + 2], j)
+            for j in range(known, end - g):
+                x, steps = self._embed(inp_mu[:, j:j + 1], inp_L[:, j:j + 1], onset[:, g + j:g + j + 1], j, ref_e)
                 lm, ll = self._run(x, steps, cache)
-                mu[:, g + j + 1], L[:, g + j + 1] = pick(lm[:, -1]), pick(ll[:, -1])
+                mu[:, g + j], L[:, g + j] = pick(lm[:, -1]), pick(ll[:, -1])
+                if j + 1 < end - g:
+                    inp_mu[:, j + 1], inp_L[:, j + 1] = mu[:, g + j], L[:, g + j]
         else:            # reference: recompute the whole window at every step
-            for j in range(known - 1, end - g - 1):
-                lm, ll = self.forward(mu[:, g:g + j + 1], L[:, g:g + j + 1], onset[:, g + 1:g + j + 2])
-                mu[:, g + j + 1], L[:, g + j + 1] = pick(lm[:, -1]), pick(ll[:, -1])
+            for j in range(known, end - g):
+                lm, ll = self.forward(self.shifted(mu[:, g:g + j + 1]), self.shifted(L[:, g:g + j + 1]),
+                                      onset[:, g:g + j + 1], ref)
+                mu[:, g + j], L[:, g + j] = pick(lm[:, -1]), pick(ll[:, -1])
 
     @torch.no_grad()
-    def generate(self, onset: torch.Tensor, first_mu, first_L, temperature: float = 1.0,
+    def generate(self, onset: torch.Tensor, temperature: float = 1.0,
                  top_k: int | None = None, greedy: bool = True,
-                 generator: torch.Generator | None = None, use_cache: bool = True):
-        """onset (B, n, onset_dim): the condition of each of the n code steps (step 0's is
-        not used: its codes are given).  first_mu, first_L: int or (B,) long, the codes of
-        step 0 (VQMotion.rest_codes()[k][0]).  -> (codes_mu, codes_L), each (B, n) long.
+                 generator: torch.Generator | None = None, use_cache: bool = True,
+                 ref: torch.Tensor | None = None):
+        """onset (B, n, onset_dim): the condition of each of the n code steps.  ref
+        (B, K, 5): the reference regions (None: the mean reference).
+        -> (codes_mu, codes_L), each (B, n) long, in 0..M-1.
 
         greedy=True takes the most probable code (the paper); greedy=False samples at
         `temperature` from the `top_k` most probable, drawing from `generator` (seeded:
@@ -236,21 +287,20 @@ class CoSpeechGPT(nn.Module):
         onset = onset.to(self.pos_emb.dtype)
         mu = torch.zeros(B, n, dtype=torch.long, device=dev)
         L = torch.zeros(B, n, dtype=torch.long, device=dev)
-        mu[:, 0] = torch.as_tensor(first_mu, dtype=torch.long, device=dev).reshape(-1).expand(B)
-        L[:, 0] = torch.as_tensor(first_L, dtype=torch.long, device=dev).reshape(-1).expand(B)
 
         def pick(logits):
             return self._pick(logits, greedy, temperature, top_k, generator)
+        ref_e = self.ref_embedding(ref, B)
 
         bs = self.block_size
         hop = max(1, bs // 2)
         was_training = self.training
         self.eval()
         try:
-            g, known = 0, 1
+            g, known = 0, 0
             while True:
                 end = min(n, g + bs)
-                self._window(mu, L, onset, g, known, end, pick, use_cache)
+                self._window(mu, L, onset, g, known, end, pick, use_cache, ref_e, ref)
                 if end == n:
                     break
                 g, known = end - (bs - hop), bs - hop

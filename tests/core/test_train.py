@@ -94,7 +94,10 @@ def test_every_stage_learns_a_tiny_overfit(data, run_dirs):
         return np.mean(h[-n:]) < np.mean(h[:n])
     h = _stage("motion", d, cfg, run, 16, batch=2, lr=1e-3)["history"]
     assert falls(h), h
-    h = _stage("vq", d, cfg, run, 40, batch=8, lr=3e-3)["history"]
+    parts = _stage("vq", d, cfg, run, 40, batch=8, lr=3e-3)["parts"]
+    # the reconstruction (in the normalised units) falls; the codebook terms may grow
+    # at first, as the encoder's outputs leave the codebook's small initial range
+    h = [p["recon_mu"] + p["recon_L"] for p in parts]
     assert falls(h), h
     assert os.path.exists(run / "motion_cache.npz")
     h = _stage("gpt", d, cfg, run, 30, batch=8, lr=3e-3, refine_batch=2, refine_frames=16)["history"]
@@ -222,7 +225,7 @@ def test_all_assembles_a_loadable_model(data, run_dirs):
 
 def test_refinement_target_matches_inference_pattern():
     """GT = pattern + residual, with the pattern computed exactly as pipeline.predict_motion
-    does from codes (VQ decode + cumulative sum from the first frame)."""
+    does from codes by default (VQ decode + drift-anchored sum from the first frame)."""
     from core.config import tiny
     from core.models.angie import Angie
     from core.pipeline import GenerateOptions, predict_motion
@@ -237,7 +240,7 @@ def test_refinement_target_matches_inference_pattern():
     assert codes_mu.shape == (2, n // 8) and res.shape == (2, n, K, 5)
     onset = np.zeros((n // 8, cfg.audio.onset_dim), np.float32)
     mfcc = np.zeros((n, 28, 12), np.float32)
-    m = predict_motion(model, mfcc, onset, mu[0, 0], Lp[0, 0], GenerateOptions(refine=False, anchor_s=0.0),
+    m = predict_motion(model, mfcc, onset, mu[0, 0], Lp[0, 0], GenerateOptions(refine=False),
                        codes=(codes_mu[:1], codes_L[:1]))
     torch.testing.assert_close(m.mu + res[0, ..., :2], mu[0], atol=1e-5, rtol=0)
     from core.regions import positive_L      # inference constrains the pattern's L
