@@ -19,11 +19,16 @@ GT                      the real motion.  FGD is 0 by definition (the paper's 0.
                         the FGD between two halves of the real clips (alternate clips
                         of the sorted list) is reported beside it as
                         "gt_fgd_halves" for scale.
-ANGIE                   `pipeline.predict_motion`: GPT top-1 codes from the rest code,
-                        VQ decoder, cumulative sum from the reference with the drift
-                        anchor (GenerateOptions.anchor_s, 1 s), + refinement.
+ANGIE                   `pipeline.predict_motion`: GPT top-1 codes (conditioned on the
+                        audio and the reference's regions), VQ decoder, cumulative sum
+                        from the reference with the drift anchor
+                        (GenerateOptions.anchor_s, regions.ANCHOR_S), + refinement.
 ANGIE w/o refinement    the same codes, refinement off (GenerateOptions.refine=False).
 ANGIE w/o drift anchor  the same codes, the paper's plain cumulative sum (anchor_s=0).
+ANGIE w/o reference condition
+                        the GPT given the mean reference instead of the clip's first
+                        frame (`predict_motion(..., ref_condition=False)`), otherwise as
+                        ANGIE: what the reference condition adds.
 ANGIE w/o quantization  a continuous regression of the same motion (the paper's
                         ablation): `ContinuousRegressor`, per frame onset features and
                         the mean and standard deviation over the MFCC window ->
@@ -33,10 +38,9 @@ ANGIE w/o quantization  a continuous regression of the same motion (the paper's
                         of 16 clips at random offsets) on the GT motion of DATA's train
                         split (of all of DATA when the train split is empty), seeded.
                         Its deltas are integrated from the reference; no refinement.
-random codes            codes drawn uniformly from the M entries of each codebook
-                        (seeded per clip), first code the VQ's rest code as in every
-                        generated sequence, decoded by the VQ, + refinement: the GPT's
-                        choice replaced by chance.
+random codes            every code drawn uniformly from the M entries of each codebook
+                        (seeded), decoded by the VQ, + refinement: the GPT's choice
+                        replaced by chance.
 mismatched audio        predict_motion (as ANGIE) from the audio features of another
                         clip of the split whose frames do not overlap this clip (another
                         video, or at least T frames away in the same one), assigned as a
@@ -56,8 +60,13 @@ Stage 1: `metrics.stage1_metrics` on --pairs (default 64) (source, driving) fram
 of the split's clips (`ClipDataset.frame_pairs`, seeded): reconstruction L1 and the
 region-mean distance, under "motion" in the JSON.
 
-Output: a markdown table on stdout (method | FGD | BC | Diversity), the stage-1 table,
-and with --json: {"rows": {method: {"FGD", "BC", "Diversity", "Diversity_std"}},
+BC per motion beat (`metrics.beat_precision`, not in the paper) is reported beside:
+the paper's BC averages over audio onsets and so rewards any motion with many speed
+minima, this one averages over motion beats and counts the ones away from onsets.
+
+Output: a markdown table on stdout (method | FGD | BC | Diversity | BC per motion
+beat), the stage-1 table, and with --json: {"rows": {method: {"FGD", "BC",
+"Diversity", "Diversity_std", "BC_motion"}},
 "motion": {...}, "split", "clips", "fgd_ae", ...}.  Non-finite numbers are written as
 null.  Progress goes to stderr.  Everything is seeded: the same options give the same
 numbers on the same machine.
@@ -80,7 +89,7 @@ from . import metrics as Mx
 from .errors import AngieInputError
 
 ROWS = ("GT", "ANGIE", "ANGIE w/o refinement", "ANGIE w/o quantization", "random codes",
-        "mismatched audio", "ANGIE w/o drift anchor")
+        "mismatched audio", "ANGIE w/o drift anchor", "ANGIE w/o reference condition")
 NOQUANT_STEPS = 600
 NOQUANT_BATCH = 16
 NOQUANT_LR = 1e-3
@@ -214,12 +223,13 @@ def _fmt(x, nd=3):
 
 
 def markdown_table(rows: dict) -> str:
-    lines = ["| method | FGD | BC | Diversity |", "|---|---|---|---|"]
+    lines = ["| method | FGD | BC | Diversity | BC per motion beat |", "|---|---|---|---|---|"]
     for name, r in rows.items():
         div = _fmt(r["Diversity"], 3)
         if r.get("Diversity_std") is not None and math.isfinite(r["Diversity_std"]):
             div += f" ± {r['Diversity_std']:.3f}"
-        lines.append(f"| {name} | {_fmt(r['FGD'])} | {_fmt(r['BC'])} | {div} |")
+        lines.append(f"| {name} | {_fmt(r['FGD'])} | {_fmt(r['BC'])} | {div} | "
+                     f"{_fmt(r.get('BC_motion'))} |")
     return "\n".join(lines)
 
 
@@ -351,7 +361,6 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     opts_noanchor = GenerateOptions(seed=seed, refine=True, anchor_s=0.0, device=str(dev))
     rows_motion: dict[str, list] = {r: [] for r in ROWS if r != "GT"}
     perm = derangement(ds.clips, T, np.random.default_rng(seed + 7))
-    rest_mu, rest_L = model.vq.rest_codes(T)
     M_mu, M_L = model.vq.quant_mu.M, model.vq.quant_L.M
     gen = torch.Generator().manual_seed(seed + 11)
 
@@ -369,10 +378,11 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
             as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noref, codes=codes)))
         rows_motion["ANGIE w/o drift anchor"].append(   # the paper's plain cumulative sum
             as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noanchor, codes=codes)))
+        rows_motion["ANGIE w/o reference condition"].append(
+            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts, ref_condition=False)))
         n_codes = m.codes_mu.shape[0]
         rc_mu = torch.randint(0, M_mu, (1, n_codes), generator=gen)
         rc_L = torch.randint(0, M_L, (1, n_codes), generator=gen)
-        rc_mu[0, 0], rc_L[0, 0] = rest_mu[0].cpu(), rest_L[0].cpu()
         rows_motion["random codes"].append(
             as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts, codes=(rc_mu, rc_L))))
         j = perm[i]
@@ -412,13 +422,16 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
         if not np.isfinite(x).all():
             _log(f"warning: row '{name}' has non-finite motion; its metrics are n/a")
             results[name] = {"FGD": float("nan"), "BC": float("nan"),
-                             "Diversity": float("nan"), "Diversity_std": float("nan")}
+                             "Diversity": float("nan"), "Diversity_std": float("nan"),
+                             "BC_motion": float("nan")}
             continue
         f = Mx.ae_features(ae, x)
         fg = 0.0 if name == "GT" else Mx.frechet_distance(real_f, f)
         bc = Mx.mean_bc(beats, list(x), NATIVE_FPS)
         dm, dsd = Mx.diversity_of_features(f, 400, 5, seed)
-        results[name] = {"FGD": fg, "BC": bc, "Diversity": dm, "Diversity_std": dsd}
+        bcm = Mx.mean_beat_precision(beats, list(x), NATIVE_FPS)
+        results[name] = {"FGD": fg, "BC": bc, "Diversity": dm, "Diversity_std": dsd,
+                         "BC_motion": bcm}
     halves = None
     if len(gt) >= 4:
         halves = Mx.frechet_distance(real_f[0::2], real_f[1::2])

@@ -34,6 +34,16 @@ BC (beat consistency, HA2G style)
     sigma = 0.1 s.  No motion beat gives 0 per audio beat; no audio beat gives NaN
     (the clip does not count; `mean_bc` skips it).
 
+BC per motion beat (a supplementary number, not the paper's)
+    The same exp(-d^2 / (2 sigma^2)) averaged the other way round: over the motion
+    beats inside the clip, d the distance to the nearest audio onset
+    (`beat_precision`).  The paper's BC averages over the audio onsets, so it grows with
+    the number of motion beats whatever their timing: on the synthetic benchmark
+    random code sequences, with a kink at almost every code boundary, score at least
+    as high as the real motion.  Averaged over motion beats, every beat that lands
+    away from an onset counts against the motion.  Clips without motion beats or
+    without audio beats do not count.
+
 Diversity
     Mean L1 distance (sum of absolute differences) between the autoencoder features
     of random pairs of distinct generated clips, `pairs` = 400 pairs per seed,
@@ -261,6 +271,29 @@ def beat_consistency(audio_beat_times_s, motion, fps: float, sigma: float = BC_S
         return 0.0
     d2 = ((a[:, None] - m[None, :]) ** 2).min(axis=1)
     return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+
+
+def beat_precision(audio_beat_times_s, motion, fps: float, sigma: float = BC_SIGMA,
+                   drop: float = BEAT_DROP) -> float:
+    """BC per motion beat of one clip (see the module docstring): mean over the motion
+    beats of `motion` (T, K, 5) of exp(-min_a (m - a)^2 / (2 sigma^2)) over the audio
+    beats a inside [0, T / fps); NaN when the clip has no motion beat or no audio beat."""
+    T = np.asarray(motion).shape[0]
+    a = np.asarray(audio_beat_times_s, np.float64).reshape(-1)
+    a = a[(a >= 0) & (a < T / float(fps))]
+    m = motion_beats(motion, fps, drop)
+    if a.size == 0 or m.size == 0:
+        return float("nan")
+    d2 = ((m[:, None] - a[None, :]) ** 2).min(axis=1)
+    return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+
+
+def mean_beat_precision(audio_beats: Iterable, motions: Iterable, fps: float,
+                        sigma: float = BC_SIGMA) -> float:
+    """Mean `beat_precision` over clips (clips where it is NaN are skipped)."""
+    v = [beat_precision(a, m, fps, sigma) for a, m in zip(audio_beats, motions)]
+    v = [x for x in v if math.isfinite(x)]
+    return float(np.mean(v)) if v else float("nan")
 
 
 def mean_bc(audio_beats: Iterable, motions: Iterable, fps: float, sigma: float = BC_SIGMA) -> float:

@@ -84,7 +84,7 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
             "--fgd-steps", "15", "--noquant-steps", "10", "--pairs", "4", "--device", "cpu"]
     assert E.main(args) == 0
     printed = capsys.readouterr().out
-    assert "| method | FGD | BC | Diversity |" in printed
+    assert "| method | FGD | BC | Diversity | BC per motion beat |" in printed
     assert "reconstruction L1" in printed
     with open(out) as f:
         res = json.load(f)
@@ -92,6 +92,9 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
     for name, r in res["rows"].items():
         for key in ("FGD", "BC", "Diversity", "Diversity_std"):
             assert r[key] is not None and math.isfinite(r[key]), (name, key, r)
+        # no motion beat in any clip (an untrained model may hold still): no precision
+        assert (r["BC_motion"] is None) == (r["BC"] == 0.0), (name, r)
+        assert r["BC_motion"] is None or 0 <= r["BC_motion"] <= 1
         assert r["FGD"] >= 0 and 0 <= r["BC"] <= 1 and r["Diversity"] >= 0
         assert f"| {name} |" in printed
     assert res["rows"]["GT"]["FGD"] == 0.0

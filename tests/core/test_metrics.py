@@ -103,6 +103,25 @@ def test_bc_high_on_beat_low_when_shifted():
     assert M.mean_bc([audio, []], [m, m], fps) == pytest.approx(bc)
 
 
+def test_bc_rewards_extra_motion_beats_beat_precision_does_not():
+    """Motion beats at every audio onset plus as many again halfway between: the paper's
+    BC (over audio onsets) stays high, BC per motion beat halves; a still clip has no
+    motion beats and does not count."""
+    fps = 25
+    beats = [20, 50, 80, 110, 140, 170]
+    audio = np.array(beats) / fps
+    exact = _beat_motion(beats)
+    extra = _beat_motion(sorted(beats + [b + 15 for b in beats[:-1]]))
+    assert M.beat_consistency(audio, extra, fps) > 0.9
+    assert M.beat_precision(audio, exact, fps) > 0.95
+    p = M.beat_precision(audio, extra, fps)
+    assert 0.45 < p < 0.65
+    assert np.isnan(M.beat_precision(audio, np.zeros((200, 4, 5)), fps))
+    assert np.isnan(M.beat_precision([], exact, fps))
+    assert M.mean_beat_precision([audio, audio], [exact, np.zeros((200, 4, 5))], fps) \
+        == pytest.approx(M.beat_precision(audio, exact, fps))
+
+
 # ------------------------------------------------------------------------ diversity
 
 def _clips(n, T, K, seed=0):
