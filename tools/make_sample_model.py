@@ -1,20 +1,23 @@
 """`make sample-model`: retrain the shipped sample model from scratch, fixed seeds.
 
-    python tools/make_sample_model.py [--work out/sample-model] [--minutes 6] [--threads 1]
+    python tools/make_sample_model.py [--work out/sample-model] [--minutes 15] [--threads 2]
 
 1. `python -m core synth`: 2 speakers x --minutes minutes in 20 s clips, 64 px, seed 0;
 2. `python -m core prepare --config tiny` (split seed 0: 10 % of the clips, spread over
    both speakers, are held out as the test split);
 3. `python -m core train --all --config tiny` with the step counts below (chosen so the
    whole run takes about 30-40 minutes on a 2-core CPU), seed 0, the trainer's default
-   learning rates and the paper's VQ loss (see LR, VQ_TRAJ_WEIGHT);
+   learning rates and the paper's VQ loss plus the trajectory L1 (see LR,
+   VQ_TRAJ_WEIGHT);
 4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
    to samples/models/angie-tiny.safetensors (<= 25 MB);
 5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
    held-out clip) and samples/speaker.png (that clip's first frame at model resolution).
 
 Prints the time every step took and writes WORK/timings.json.  Steps whose outputs are
-there are redone only with --fresh (training resumes from its checkpoints anyway).
+there are redone only with --fresh (training resumes from its checkpoints anyway);
+footage synthesised with other settings (minutes, seed) is removed with what was made
+from it.
 """
 from __future__ import annotations
 
@@ -27,16 +30,16 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:          # the ship step reads the model's header with core/
+    sys.path.insert(0, ROOT)
 
-STEPS = {"motion": 1000, "vq": 1500, "gpt": 500, "fgd": 600}
+STEPS = {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
-# The shipped model uses the trainer's defaults (MRAA's motion lr 2e-4, the paper's VQ
-# loss).  Knobs tried but not shipped (a run was not finished): motion lr 1e-3 (tighter
-# regions after 150 steps) and --vq-traj-weight 1 (an L1 on the integrated trajectory
-# against the drift of the decoded deltas).
+# The trainer's default learning rates (MRAA's motion lr 2e-4); the VQ adds the
+# trajectory L1 (--vq-traj-weight 1, in the VQ's normalised units) to the paper's loss.
 LR: dict = {}
-VQ_TRAJ_WEIGHT = 0.0
-REFINE = {"batch": 4, "frames": 32}
+VQ_TRAJ_WEIGHT = 1.0
+REFINE = {"batch": 8, "frames": 32}
 SEED = 0
 MAX_MB = 25.0
 
@@ -51,9 +54,10 @@ def run(cmd, env=None):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", default=os.path.join(ROOT, "out", "sample-model"))
-    p.add_argument("--minutes", type=float, default=6.0, help="synthetic minutes per speaker")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads of the trainer (1 is fastest on a busy 2-core machine)")
+    p.add_argument("--minutes", type=float, default=15.0, help="synthetic minutes per speaker")
+    p.add_argument("--threads", type=int, default=2,
+                   help="torch threads of the trainer (2 = both cores of the machine it was made on; "
+                        "1 is faster when other jobs load the machine)")
     p.add_argument("--demo-seconds", type=float, default=10.0)
     p.add_argument("--fresh", action="store_true", help="delete WORK first")
     for s in STEPS:
@@ -80,7 +84,20 @@ def main(argv=None) -> int:
         print(f"make_sample_model: {name} took {times[name]:.0f} s "
               f"({times[name] / 60:.1f} min)", file=sys.stderr, flush=True)
 
-    if not os.path.exists(os.path.join(synth, "manifest.json")):
+    def synth_is_current() -> bool:
+        try:
+            with open(os.path.join(synth, "manifest.json"), encoding="utf-8") as f:
+                m = json.load(f)
+        except (OSError, ValueError):
+            return False
+        return (m.get("minutes") == a.minutes and m.get("seed") == SEED and m.get("size") == 64
+                and len(m.get("speakers", [])) == 2)
+
+    if not synth_is_current():
+        for d in (synth, data, runs):         # footage of other settings: start over
+            if os.path.isdir(d):
+                print(f"make_sample_model: {d} is from other settings; removing it", file=sys.stderr)
+                shutil.rmtree(d)
         step("synth", lambda: run([py, "-m", "core", "synth", "--out", synth, "--speakers", "2",
                                    "--minutes", str(a.minutes), "--seed", str(SEED), "--size", "64",
                                    "--clip-seconds", "20"], env))
@@ -111,9 +128,8 @@ def main(argv=None) -> int:
             raise SystemExit(f"make_sample_model: {dst} is {mb:.1f} MB, over {MAX_MB} MB")
         from core.checkpoint import read_header
         stages = read_header(dst)[0].get("stages", "").split(",")
-        fgd = os.path.join(runs, "fgd.safetensors")
-        if "fgd" not in stages and os.path.exists(fgd):      # older models.angie: ship it beside
-            shutil.copyfile(fgd, os.path.join(models, "angie-tiny.fgd.safetensors"))
+        if "fgd" not in stages:
+            raise SystemExit(f"make_sample_model: {dst} has no fgd stage (stages {stages})")
         with open(os.path.join(data, "index.json")) as f:
             idx = json.load(f)
         test = [v for v in idx["videos"] if v["split"] == "test"]
