@@ -89,9 +89,14 @@ class FlowPredictor(nn.Module):
         deformed = deformed.view(b, k + 1, c, h, w)
         x = torch.cat([heat.unsqueeze(2), deformed], dim=2).view(b, (k + 1) * (c + 1), h, w)
         feat = self.hourglass(x)
-        mask = F.softmax(self.mask(feat), dim=1)
+        # the mask and occlusion heads read the same features with the same 7 x 7 window:
+        # one convolution to K + 2 channels (a convolution to 1 channel runs at a tenth of
+        # the usual rate on a CPU); the same values as the two convolutions apart
+        heads = F.conv2d(feat, torch.cat([self.mask.weight, self.occlusion.weight]),
+                         torch.cat([self.mask.bias, self.occlusion.bias]), padding=self.mask.padding)
+        mask = F.softmax(heads[:, :k + 1], dim=1)
         flow = torch.einsum("bkhw,bkhwi->bhwi", mask, motions)
-        occlusion = torch.sigmoid(self.occlusion(feat))
+        occlusion = torch.sigmoid(heads[:, k + 1:])
         return {"flow": flow, "mask": mask, "occlusion": occlusion}
 
     def forward(self, source_image: torch.Tensor, driving_regions: dict, source_regions: dict) -> dict:

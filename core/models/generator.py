@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from .. import regions as R
-from .hourglass import DownBlock2d, ResBlock2d, SameBlock2d, UpBlock2d
+from .hourglass import DownBlock2d, ResBlock2d, SameBlock2d, UpBlock2d, narrow_conv2d
 
 
 class Generator(nn.Module):
@@ -101,7 +101,7 @@ class Generator(nn.Module):
             out = block(out)
         if self.skips:
             out = apply(encoded[-(n + 1)], out)
-        out = torch.sigmoid(self.final(out))
+        out = torch.sigmoid(narrow_conv2d(out, self.final))
         if self.skips:
             out = apply(encoded[0], out)
         return out

@@ -7,6 +7,9 @@ has min(max_features, block_expansion * 2**(i+1)) channels.  The output keeps th
 input size and has `out_filters` = block_expansion + in_features channels (the last
 concatenation is with the input itself).  Input sides must be multiples of
 2**num_blocks.
+
+`narrow_conv2d` runs a k x k convolution with few output channels (the generator's
+final 7 x 7 convolution to 3 channels) in a form oneDNN runs fast on a CPU.
 """
 from __future__ import annotations
 
@@ -17,6 +20,36 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..regions import ALIGN_CORNERS
+
+#: narrow_conv2d's column form is used up to this many columns x output channels
+NARROW_MAX = 64
+
+
+def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
+    """conv(x) for a square, odd, stride-1, 'same'-padded convolution with few output
+    channels, computed on the CPU as one k x 1 convolution to k * C_out channels (the
+    k horizontal taps become output channels) plus k shifted sums.  oneDNN runs a
+    7 x 7 convolution to 3 channels at about a fifth of its usual rate (18 GFLOP/s on
+    the 2-core machine, 150 ms for two 256 x 256 frames of 64 channels); the column
+    form takes 62 ms.  The same sums in another order: equal up to float rounding.
+    Anything else (another device, shape or setting) is plain conv(x)."""
+    k = conv.kernel_size[0]
+    co = conv.out_channels
+    if (x.device.type != "cpu" or conv.kernel_size != (k, k) or k % 2 == 0 or k == 1
+            or conv.stride != (1, 1) or conv.dilation != (1, 1) or conv.groups != 1
+            or conv.padding != (k // 2, k // 2) or conv.padding_mode != "zeros"
+            or k * co > NARROW_MAX or x.dim() != 4):
+        return conv(x)
+    p = k // 2
+    w = conv.weight.permute(3, 0, 1, 2).reshape(k * co, conv.in_channels, k, 1)
+    y = F.conv2d(x, w, None, padding=(p, p))                  # (B, k * co, H, W + 2p)
+    B, _, H, Wp = y.shape
+    W = Wp - 2 * p
+    y = y.view(B, k, co, H, Wp)
+    out = y[:, 0, :, :, 0:W].clone() if conv.bias is None else y[:, 0, :, :, 0:W] + conv.bias.view(1, co, 1, 1)
+    for j in range(1, k):
+        out = out + y[:, j, :, :, j:j + W] if torch.is_grad_enabled() else out.add_(y[:, j, :, :, j:j + W])
+    return out
 
 
 class DownBlock2d(nn.Module):

@@ -1,5 +1,6 @@
 """Image models (tiny preset, random inputs): region predictor, flow predictor,
 generator; and a size check of the paper preset built on the meta device."""
+import pytest
 import torch
 
 from core import regions as R
@@ -159,3 +160,45 @@ def test_paper_preset_sizes():
     assert gen.first.conv.kernel_size == (7, 7) and gen.final.kernel_size == (7, 7)
     assert [f.shape[1] for f in enc[1:]] == [64, 128, 256]
     assert enc[-1].shape[2:] == (64, 64)
+
+
+@pytest.mark.parametrize("co,ci,k", [(3, 16, 7), (1, 8, 5), (2, 3, 3)])
+def test_narrow_conv2d_equals_the_convolution(co, ci, k):
+    from core.models.hourglass import narrow_conv2d
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(ci, co, k, padding=k // 2)
+    x = torch.randn(2, ci, 19, 23, requires_grad=True)
+    y = narrow_conv2d(x, conv)
+    ref = conv(x)
+    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-5)
+    g = torch.randn_like(ref)
+    gx, gw = torch.autograd.grad(y, (x, conv.weight), g)
+    rx, rw = torch.autograd.grad(ref, (x, conv.weight), g)
+    torch.testing.assert_close(gx, rx, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(gw, rw, rtol=1e-4, atol=1e-4)
+    with torch.inference_mode():                  # the in-place sums of inference
+        torch.testing.assert_close(narrow_conv2d(x.detach(), conv), ref.detach(), rtol=1e-5, atol=1e-5)
+    # wide or strided convolutions are left to conv itself
+    wide = torch.nn.Conv2d(ci, 32, k, padding=k // 2)           # k x 32 > NARROW_MAX
+    assert torch.equal(narrow_conv2d(x, wide), wide(x))
+    strided = torch.nn.Conv2d(ci, co, k, stride=2, padding=k // 2)
+    assert torch.equal(narrow_conv2d(x, strided), strided(x))
+
+
+def test_flow_heads_in_one_convolution_equal_the_two_heads():
+    """The mask and occlusion heads run as one convolution; their outputs are the
+    modules' own (softmax of `mask`, sigmoid of `occlusion`) on the hourglass features."""
+    torch.manual_seed(2)
+    net = FlowPredictor(CFG).eval()
+    src = torch.rand(2, 3, S, S)
+    drv, reg = random_regions(2, seed=1), random_regions(2, seed=3)
+    feats = {}
+    h = net.hourglass.register_forward_hook(lambda m, i, o: feats.setdefault("f", o))
+    with torch.no_grad():
+        out = net(src, drv, reg)
+    h.remove()
+    with torch.no_grad():
+        mask = torch.softmax(net.mask(feats["f"]), dim=1)
+        occ = torch.sigmoid(net.occlusion(feats["f"]))
+    torch.testing.assert_close(out["mask"], mask, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(out["occlusion"], occ, rtol=1e-5, atol=1e-6)
