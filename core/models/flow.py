@@ -89,14 +89,18 @@ class FlowPredictor(nn.Module):
         deformed = deformed.view(b, k + 1, c, h, w)
         x = torch.cat([heat.unsqueeze(2), deformed], dim=2).view(b, (k + 1) * (c + 1), h, w)
         feat = self.hourglass(x)
-        # the mask and occlusion heads read the same features with the same 7 x 7 window:
-        # one convolution to K + 2 channels (a convolution to 1 channel runs at a tenth of
-        # the usual rate on a CPU); the same values as the two convolutions apart
-        heads = F.conv2d(feat, torch.cat([self.mask.weight, self.occlusion.weight]),
-                         torch.cat([self.mask.bias, self.occlusion.bias]), padding=self.mask.padding)
-        mask = F.softmax(heads[:, :k + 1], dim=1)
+        if torch.is_grad_enabled():        # training: the two heads as they are
+            mask_logits, occ_logits = self.mask(feat), self.occlusion(feat)
+        else:
+            # inference: the mask and occlusion heads read the same features with the same
+            # 7 x 7 window, so one convolution to K + 2 channels (a convolution to 1
+            # channel runs at a tenth of the usual rate on a CPU); equal up to rounding
+            heads = F.conv2d(feat, torch.cat([self.mask.weight, self.occlusion.weight]),
+                             torch.cat([self.mask.bias, self.occlusion.bias]), padding=self.mask.padding)
+            mask_logits, occ_logits = heads[:, :k + 1], heads[:, k + 1:]
+        mask = F.softmax(mask_logits, dim=1)
         flow = torch.einsum("bkhw,bkhwi->bhwi", mask, motions)
-        occlusion = torch.sigmoid(heads[:, k + 1:])
+        occlusion = torch.sigmoid(occ_logits)
         return {"flow": flow, "mask": mask, "occlusion": occlusion}
 
     def forward(self, source_image: torch.Tensor, driving_regions: dict, source_regions: dict) -> dict:

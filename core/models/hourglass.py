@@ -32,10 +32,13 @@ def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
     7 x 7 convolution to 3 channels at about a fifth of its usual rate (18 GFLOP/s on
     the 2-core machine, 150 ms for two 256 x 256 frames of 64 channels); the column
     form takes 62 ms.  The same sums in another order: equal up to float rounding.
-    Anything else (another device, shape or setting) is plain conv(x)."""
+    Inference only (no autograd): training runs conv(x), so that a model trains to the
+    same bits however inference is computed.  Anything else (gradients, another device,
+    shape or setting) is plain conv(x)."""
     k = conv.kernel_size[0]
     co = conv.out_channels
-    if (x.device.type != "cpu" or conv.kernel_size != (k, k) or k % 2 == 0 or k == 1
+    if (torch.is_grad_enabled() or x.device.type != "cpu" or conv.kernel_size != (k, k)
+            or k % 2 == 0 or k == 1
             or conv.stride != (1, 1) or conv.dilation != (1, 1) or conv.groups != 1
             or conv.padding != (k // 2, k // 2) or conv.padding_mode != "zeros"
             or k * co > NARROW_MAX or x.dim() != 4):
@@ -48,7 +51,7 @@ def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
     y = y.view(B, k, co, H, Wp)
     out = y[:, 0, :, :, 0:W].clone() if conv.bias is None else y[:, 0, :, :, 0:W] + conv.bias.view(1, co, 1, 1)
     for j in range(1, k):
-        out = out + y[:, j, :, :, j:j + W] if torch.is_grad_enabled() else out.add_(y[:, j, :, :, j:j + W])
+        out.add_(y[:, j, :, :, j:j + W])
     return out
 
 

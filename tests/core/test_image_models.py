@@ -167,27 +167,25 @@ def test_narrow_conv2d_equals_the_convolution(co, ci, k):
     from core.models.hourglass import narrow_conv2d
     torch.manual_seed(0)
     conv = torch.nn.Conv2d(ci, co, k, padding=k // 2)
-    x = torch.randn(2, ci, 19, 23, requires_grad=True)
-    y = narrow_conv2d(x, conv)
-    ref = conv(x)
-    torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-5)
-    g = torch.randn_like(ref)
-    gx, gw = torch.autograd.grad(y, (x, conv.weight), g)
-    rx, rw = torch.autograd.grad(ref, (x, conv.weight), g)
-    torch.testing.assert_close(gx, rx, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(gw, rw, rtol=1e-4, atol=1e-4)
-    with torch.inference_mode():                  # the in-place sums of inference
-        torch.testing.assert_close(narrow_conv2d(x.detach(), conv), ref.detach(), rtol=1e-5, atol=1e-5)
-    # wide or strided convolutions are left to conv itself
-    wide = torch.nn.Conv2d(ci, 32, k, padding=k // 2)           # k x 32 > NARROW_MAX
-    assert torch.equal(narrow_conv2d(x, wide), wide(x))
-    strided = torch.nn.Conv2d(ci, co, k, stride=2, padding=k // 2)
-    assert torch.equal(narrow_conv2d(x, strided), strided(x))
+    x = torch.randn(2, ci, 19, 23)
+    with torch.inference_mode():
+        y, ref = narrow_conv2d(x, conv), conv(x)
+        torch.testing.assert_close(y, ref, rtol=1e-5, atol=1e-5)
+        assert not torch.equal(y, ref) or co * k <= 9       # it did take the column form
+        # wide or strided convolutions are left to conv itself
+        wide = torch.nn.Conv2d(ci, 32, k, padding=k // 2)       # k x 32 > NARROW_MAX
+        assert torch.equal(narrow_conv2d(x, wide), wide(x))
+        strided = torch.nn.Conv2d(ci, co, k, stride=2, padding=k // 2)
+        assert torch.equal(narrow_conv2d(x, strided), strided(x))
+    # training (autograd on) runs the convolution itself, bit for bit
+    xg = x.clone().requires_grad_(True)
+    assert torch.equal(narrow_conv2d(xg, conv), conv(xg))
 
 
 def test_flow_heads_in_one_convolution_equal_the_two_heads():
-    """The mask and occlusion heads run as one convolution; their outputs are the
-    modules' own (softmax of `mask`, sigmoid of `occlusion`) on the hourglass features."""
+    """At inference the mask and occlusion heads run as one convolution; their outputs
+    are the modules' own (softmax of `mask`, sigmoid of `occlusion`) on the hourglass
+    features, and training (autograd on) runs the modules themselves."""
     torch.manual_seed(2)
     net = FlowPredictor(CFG).eval()
     src = torch.rand(2, 3, S, S)
@@ -202,3 +200,5 @@ def test_flow_heads_in_one_convolution_equal_the_two_heads():
         occ = torch.sigmoid(net.occlusion(feats["f"]))
     torch.testing.assert_close(out["mask"], mask, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(out["occlusion"], occ, rtol=1e-5, atol=1e-6)
+    out_train = net(src, drv, reg)
+    assert torch.equal(out_train["occlusion"].detach(), occ)
