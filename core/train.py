@@ -396,8 +396,8 @@ class GPTStage(nn.Module):
 
     def forward(self, codes_mu, codes_L, onset, ref, mfcc, residual):
         ce = self.gpt.loss(codes_mu, codes_L, onset, ref)
-        ref = self.refine.loss(mfcc, residual)      # on the refinement windows (see make_batch)
-        return ce + REFINE_WEIGHT * ref, {"ce": ce.detach(), "refine_l1": ref.detach()}
+        refine_l1 = self.refine.loss(mfcc, residual)   # on the refinement windows (see make_batch)
+        return ce + REFINE_WEIGHT * refine_l1, {"ce": ce.detach(), "refine_l1": refine_l1.detach()}
 
 
 # ============================================================================ motion cache
