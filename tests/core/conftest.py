@@ -1,5 +1,7 @@
 """Shared fixtures of the core tests: real files on disk, a random tiny model."""
+import hashlib
 import os
+import pickle
 import wave
 
 import numpy as np
@@ -74,3 +76,27 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def tree_digest(folder) -> dict:
+    """{relative path: sha256} of every file under folder."""
+    out = {}
+    for root, _, files in os.walk(folder):
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, folder)] = hashlib.sha256(fh.read()).hexdigest()
+    return out
+
+
+@pytest.fixture
+def no_unpickling(monkeypatch):
+    """Any attempt to unpickle (torch.load, pickle.load/loads/Unpickler) fails the test."""
+    import torch
+
+    def boom(*a, **k):
+        raise AssertionError("something tried to unpickle")
+    monkeypatch.setattr(torch, "load", boom)
+    monkeypatch.setattr(pickle, "load", boom)
+    monkeypatch.setattr(pickle, "loads", boom)
+    monkeypatch.setattr(pickle, "Unpickler", boom)

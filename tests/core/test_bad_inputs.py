@@ -16,7 +16,6 @@ from the real messages (API and command line).
 from __future__ import annotations
 
 import errno
-import hashlib
 import json
 import os
 import pickle
@@ -39,7 +38,7 @@ if __name__ == "__main__":                      # the --table script
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from conftest import speechlike, write_wav  # noqa: E402
+from conftest import speechlike, tree_digest, write_wav  # noqa: E402
 from core.errors import AngieInputError  # noqa: E402
 
 SR = 16000
@@ -427,17 +426,6 @@ def make_base(folder, model=None) -> Base:
     return Base(folder, audio, image, model, os.path.join(folder, "CANARY-unpickled"))
 
 
-def tree_digest(folder) -> dict:
-    """{relative path: sha256} of every file under folder."""
-    out = {}
-    for root, _, files in os.walk(folder):
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, folder)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
-
-
 def siblings(out) -> list:
     parent, base = os.path.split(os.path.abspath(out))
     return sorted(n for n in os.listdir(parent) if n.startswith(base + ".")) if os.path.isdir(parent) else []
@@ -495,18 +483,6 @@ def previous(base):
     out = os.path.join(base.dir, "previous")
     run_job(base.audio, base.image, base.model, out, GenerateOptions(frames=3, device="cpu"))
     return out
-
-
-@pytest.fixture
-def no_unpickling(monkeypatch):
-    import torch
-
-    def boom(*a, **k):
-        raise AssertionError("something tried to unpickle")
-    monkeypatch.setattr(torch, "load", boom)
-    monkeypatch.setattr(pickle, "load", boom)
-    monkeypatch.setattr(pickle, "loads", boom)
-    monkeypatch.setattr(pickle, "Unpickler", boom)
 
 
 def _refusal_ok(case: Case, msg: str, a: dict):

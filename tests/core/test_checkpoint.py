@@ -45,16 +45,6 @@ def meta(**kw):
 
 
 @pytest.fixture
-def no_unpickling(monkeypatch):
-    def boom(*a, **k):
-        raise AssertionError("something tried to unpickle")
-    monkeypatch.setattr(torch, "load", boom)
-    monkeypatch.setattr(pickle, "load", boom)
-    monkeypatch.setattr(pickle, "loads", boom)
-    monkeypatch.setattr(pickle, "Unpickler", boom)
-
-
-@pytest.fixture
 def no_allocation(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("load_file called before the header was refused")

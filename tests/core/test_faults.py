@@ -10,7 +10,6 @@ byte-identical output of two separate processes.
   and seed (EXR frames, seeded sampling) give files with the same sha256, regions.json
   included.  (test_pipeline.py already compares two run_job calls in one process.)
 """
-import hashlib
 import json
 import os
 import shutil
@@ -22,20 +21,11 @@ import time
 
 import pytest
 
+from conftest import tree_digest
 from core.pipeline import GenerateOptions, run_job
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-
-
-def tree_digest(folder) -> dict:
-    out = {}
-    for root, _, files in os.walk(folder):
-        for f in files:
-            p = os.path.join(root, f)
-            with open(p, "rb") as fh:
-                out[os.path.relpath(p, folder)] = hashlib.sha256(fh.read()).hexdigest()
-    return out
 
 
 @pytest.fixture(scope="module")
