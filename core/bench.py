@@ -188,6 +188,7 @@ def naive_frames(model, source, mu_all, Lp_all, folder, opts, on_frame=None, amp
     import contextlib
 
     import torch
+    from .models.hourglass import inference_forms
     from .pipeline import FrameFiles, regions_to_pixels
     from .regions import L_to_cov
     n, K = mu_all.shape[:2]
@@ -198,7 +199,7 @@ def naive_frames(model, source, mu_all, Lp_all, folder, opts, on_frame=None, amp
     t0 = time.perf_counter()
     amp = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
            else contextlib.nullcontext())
-    with torch.no_grad(), amp:
+    with torch.no_grad(), amp, inference_forms():      # the blocks' forms the renderer runs
         for i in range(n):
             mu, Lp = mu_all[i:i + 1], Lp_all[i:i + 1]
             src_regions = model.region_predictor(source)

@@ -10,10 +10,32 @@ concatenation is with the input itself).  Input sides must be multiples of
 
 `narrow_conv2d` runs a k x k convolution with few output channels (the generator's
 final 7 x 7 convolution to 3 channels) in a form oneDNN runs fast on a CPU.
+
+Inference forms (`inference_forms()`, entered by the frame renderer): inside it, CPU
+inference (no autograd, BatchNorm in eval mode) computes the same functions with less
+work:
+* BatchNorm right after a convolution is folded into that convolution's weights and
+  bias (conv-BN-ReLU blocks, and the BN between the two convolutions of a ResBlock);
+* an up block, nearest x2 upsampling then a 3 x 3 convolution, runs (on inputs of at
+  least PHASE_MIN_PIXELS pixels) as one 3 x 3 convolution on the small input to 4 x C_out
+  channels (each output pixel of the 2 x 2
+  cell it came from sums 2 x 2 of the small input's pixels with sums of the kernel's
+  taps; the third row and column of each phase kernel are 0) followed by
+  pixel_shuffle: the same multiply-adds as before, on a quarter of the pixels, and
+  the upsampled copy of the input is never made.
+The folded and phase weights are computed once and kept on the block until a weight or
+statistic changes (tensor version) or moves.  Inputs of at most ONEDNN_MIN_VALUES
+values per sample keep the plain modules, so the renderer's batch-invariance check
+(pipeline.BatchInvariance) still covers every layer torch may run differently batched.
+The results equal the plain forms up to float rounding (tests bound the difference);
+training, evaluation and motion extraction never enter the context, so they keep their
+exact numbers (make sample-model still retrains to the same bits).
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 
 import torch
 import torch.nn as nn
@@ -23,6 +45,73 @@ from ..regions import ALIGN_CORNERS
 
 #: narrow_conv2d's column form is used up to this many columns x output channels
 NARROW_MAX = 64
+#: torch runs a one-sample convolution of at most this many input values with its native
+#: kernel and a batch with oneDNN (see pipeline.BatchInvariance); smaller inputs keep the
+#: plain modules inside inference_forms()
+ONEDNN_MIN_VALUES = 20480
+#: up blocks take the phase form on inputs of at least this many pixels: its weights are
+#: 4x larger (the zero taps), which costs more than it saves on small, deep maps (paper
+#: flow hourglass, 2 frames: 2048 -> 512 at 4 -> 8 px 33 ms plain, 65 ms phase; 256 -> 128
+#: at 64 -> 128 px 245 ms plain, 227 ms phase)
+PHASE_MIN_PIXELS = 64 * 64
+
+_FORMS = threading.local()
+
+
+@contextlib.contextmanager
+def inference_forms(on: bool = True):
+    """Within: CPU inference runs the blocks' inference forms (module docstring)."""
+    was = getattr(_FORMS, "on", False)
+    _FORMS.on = bool(on)
+    try:
+        yield
+    finally:
+        _FORMS.on = was
+
+
+def _use_forms(x: torch.Tensor, *norms: nn.BatchNorm2d) -> bool:
+    return (getattr(_FORMS, "on", False) and not torch.is_grad_enabled()
+            and x.device.type == "cpu" and x.dim() == 4 and x[0].numel() > ONEDNN_MIN_VALUES
+            and all(not n.training and n.track_running_stats and n.running_var is not None
+                    for n in norms))
+
+
+def _cached(block: nn.Module, name: str, tensors, make):
+    """make() -> tensors, kept on `block` until one of `tensors` changes or moves."""
+    key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors if t is not None)
+    hit = block.__dict__.get(name)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    with torch.no_grad():
+        val = make()
+    block.__dict__[name] = (key, val)
+    return val
+
+
+def fold_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weight, bias) of conv followed by eval-mode bn as one convolution."""
+    inv = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    w = conv.weight * inv.view(-1, 1, 1, 1)
+    b = bn.bias - bn.running_mean * inv
+    if conv.bias is not None:
+        b = b + conv.bias * inv
+    return w, b
+
+
+def phase_weights(w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """3 x 3 weights (C_out, C_in, 3, 3) applied after nearest x2 upsampling -> weights
+    (4 C_out, C_in, 3, 3) on the small input whose output, pixel_shuffle(2)'d, is the same.
+    Output pixel 2i + a reads the upsampled rows 2i + a - 1 .. 2i + a + 1, i.e. small rows
+    i - 1, i, i (a = 0) or i, i, i + 1 (a = 1); likewise for columns."""
+    co, ci = w.shape[:2]
+    taps = {0: ((0, (0,)), (1, (1, 2))), 1: ((1, (0, 1)), (2, (2,)))}   # phase: (small row, kernel rows)
+    out = w.new_zeros(co, 2, 2, ci, 3, 3)
+    for a in (0, 1):
+        for c in (0, 1):
+            for r, kr in taps[a]:
+                for q, kc in taps[c]:
+                    out[:, a, c, :, r, q] = w[:, :, list(kr)][:, :, :, list(kc)].sum((2, 3))
+    return out.reshape(4 * co, ci, 3, 3), b.repeat_interleave(4)
 
 
 def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
@@ -55,6 +144,10 @@ def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
     return out
 
 
+def _bn_tensors(conv: nn.Conv2d, bn: nn.BatchNorm2d):
+    return (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+
+
 class DownBlock2d(nn.Module):
     """conv3x3 - BN - ReLU - AvgPool2."""
 
@@ -64,8 +157,14 @@ class DownBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
+        if _use_forms(x, self.norm):
+            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
+                           lambda: fold_bn(self.conv, self.norm))
+            y = F.conv2d(x, w, b, padding=self.conv.padding)
+        else:
+            y = self.norm(self.conv(x))
         # the ReLU works in place on the fresh BatchNorm output (same values, one pass less)
-        return F.avg_pool2d(F.relu(self.norm(self.conv(x)), inplace=True), kernel_size=2)
+        return F.avg_pool2d(F.relu(y, inplace=True), kernel_size=2)
 
 
 class UpBlock2d(nn.Module):
@@ -77,7 +176,16 @@ class UpBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
+        if x.shape[-2] * x.shape[-1] >= PHASE_MIN_PIXELS and _use_forms(x, self.norm):
+            # phase form: no upsampled copy (module docstring)
+            w, b = _cached(self, "_phase", _bn_tensors(self.conv, self.norm),
+                           lambda: phase_weights(*fold_bn(self.conv, self.norm)))
+            return F.pixel_shuffle(F.relu(F.conv2d(x, w, b, padding=1), inplace=True), 2)
         x = F.interpolate(x, scale_factor=2, mode="nearest")
+        if _use_forms(x, self.norm):
+            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
+                           lambda: fold_bn(self.conv, self.norm))
+            return F.relu(F.conv2d(x, w, b, padding=1), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
 
@@ -90,6 +198,10 @@ class SameBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
+        if _use_forms(x, self.norm):
+            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
+                           lambda: fold_bn(self.conv, self.norm))
+            return F.relu(F.conv2d(x, w, b, padding=self.conv.padding), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
 
@@ -104,6 +216,11 @@ class ResBlock2d(nn.Module):
         self.conv2 = nn.Conv2d(features, features, kernel_size=3, padding=1)
 
     def forward(self, x):
+        if _use_forms(x, self.norm1, self.norm2):     # norm2 folded into conv1
+            w, b = _cached(self, "_folded", _bn_tensors(self.conv1, self.norm2),
+                           lambda: fold_bn(self.conv1, self.norm2))
+            out = F.relu(F.conv2d(F.relu(self.norm1(x), inplace=True), w, b, padding=1), inplace=True)
+            return x + self.conv2(out)
         out = self.conv1(F.relu(self.norm1(x), inplace=True))
         out = self.conv2(F.relu(self.norm2(out), inplace=True))
         return x + out

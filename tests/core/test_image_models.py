@@ -202,3 +202,87 @@ def test_flow_heads_in_one_convolution_equal_the_two_heads():
     torch.testing.assert_close(out["occlusion"], occ, rtol=1e-5, atol=1e-6)
     out_train = net(src, drv, reg)
     assert torch.equal(out_train["occlusion"].detach(), occ)
+
+
+def _randomise_bn(module, seed):
+    """BatchNorm statistics and affines away from their defaults, so folding them matters."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in module.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(torch.randn(n, generator=g) * 0.3)
+                m.running_var.copy_(torch.rand(n, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_(torch.randn(n, generator=g) * 0.2)
+    return module.eval()
+
+
+@pytest.mark.parametrize("kind", ["up", "down", "same", "res"])
+def test_inference_forms_equal_the_plain_blocks(kind):
+    """Inside inference_forms() a block folds its BatchNorm (and an up block runs as a
+    phase convolution + pixel_shuffle): the same function up to float rounding, taken
+    only for inputs above ONEDNN_MIN_VALUES; outside the context, with autograd on or
+    for small inputs the plain modules run, bit for bit."""
+    from core.models import hourglass as H
+    torch.manual_seed(3)
+    block = {"up": lambda: H.UpBlock2d(24, 16), "down": lambda: H.DownBlock2d(24, 16),
+             "same": lambda: H.SameBlock2d(24, 16, kernel_size=7),
+             "res": lambda: H.ResBlock2d(24)}[kind]()
+    _randomise_bn(block, 4)
+    x = torch.randn(2, 24, 64, 72)                      # 110592 values per sample
+    assert x[0].numel() > H.ONEDNN_MIN_VALUES and 64 * 72 >= H.PHASE_MIN_PIXELS
+    with torch.inference_mode():
+        ref = block(x)
+        with H.inference_forms():
+            y = block(x)
+            assert torch.equal(y[1:], block(x[1:]))      # batch-invariant, as the renderer needs
+            small = x[:, :, :8, :8]             # 1536 values (6144 upsampled): the plain modules
+            assert torch.equal(block(small), _plain(block, small))
+        assert y.shape == ref.shape
+        assert not torch.equal(y, ref)                   # it did take the other form
+        torch.testing.assert_close(y, ref, rtol=1e-4, atol=1e-4)
+        assert torch.equal(block(x), ref)                # outside the context: plain again
+    with H.inference_forms():
+        xg = x.clone().requires_grad_(True)              # autograd on: the modules themselves
+        assert torch.equal(block(xg), ref)
+        block.train()                                    # batch statistics: no folding
+        with torch.no_grad():
+            assert torch.equal(block(x), _plain(block, x))
+        block.eval()
+        # a changed weight is seen (the folded weights are recomputed)
+        with torch.no_grad():
+            conv = block.conv1 if kind == "res" else block.conv
+            conv.weight.mul_(0.5)
+            ref2 = _plain(block, x)
+            torch.testing.assert_close(block(x), ref2, rtol=1e-4, atol=1e-4)
+            assert not torch.allclose(ref2, ref, atol=1e-3)
+
+
+def _plain(block, x):
+    from core.models import hourglass as H
+    with H.inference_forms(False):
+        return block(x)
+
+
+def test_inference_forms_leave_the_generator_s_frames_within_rounding():
+    """The generator's decoder and the flow predictor with and without the forms: the
+    frames agree to 1e-4 (pixel values in [0, 1])."""
+    from core.models import hourglass as H
+    torch.manual_seed(5)
+    fp, gen = _randomise_bn(FlowPredictor(CFG), 6), _randomise_bn(Generator(CFG), 7)
+    rp = RegionPredictor(CFG).eval()
+    src = torch.rand(1, 3, CFG.image_size, CFG.image_size)
+    with torch.inference_mode():
+        reg = rp(src)
+        drv = {"mu": reg["mu"].repeat(2, 1, 1) + 0.05 * torch.randn(2, reg["mu"].shape[1], 2),
+               "cov": reg["cov"].repeat(2, 1, 1, 1)}
+
+        def frames():
+            out = fp(src.expand(2, -1, -1, -1), drv, reg)
+            return gen.decode(gen.encode(src), out["flow"], out["occlusion"])
+        ref = frames()
+        with H.inference_forms():
+            y = frames()
+    assert not torch.equal(y, ref)
+    torch.testing.assert_close(y, ref, rtol=0, atol=1e-4)
