@@ -417,26 +417,38 @@ class FrameRenderer:
 
     Everything that depends only on the reference (its regions, the flow predictor's
     source inputs: downscaled image, affines and Gaussians; the generator's encoder
-    features and skips) is computed once here; `render` runs only the per-frame part."""
+    features and skips) is computed once here; `render` runs only the per-frame part.
+    Everything it runs, it runs in the blocks' inference forms (folded BatchNorm, phase
+    up blocks: models.hourglass.inference_forms)."""
 
     @torch.inference_mode()
     def __init__(self, model, source: torch.Tensor, precision: str = "auto"):
+        from .models.hourglass import inference_forms
         from .regions import L_to_cov
         self.model = model
         self.source = source
         self.device = source.device
         self.amp_dtype = autocast_dtype(self.device, precision)
-        self.src_regions = model.region_predictor(source)
-        self.mu0 = self.src_regions["mu"][0]
-        self.Lp0 = self.src_regions["Lp"][0]
-        self.flow_prep = model.flow.prepare_source(source, self.src_regions)
-        self.encoded = model.generator.encode(source)
+        with inference_forms():
+            self.src_regions = model.region_predictor(source)
+            self.mu0 = self.src_regions["mu"][0]
+            self.Lp0 = self.src_regions["Lp"][0]
+            self.flow_prep = model.flow.prepare_source(source, self.src_regions)
+            self.encoded = model.generator.encode(source)
+        if self.device.type == "cpu":
+            # the generator only warps these (grid_sample), and torch's CPU grid_sample
+            # gathers a channels-last input's taps from contiguous memory: the same values,
+            # its usual contiguous output, in about 3/4 of the time (2 frames at 256 px:
+            # 64 ch 44 -> 34 ms, 256 ch at 64 px 17 -> 10 ms)
+            self.encoded = [f.contiguous(memory_format=torch.channels_last) for f in self.encoded]
         self._L_to_cov = L_to_cov
         self.invariance = (BatchInvariance(model.flow, model.generator)
                            if self.device.type == "cpu" and self.amp_dtype is None else None)
 
     def _context(self):
+        from .models.hourglass import inference_forms
         stack = contextlib.ExitStack()
+        stack.enter_context(inference_forms())
         if self.invariance is not None:
             stack.enter_context(self.invariance.active())
         if self.amp_dtype is not None:

@@ -91,6 +91,7 @@ def test_forced_frame_count_fractional_fps_exr(tmp_path, speech_wav, speaker_png
 
 def test_batched_rendering_equals_frame_by_frame(tiny_model):
     from core.models.angie import load_model
+    from core.models.hourglass import inference_forms
     from core.regions import L_to_cov
     model = load_model(tiny_model)
     torch.manual_seed(1)
@@ -99,14 +100,23 @@ def test_batched_rendering_equals_frame_by_frame(tiny_model):
     mu = r.mu0[None] + 0.05 * torch.randn(5, 10, 2)
     Lp = r.Lp0[None] + 0.01 * torch.randn(5, 10, 3)
     batched = r.render(mu, Lp)
-    with torch.no_grad():                    # the naive way: everything again for each frame
+
+    def naive_frames(forms):                 # the naive way: everything again for each frame
         naive = []
-        for i in range(5):
-            reg = model.region_predictor(source)
-            prep = model.flow.prepare_source(source, reg)
-            out = model.flow.forward_prepared(prep, {"mu": mu[i:i + 1], "cov": L_to_cov(Lp[i:i + 1])})
-            naive.append(model.generator.decode(model.generator.encode(source), out["flow"], out["occlusion"]))
-    assert torch.equal(batched, torch.cat(naive))
+        with torch.no_grad(), inference_forms(forms):
+            for i in range(5):
+                reg = model.region_predictor(source)
+                prep = model.flow.prepare_source(source, reg)
+                out = model.flow.forward_prepared(prep, {"mu": mu[i:i + 1], "cov": L_to_cov(Lp[i:i + 1])})
+                naive.append(model.generator.decode(model.generator.encode(source), out["flow"],
+                                                    out["occlusion"]))
+        return torch.cat(naive)
+    # in the same block forms (folded BatchNorm, phase up blocks) bit for bit; against the
+    # plain modules within float rounding
+    assert torch.equal(batched, naive_frames(True))
+    plain = naive_frames(False)
+    assert not torch.equal(batched, plain)
+    torch.testing.assert_close(batched, plain, rtol=0, atol=1e-4)
     assert sum(r.invariance.verdicts().values()) > 0
     assert "forward" not in model.generator.final.__dict__        # the networks are left as they were
 
