@@ -17,12 +17,11 @@ work:
 * BatchNorm right after a convolution is folded into that convolution's weights and
   bias (conv-BN-ReLU blocks, and the BN between the two convolutions of a ResBlock);
 * an up block, nearest x2 upsampling then a 3 x 3 convolution, runs (on inputs of at
-  least PHASE_MIN_PIXELS pixels) as one 3 x 3 convolution on the small input to 4 x C_out
-  channels (each output pixel of the 2 x 2
-  cell it came from sums 2 x 2 of the small input's pixels with sums of the kernel's
-  taps; the third row and column of each phase kernel are 0) followed by
-  pixel_shuffle: the same multiply-adds as before, on a quarter of the pixels, and
-  the upsampled copy of the input is never made.
+  least PHASE_MIN_PIXELS pixels) as one 3 x 3 convolution on the small input to
+  4 x C_out channels followed by pixel_shuffle: each of the 4 output pixels of a 2 x 2
+  cell sums 2 x 2 of the small input's pixels with sums of the kernel's taps (the third
+  row and column of each phase kernel are 0), the same multiply-adds as before on a
+  quarter of the pixels, and the upsampled copy of the input is never made.
 The folded and phase weights are computed once and kept on the block until a weight or
 statistic changes (tensor version) or moves.  Inputs of at most ONEDNN_MIN_VALUES
 values per sample keep the plain modules, so the renderer's batch-invariance check
