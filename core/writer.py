@@ -5,8 +5,10 @@
 * input: float32 numpy (H, W, 3) RGB or (H, W, 4) RGBA, display-referred sRGB-encoded
   values in [0, 1] (the network's convention), alpha straight (not premultiplied);
 * PNG: 8-bit sRGB, round(clip(x, 0, 1) * 255); RGBA keeps straight alpha (PNG's rule);
-  zlib level PNG_LEVEL = 1 (a 256 x 256 frame: 6.4 ms and 59 KB, against 18.3 ms and
-  48 KB at libpng's default 6; the writer shares the CPU with the networks);
+  zlib level PNG_LEVEL = 1 and libpng's "up" row filter only (PNG_FILTER): a 256 x 256
+  frame takes 3.4 ms and 60 KB, against 18.3 ms and 48 KB with libpng's defaults (level
+  6, adaptive filtering) and 6.3 ms and 59 KB at level 1 with adaptive filtering; the
+  writer shares the CPU with the networks;
 * EXR: half float, scene-linear (colour channels decoded with the exact sRGB transfer
   function; alpha is coverage and is never transfer-coded), ZIP compression, channels
   R, G, B(, A).  RGBA is written PREMULTIPLIED (colour * alpha), as the OpenEXR spec,
@@ -42,8 +44,10 @@ from .errors import AngieInputError
 from .images import srgb_to_linear
 
 MARKER = ".angie-output"
-#: zlib compression level of PNG frames (0-9; see the module docstring)
+#: zlib compression level of PNG frames (0-9) and the libpng row filter (0x20: "up");
+#: see the module docstring
 PNG_LEVEL = 1
+PNG_FILTER = 0x20
 FORMATS = ("exr", "png")
 
 
@@ -168,6 +172,7 @@ class SequenceWriter:
             spec = oiio.ImageSpec(w, h, c, "uint8")
             spec.attribute("oiio:ColorSpace", "sRGB")
             spec.attribute("png:compressionLevel", PNG_LEVEL)
+            spec.attribute("png:filter", PNG_FILTER)
             if c == 4:
                 spec.attribute("oiio:UnassociatedAlpha", 1)   # data is straight: keep it
         else:
