@@ -188,31 +188,15 @@ def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.
     mu, Lp = from_deltas(d_mu, d_L, mu0[None], Lp0[None], decay=decay)
     if opts.refine:
         m = torch.from_numpy(np.require(mfcc, np.float32, ['C', 'W'])).to(dev)[None]   # a copy only if read-only
-        res = refine_residuals(model.refine, m)                     # (1, T, K, 5)
+        res = model.refine(m, chunk=REFINE_CHUNK)                   # (1, T, K, 5)
         mu = mu + res[..., :2]
         Lp = Lp + res[..., 2:]
     Lp = positive_L(Lp)
     return Motion(mu[0], Lp[0], codes_mu[0], codes_L[0])
 
 
+#: frames of the refiner's per-frame audio encoder run at once (MotionRefiner.forward)
 REFINE_CHUNK = 256
-
-
-def refine_residuals(refiner, mfcc: torch.Tensor, chunk: int = REFINE_CHUNK) -> torch.Tensor:
-    """`refiner(mfcc)` (1, T, window, n_mfcc) -> (1, T, K, 5), with the per-frame audio
-    encoder run `chunk` frames at a time when T is longer, so its activations (about
-    100 KB per frame in `tiny`, 2 MB in `paper`) do not grow with the audio; the BiLSTM
-    still sees the whole sequence.  Up to `chunk` frames this is exactly `refiner(mfcc)`."""
-    B, T = mfcc.shape[:2]
-    if T <= chunk:
-        return refiner(mfcc)
-    if mfcc.dim() != 4 or mfcc.shape[2:] != (refiner.window, refiner.n_mfcc):
-        return refiner(mfcc)                                        # its own error message
-    x = (mfcc - refiner.mfcc_mean) / refiner.mfcc_std
-    W, M, D = refiner.window, refiner.n_mfcc, refiner.encoder.out_dim
-    feats = [refiner.encoder(x[:, a:a + chunk].reshape(-1, 1, W, M)).view(B, -1, D) for a in range(0, T, chunk)]
-    h, _ = refiner.lstm(torch.cat(feats, dim=1))
-    return refiner.head(h)
 
 
 def resample_motion(motion: Motion, n_out: int, fps: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -759,32 +743,34 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
     torch.manual_seed(opts.seed)
     t_start = time.monotonic()
 
-    report("load", 0, 1)
-    cfg = _peek_config(model_path)
-    audio_job = _Background(prepare_audio, audio_path, cfg, opts) if cfg is not None else None
-    model = load_model(model_path, device=device)
-    cfg = model.cfg
-    if audio_job is None:
-        audio_job = _Background(prepare_audio, audio_path, cfg, opts)
-    if audio_job.done():
-        audio_job.result()                          # bad audio is reported before the picture
-    source, _framing = load_reference(image_path, cfg.image_size)
-    source = source.to(device)
-    renderer = FrameRenderer(model, source, opts.precision)
-
-    report("features", 0, 1)
-    n_out, mfcc, onset_codes = audio_job.result()
-    report("motion", 0, 1)
-    motion = predict_motion(model, mfcc, onset_codes, renderer.mu0, renderer.Lp0, opts)
-    del mfcc, onset_codes
-    mu_all, Lp_all = resample_motion(motion, n_out, opts.fps)
-    del motion
-    release_memory()
-
-    S = cfg.image_size
+    # the output folder first: one that cannot be written (a file in the way, no
+    # permission, a foreign folder) fails before the model, the features and the GPT run
     with OutputDir(out_dir) as job:
+        report("load", 0, 1)
+        cfg = _peek_config(model_path)
+        audio_job = _Background(prepare_audio, audio_path, cfg, opts) if cfg is not None else None
+        model = load_model(model_path, device=device)
+        cfg = model.cfg
+        if audio_job is None:
+            audio_job = _Background(prepare_audio, audio_path, cfg, opts)
+        if audio_job.done():
+            audio_job.result()                      # bad audio is reported before the picture
+        source, _framing = load_reference(image_path, cfg.image_size)
+        source = source.to(device)
+        renderer = FrameRenderer(model, source, opts.precision)
+
+        report("features", 0, 1)
+        n_out, mfcc, onset_codes = audio_job.result()
+        report("motion", 0, 1)
+        motion = predict_motion(model, mfcc, onset_codes, renderer.mu0, renderer.Lp0, opts)
+        del mfcc, onset_codes
+        mu_all, Lp_all = resample_motion(motion, n_out, opts.fps)
+        del motion
+        release_memory()
+
         stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel)
         job.commit()
+    S = cfg.image_size
     return {"out": os.path.abspath(out_dir), "frames": n_out, "fps": opts.fps,
             "width": S, "height": S, "seconds": stats["seconds"],
             "total_seconds": time.monotonic() - t_start}

@@ -115,13 +115,20 @@ class MotionRefiner(nn.Module):
         B, T = h.shape[:2]
         return (self.out(h) * self.res_scale).view(B, T, self.K, 5)
 
-    def forward(self, mfcc: torch.Tensor) -> torch.Tensor:
+    def forward(self, mfcc: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
+        """mfcc (B, T, window, n_mfcc) -> residuals (B, T, K, 5).  chunk: run the per-frame
+        audio encoder that many frames at a time, so its activations (about 100 KB per
+        frame in `tiny`, 2 MB in `paper`) do not grow with T; the BiLSTM still sees the
+        whole sequence.  Up to `chunk` frames this is exactly the unchunked result."""
         if mfcc.dim() != 4 or mfcc.shape[2:] != (self.window, self.n_mfcc):
             raise ValueError(f"mfcc must be (B, T, {self.window}, {self.n_mfcc}), got {tuple(mfcc.shape)}")
         B, T = mfcc.shape[:2]
-        mfcc = (mfcc - self.mfcc_mean) / self.mfcc_std
-        f = self.encoder(mfcc.reshape(B * T, 1, self.window, self.n_mfcc)).view(B, T, -1)
-        h, _ = self.lstm(f)
+        W, M = self.window, self.n_mfcc
+        step = T if not chunk or chunk >= T else int(chunk)
+        x = (mfcc - self.mfcc_mean) / self.mfcc_std
+        feats = [self.encoder(x[:, a:a + step].reshape(-1, 1, W, M)).view(B, -1, self.encoder.out_dim)
+                 for a in range(0, T, step)]
+        h, _ = self.lstm(feats[0] if len(feats) == 1 else torch.cat(feats, dim=1))
         return self.head(h)
 
     def loss(self, mfcc: torch.Tensor, target_residual: torch.Tensor) -> torch.Tensor:

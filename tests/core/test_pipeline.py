@@ -20,7 +20,7 @@ import torch
 from core.audio import audio_duration, load_audio
 from core.errors import AngieCancelled, AngieInputError
 from core.pipeline import (FrameRenderer, GenerateOptions, Motion, audio_frames_needed, output_frames,
-                           parse_fps, refine_residuals, resample_motion, run_job)
+                           parse_fps, resample_motion, run_job)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -128,8 +128,8 @@ def test_refine_in_chunks_matches_whole(tiny_model):
     m = torch.randn(1, 40, 28, 12)
     with torch.inference_mode():
         whole = refiner(m)
-        assert torch.equal(refine_residuals(refiner, m, chunk=40), whole)
-        assert torch.allclose(refine_residuals(refiner, m, chunk=16), whole, atol=1e-5)
+        assert torch.equal(refiner(m, chunk=40), whole)
+        assert torch.allclose(refiner(m, chunk=16), whole, atol=1e-5)
 
 
 def test_writer_error_reaches_the_job_and_keeps_the_previous_result(tmp_path, speech_wav, speaker_png,
@@ -204,3 +204,23 @@ def test_cli_bad_input_is_one_line(tmp_path, speaker_png, tiny_model):
     assert ev["event"] == "error" and "nope.wav" in ev["message"]
     assert "Traceback" not in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_an_output_that_cannot_be_written_fails_before_any_work(tmp_path, speech_wav, speaker_png,
+                                                                 monkeypatch):
+    """The output folder is checked first: a file in its way is reported before the model
+    is even opened (no minutes of features and GPT before the refusal), and nothing is left."""
+    import core.models.angie as angie
+    opened = []
+
+    def load_model(*a, **k):
+        opened.append(a)
+        raise AssertionError("the model was opened")
+    monkeypatch.setattr(angie, "load_model", load_model)
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    before = sorted(os.listdir(tmp_path))
+    with pytest.raises(AngieInputError, match="a file is in the way"):
+        run_job(speech_wav, speaker_png, str(tmp_path / "model.safetensors"), str(blocker / "out"),
+                GenerateOptions())
+    assert opened == [] and sorted(os.listdir(tmp_path)) == before
