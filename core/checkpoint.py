@@ -161,6 +161,27 @@ def read_header(path) -> tuple[dict, dict]:
     return meta, entries
 
 
+def _sort_metadata(path: str) -> None:
+    """Rewrite the header of the safetensors file at `path` with its metadata keys sorted.
+    The safetensors writer emits the metadata in hash order, which changes from one save
+    to the next, so the same tensors and metadata gave files with different bytes; sorted,
+    they give the same file.  The tensors' entries keep their order and offsets, the
+    header its length (padded with spaces, as safetensors pads it).  A header that would
+    not fit (JSON written longer than the safetensors writer wrote it) is left as it is:
+    the file is valid either way."""
+    with open(path, "r+b") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(n).decode("utf-8"))
+        meta = header.pop("__metadata__", None)
+        if meta is None:
+            return
+        text = json.dumps({"__metadata__": dict(sorted(meta.items())), **header},
+                          separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+        if len(text) <= n:
+            f.seek(8)
+            f.write(text + b" " * (n - len(text)))
+
+
 def save_checkpoint(path, cfg: ModelConfig, tensors: dict, stages: list,
                     extra: dict | None = None) -> str:
     """Write tensors + metadata to `path` (temp file in the same folder, then
@@ -202,6 +223,7 @@ def save_checkpoint(path, cfg: ModelConfig, tensors: dict, stages: list,
     try:
         os.makedirs(folder, exist_ok=True)
         save_file(out, tmp, metadata=meta)
+        _sort_metadata(tmp)
         os.replace(tmp, path)
     except OSError as e:
         try:

@@ -78,6 +78,27 @@ def test_round_trip(tmp_path):
     assert entries["gpt.tok.weight"][0] == "BF16" and entries["vq.mask"][0] == "BOOL"
 
 
+def test_the_same_checkpoint_gives_the_same_bytes(tmp_path):
+    """The safetensors writer emits metadata in hash order (it changed from save to save);
+    save_checkpoint sorts it, so the same tensors and metadata give byte-equal files that
+    still load, non-ASCII metadata included."""
+    extra = {f"note_{i}": f"value {i}" for i in range(8)}
+    files = [save_checkpoint(tmp_path / f"m{i}.safetensors", tiny(), tensors(), ["region", "flow"],
+                             extra=extra) for i in range(4)]
+    data = [open(f, "rb").read() for f in files]
+    assert all(d == data[0] for d in data[1:])
+    (n,) = struct.unpack("<Q", data[0][:8])
+    keys = list(json.loads(data[0][8:8 + n])["__metadata__"])
+    assert keys == sorted(keys) and n % 8 == 0
+    _, out, md = load_checkpoint(files[0], expected=shapes(tensors()))
+    assert md["note_7"] == "value 7" and all(torch.equal(out[k], v) for k, v in tensors().items())
+    p, q = (save_checkpoint(tmp_path / f"u{i}.safetensors", tiny(), tensors(), ["region"],
+                            extra={"who": "\u00e9\u65e5" * 40, **extra}) for i in range(2))
+    assert open(p, "rb").read() == open(q, "rb").read()
+    _, out, md = load_checkpoint(p, expected=shapes(tensors()))
+    assert md["who"] == "\u00e9\u65e5" * 40 and torch.equal(out["vq.counts"], torch.arange(6))
+
+
 def test_paper_config_and_tied_weights(tmp_path):
     w = torch.randn(4, 4)
     p = save_checkpoint(tmp_path / "tied.safetensors", paper(), {"a": w, "b": w}, ["gpt"])
