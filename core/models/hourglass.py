@@ -143,8 +143,12 @@ def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
     return out
 
 
-def _bn_tensors(conv: nn.Conv2d, bn: nn.BatchNorm2d):
-    return (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+def _folded(block: nn.Module, conv: nn.Conv2d, bn: nn.BatchNorm2d, phase: bool = False):
+    """fold_bn(conv, bn) (phase=True: its phase_weights), kept on `block` (`_cached`)."""
+    tensors = (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
+    if phase:
+        return _cached(block, "_phase", tensors, lambda: phase_weights(*fold_bn(conv, bn)))
+    return _cached(block, "_folded", tensors, lambda: fold_bn(conv, bn))
 
 
 class DownBlock2d(nn.Module):
@@ -157,8 +161,7 @@ class DownBlock2d(nn.Module):
 
     def forward(self, x):
         if _use_forms(x, self.norm):
-            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
-                           lambda: fold_bn(self.conv, self.norm))
+            w, b = _folded(self, self.conv, self.norm)
             y = F.conv2d(x, w, b, padding=self.conv.padding)
         else:
             y = self.norm(self.conv(x))
@@ -177,13 +180,11 @@ class UpBlock2d(nn.Module):
     def forward(self, x):
         if x.shape[-2] * x.shape[-1] >= PHASE_MIN_PIXELS and _use_forms(x, self.norm):
             # phase form: no upsampled copy (module docstring)
-            w, b = _cached(self, "_phase", _bn_tensors(self.conv, self.norm),
-                           lambda: phase_weights(*fold_bn(self.conv, self.norm)))
+            w, b = _folded(self, self.conv, self.norm, phase=True)
             return F.pixel_shuffle(F.relu(F.conv2d(x, w, b, padding=1), inplace=True), 2)
         x = F.interpolate(x, scale_factor=2, mode="nearest")
         if _use_forms(x, self.norm):
-            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
-                           lambda: fold_bn(self.conv, self.norm))
+            w, b = _folded(self, self.conv, self.norm)
             return F.relu(F.conv2d(x, w, b, padding=1), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
@@ -198,8 +199,7 @@ class SameBlock2d(nn.Module):
 
     def forward(self, x):
         if _use_forms(x, self.norm):
-            w, b = _cached(self, "_folded", _bn_tensors(self.conv, self.norm),
-                           lambda: fold_bn(self.conv, self.norm))
+            w, b = _folded(self, self.conv, self.norm)
             return F.relu(F.conv2d(x, w, b, padding=self.conv.padding), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
@@ -216,8 +216,7 @@ class ResBlock2d(nn.Module):
 
     def forward(self, x):
         if _use_forms(x, self.norm1, self.norm2):     # norm2 folded into conv1
-            w, b = _cached(self, "_folded", _bn_tensors(self.conv1, self.norm2),
-                           lambda: fold_bn(self.conv1, self.norm2))
+            w, b = _folded(self, self.conv1, self.norm2)
             out = F.relu(F.conv2d(F.relu(self.norm1(x), inplace=True), w, b, padding=1), inplace=True)
             return x + self.conv2(out)
         out = self.conv1(F.relu(self.norm1(x), inplace=True))
