@@ -257,20 +257,34 @@ def motion_beats(motion, fps: float, drop: float = BEAT_DROP,
     return idx.astype(np.float64) / float(fps)
 
 
+def _clip_beats(audio_beat_times_s, motion, fps: float, drop: float):
+    """(audio beats inside [0, T / fps), motion beats of `motion`), both in seconds."""
+    T = np.asarray(motion).shape[0]
+    a = np.asarray(audio_beat_times_s, np.float64).reshape(-1)
+    return a[(a >= 0) & (a < T / float(fps))], motion_beats(motion, fps, drop)
+
+
+def _nearest_score(x: np.ndarray, y: np.ndarray, sigma: float) -> float:
+    """Mean over x of exp(-min_y (x - y)^2 / (2 sigma^2))."""
+    d2 = ((x[:, None] - y[None, :]) ** 2).min(axis=1)
+    return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+
+
+def _mean_finite(values) -> float:
+    v = [x for x in values if math.isfinite(x)]
+    return float(np.mean(v)) if v else float("nan")
+
+
 def beat_consistency(audio_beat_times_s, motion, fps: float, sigma: float = BC_SIGMA,
                      drop: float = BEAT_DROP) -> float:
     """BC of one clip: audio beats (seconds from the clip's first frame; those outside
     [0, T / fps) are ignored) against the motion beats of `motion` (T, K, 5)."""
-    T = np.asarray(motion).shape[0]
-    a = np.asarray(audio_beat_times_s, np.float64).reshape(-1)
-    a = a[(a >= 0) & (a < T / float(fps))]
+    a, m = _clip_beats(audio_beat_times_s, motion, fps, drop)
     if a.size == 0:
         return float("nan")
-    m = motion_beats(motion, fps, drop)
     if m.size == 0:
         return 0.0
-    d2 = ((a[:, None] - m[None, :]) ** 2).min(axis=1)
-    return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+    return _nearest_score(a, m, sigma)
 
 
 def beat_precision(audio_beat_times_s, motion, fps: float, sigma: float = BC_SIGMA,
@@ -278,29 +292,21 @@ def beat_precision(audio_beat_times_s, motion, fps: float, sigma: float = BC_SIG
     """BC per motion beat of one clip (see the module docstring): mean over the motion
     beats of `motion` (T, K, 5) of exp(-min_a (m - a)^2 / (2 sigma^2)) over the audio
     beats a inside [0, T / fps); NaN when the clip has no motion beat or no audio beat."""
-    T = np.asarray(motion).shape[0]
-    a = np.asarray(audio_beat_times_s, np.float64).reshape(-1)
-    a = a[(a >= 0) & (a < T / float(fps))]
-    m = motion_beats(motion, fps, drop)
+    a, m = _clip_beats(audio_beat_times_s, motion, fps, drop)
     if a.size == 0 or m.size == 0:
         return float("nan")
-    d2 = ((m[:, None] - a[None, :]) ** 2).min(axis=1)
-    return float(np.exp(-d2 / (2.0 * sigma * sigma)).mean())
+    return _nearest_score(m, a, sigma)
 
 
 def mean_beat_precision(audio_beats: Iterable, motions: Iterable, fps: float,
                         sigma: float = BC_SIGMA) -> float:
     """Mean `beat_precision` over clips (clips where it is NaN are skipped)."""
-    v = [beat_precision(a, m, fps, sigma) for a, m in zip(audio_beats, motions)]
-    v = [x for x in v if math.isfinite(x)]
-    return float(np.mean(v)) if v else float("nan")
+    return _mean_finite(beat_precision(a, m, fps, sigma) for a, m in zip(audio_beats, motions))
 
 
 def mean_bc(audio_beats: Iterable, motions: Iterable, fps: float, sigma: float = BC_SIGMA) -> float:
     """Mean BC over clips (clips without audio beats are skipped; NaN when all are)."""
-    v = [beat_consistency(a, m, fps, sigma) for a, m in zip(audio_beats, motions)]
-    v = [x for x in v if math.isfinite(x)]
-    return float(np.mean(v)) if v else float("nan")
+    return _mean_finite(beat_consistency(a, m, fps, sigma) for a, m in zip(audio_beats, motions))
 
 
 # ------------------------------------------------------------------------- stage 1
