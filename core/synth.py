@@ -18,9 +18,17 @@ triggers a gesture stroke of the speaker's style: a fast attack (raised cosine,
 `attack` seconds) whose apex lands exactly on the beat time, then a smooth decay
 ((1 + u/tau) exp(-u/tau)); its amplitude is the beat syllable's loudness.  A gate closes
 within `release` seconds after a phrase ends, so in pauses the arms are at rest and only
-a slight breathing moves the shoulders (a fraction of a pixel).  The head nods down on
-each beat and tilts towards the gesturing arm; the mouth opens with the syllable
-envelope.  Nothing moves that the audio did not cause, except the breathing.
+a slight breathing moves the shoulders (a fraction of a pixel).  Between the strokes,
+every unstressed syllable gets a baton (McNeill's beat gesture): a small forearm lift
+and wrist flick (`BATON`, scaled by the style's `baton` and the syllable's loudness,
+about a fifth of a stroke) whose apex lands on the syllable's onset, by the arm(s) of
+the phrase's nearest stroke.  Real speakers move on most syllables, not only on the
+stressed ones: with strokes alone the motion's speed minima met 40 % of the audio
+onsets and its BC (the paper's metric, on the region trajectories) was 0.55, below the
+0.71-0.84 the paper measures on real speakers; with batons it is about 0.68 (version 2
+of the footage; a style without `baton` makes none).  The head nods down on each beat
+(and by half as much on every unstressed syllable) and tilts towards the gesturing arm;
+the mouth opens with the syllable envelope.  Nothing moves that the audio did not cause, except the breathing.
 
 Everything is a function of (style, seed, seconds, fps, size) through numpy Generators:
 the same arguments give byte-identical audio and frames.
@@ -49,7 +57,7 @@ from .errors import AngieInputError
 
 SAMPLE_RATE = 16000
 FORMAT = "angie-synth"
-VERSION = 1
+VERSION = 2
 
 JOINTS = ("head_dx", "head_dy", "head_roll", "torso_lean", "breath",
           "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "mouth")
@@ -68,6 +76,9 @@ STROKES = {
     "flick": (0.15, -0.90, -0.90),   # small forearm lift with a wrist flick
     "raise": (0.80, -0.70, 0.20),    # whole arm lifts sideways
 }
+# A baton (McNeill's beat gesture) of amplitude 1: the small forearm lift and wrist
+# flick a speaker makes on the unstressed syllables between strokes.
+BATON = (0.10, -0.90, -0.80)
 
 # Vowel formants (F1, F2, F3) in Hz for a scale of 1.
 _VOWELS = np.array([[730, 1090, 2440], [530, 1840, 2480], [270, 2290, 3010],
@@ -94,7 +105,7 @@ SPEAKERS = [
                   "phrase_sylls": [5, 12], "pause": [0.3, 1.2]},
            gesture={"arms": "right", "main_prob": 0.85, "strokes": {"up": 0.8, "flick": 0.2},
                     "amp": 1.0, "attack": 0.04, "decay": 0.14, "release": 0.25,
-                    "nod": 0.030, "roll": 0.05, "lean": 0.03, "breath": 0.004,
+                    "baton": 0.55, "nod": 0.030, "roll": 0.05, "lean": 0.03, "breath": 0.004,
                     "breath_period": 4.0}),
     _style("both_sweeps",
            skin=[0.56, 0.38, 0.27], shirt=[0.72, 0.20, 0.18], shirt2=[0.55, 0.13, 0.12],
@@ -108,7 +119,7 @@ SPEAKERS = [
                   "phrase_sylls": [6, 14], "pause": [0.3, 1.2]},
            gesture={"arms": "both", "main_prob": 1.0, "strokes": {"sweep": 1.0},
                     "amp": 0.85, "attack": 0.04, "decay": 0.20, "release": 0.30,
-                    "nod": 0.020, "roll": 0.0, "lean": 0.0, "breath": 0.004,
+                    "baton": 0.45, "nod": 0.020, "roll": 0.0, "lean": 0.0, "breath": 0.004,
                     "breath_period": 3.4}),
     _style("left_flicks",
            skin=[0.78, 0.60, 0.44], shirt=[0.85, 0.70, 0.22], shirt2=[0.70, 0.55, 0.14],
@@ -122,7 +133,7 @@ SPEAKERS = [
                   "phrase_sylls": [4, 10], "pause": [0.3, 1.0]},
            gesture={"arms": "left", "main_prob": 0.8, "strokes": {"flick": 0.7, "up": 0.3},
                     "amp": 0.8, "attack": 0.032, "decay": 0.10, "release": 0.22,
-                    "nod": 0.035, "roll": 0.06, "lean": 0.02, "breath": 0.004,
+                    "baton": 0.60, "nod": 0.035, "roll": 0.06, "lean": 0.02, "breath": 0.004,
                     "breath_period": 4.5}),
     _style("alternating_raises",
            skin=[0.95, 0.80, 0.70], shirt=[0.38, 0.24, 0.52], shirt2=[0.28, 0.16, 0.40],
@@ -136,7 +147,7 @@ SPEAKERS = [
                   "phrase_sylls": [5, 11], "pause": [0.4, 1.2]},
            gesture={"arms": "alternate", "main_prob": 1.0, "strokes": {"raise": 0.6, "up": 0.4},
                     "amp": 0.95, "attack": 0.04, "decay": 0.17, "release": 0.28,
-                    "nod": 0.025, "roll": 0.04, "lean": 0.025, "breath": 0.004,
+                    "baton": 0.50, "nod": 0.025, "roll": 0.04, "lean": 0.025, "breath": 0.004,
                     "breath_period": 3.8}),
 ]
 
@@ -374,6 +385,33 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
         beat_info.append({"time": round(float(tb), 5), "amplitude": round(a, 5),
                           "arms": "both" if len(arms) == 2 else
                           ("right" if arms[0] == "r" else "left"), "stroke": kind})
+    phase = float(rng.uniform(0, 2 * np.pi))
+    # batons on the unstressed syllables of a phrase, by the arm(s) of the phrase's stroke
+    # nearest in time (the main arm in a phrase without one); drawn after every stroke so
+    # that the strokes and the breathing of a seed do not depend on them
+    main = {"right": ("r",), "left": ("l",), "both": ("r", "l"), "alternate": ("r",)}[g["arms"]]
+    beat_t = np.array([b["time"] for b in beat_info]) if beat_info else np.zeros(0)
+    starts = np.array([a for a, _ in tl["phrases"]] or [0.0])
+    phrase_of = lambda x: int(np.searchsorted(starts, x + 1e-9)) - 1  # noqa: E731
+    beat_phrase = np.array([phrase_of(x) for x in beat_t], int)
+    for s in tl["syllables"]:
+        if s["stressed"]:
+            continue
+        ts = float(s["onset"])
+        same = np.flatnonzero(beat_phrase == phrase_of(ts))
+        if same.size:
+            b = beat_info[int(same[np.argmin(np.abs(beat_t[same] - ts))])]
+            arms = {"both": ("r", "l"), "right": ("r",), "left": ("l",)}[b["arms"]]
+        else:
+            arms = main
+        a = float(g["amp"]) * float(g.get("baton", 0.0)) * float(s["amp"])
+        gate = released(ts)
+        p = _stroke_profile(t - ts, float(g["attack"]), 0.6 * float(g["decay"])) * gate
+        vec = np.asarray(BATON) * rng.uniform(0.85, 1.15, 3)
+        for arm in arms:
+            act[arm] += a * p[:, None] * vec[None, :]
+        nod += 0.5 * float(s["amp"]) * _stroke_profile(t - ts, float(g["attack"]),
+                                                       0.6 * float(g["decay"])) * gate
     lim = np.array([1.25 * max(abs(STROKES[n][c]) for n in names) + 1e-6 for c in range(3)])
     for arm, pre in (("r", "r_"), ("l", "l_")):
         d = lim * np.tanh(act[arm] / lim)
@@ -385,7 +423,6 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
     J[:, _J["head_dx"]] = 0.25 * float(g["roll"]) * side
     J[:, _J["torso_lean"]] = float(g["lean"]) * side
     J[:, _J["head_dy"]] = float(g["nod"]) * np.tanh(nod)
-    phase = float(rng.uniform(0, 2 * np.pi))
     J[:, _J["breath"]] = float(g["breath"]) * np.sin(2 * np.pi * t / float(g["breath_period"]) + phase)
     J[:, _J["mouth"]] = np.clip(art_frames / 0.5, 0.0, 1.0) ** 0.7
     return J, beat_info

@@ -90,7 +90,9 @@ def main(argv=None) -> int:
                 m = json.load(f)
         except (OSError, ValueError):
             return False
-        return (m.get("minutes") == a.minutes and m.get("seed") == SEED and m.get("size") == 64
+        from core.synth import VERSION as SYNTH_VERSION
+        return (m.get("version") == SYNTH_VERSION and m.get("minutes") == a.minutes
+                and m.get("seed") == SEED and m.get("size") == 64
                 and len(m.get("speakers", [])) == 2)
 
     if not synth_is_current():

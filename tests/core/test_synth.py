@@ -139,6 +139,31 @@ def test_beats_are_audio_onsets(clips):
         assert (dist <= 0.06).mean() > 0.7, (i, dist)
 
 
+def test_batons_put_motion_beats_on_the_syllables():
+    """Between strokes every unstressed syllable moves the arm (a baton), so the arms'
+    speed minima meet most audio onsets, as a real speaker's do (the paper's GT BC is
+    0.71-0.84); without batons (style baton 0) the same clip scores far lower."""
+    import copy
+
+    import librosa
+
+    from core import metrics
+    for i in (0, 1):
+        scores = {}
+        for baton in (None, 0.0):
+            style = copy.deepcopy(synth.SPEAKERS[i])
+            if baton is not None:
+                style["gesture"]["baton"] = baton
+            audio, J, meta = synth._plan_clip(style, 11 + i, SECONDS, FPS)
+            arm = [meta["joint_names"].index(n) for n in meta["joint_names"]
+                   if n[2:] in ("shoulder", "elbow", "wrist")]
+            motion = np.stack([J[:, arm], np.zeros((len(J), len(arm)))], -1)
+            onsets = librosa.onset.onset_detect(y=audio, sr=16000, units="time")
+            scores[baton] = metrics.beat_consistency(onsets, motion, FPS)
+        assert scores[None] > 0.68, (i, scores)
+        assert scores[None] > scores[0.0] + 0.15, (i, scores)
+
+
 def test_styles_and_lengths():
     assert len(synth.SPEAKERS) >= 2
     s = synth.speaker_style(6)
