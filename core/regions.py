@@ -179,9 +179,10 @@ def to_deltas(mu: torch.Tensor, Lp: torch.Tensor) -> tuple[torch.Tensor, torch.T
 
 
 #: the drift anchor's default time constant, seconds (GenerateOptions.anchor_s and the
-#: pattern the refinement is trained against).  Measured with the sample model on
-#: held-out speech of one speaker (4 test videos, 80 s, one reference): the mean
-#: distance of the regions from the reference pose over 10 s at 0, 30, 60 and 90 s, in
+#: pattern the refinement is trained against).  Measured with the sample model of the
+#: version-1 synthetic footage (strokes only, no batons) on held-out speech of one
+#: speaker (4 test videos, 80 s, one reference): the mean distance of the regions
+#: from the reference pose over 10 s at 0, 30, 60 and 90 s, in
 #: grid units x 1e-3: ground truth 15-17; the plain sum 16, 52, 97, 196 (drifts away);
 #: 1 s 12-13; 4 s 13-19; 6 s 13-24; 10 s 14-34.  On 4 s clips the anchor costs a little
 #: FGD (0.84 at 6 s, 0.23 without), so the longest time constant that keeps minutes of

@@ -16,8 +16,9 @@
 
 Prints the time every step took and writes WORK/timings.json.  Steps whose outputs are
 there are redone only with --fresh (training resumes from its checkpoints anyway);
-footage synthesised with other settings (minutes, seed) is removed with what was made
-from it.
+footage synthesised with other settings (minutes, seed, synth version) is removed with
+what was made from it, and a run trained with other training settings (WORK/
+train_settings.json: steps, batches, refinement windows, ...) is removed before training.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
 # trajectory L1 (--vq-traj-weight 1, in the VQ's normalised units) to the paper's loss.
 LR: dict = {}
 VQ_TRAJ_WEIGHT = 1.0
-REFINE = {"batch": 8, "frames": 32}
+REFINE = {"batch": 8, "frames": 96}
 SEED = 0
 MAX_MB = 25.0
 
@@ -105,6 +106,21 @@ def main(argv=None) -> int:
                                    "--clip-seconds", "20"], env))
     step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
                                  "--config", "tiny", "--seed", str(SEED)], env))
+    # a finished stage is not trained again, so stages trained with other settings
+    # (steps, batches, refinement windows, ...) are removed before training starts
+    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS}, "batch": BATCH, "lr": LR,
+                "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED}
+    settings_path = os.path.join(work, "train_settings.json")
+    try:
+        with open(settings_path, encoding="utf-8") as f:
+            old_settings = json.load(f)
+    except (OSError, ValueError):
+        old_settings = None
+    if os.path.isdir(runs) and old_settings != settings:
+        print(f"make_sample_model: {runs} was trained with other settings; removing it", file=sys.stderr)
+        shutil.rmtree(runs)
+    with open(settings_path, "w", encoding="utf-8") as f:
+        json.dump(settings, f, indent=1, sort_keys=True)
     train = [py, "-m", "core", "train", "--all", "--config", "tiny", "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
