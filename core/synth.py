@@ -24,11 +24,12 @@ and wrist flick (`BATON`, scaled by the style's `baton` and the syllable's loudn
 about a fifth of a stroke) whose apex lands on the syllable's onset, by the arm(s) of
 the phrase's nearest stroke.  Real speakers move on most syllables, not only on the
 stressed ones: with strokes alone the motion's speed minima met 40 % of the audio
-onsets and its BC (the paper's metric, on the region trajectories) was 0.55, below the
-0.71-0.84 the paper measures on real speakers; with batons it is about 0.68 (version 2
-of the footage; a style without `baton` makes none).  The head nods down on each beat
-(and by half as much on every unstressed syllable) and tilts towards the gesturing arm;
-the mouth opens with the syllable envelope.  Nothing moves that the audio did not cause, except the breathing.
+onsets and its BC (the paper's metric, on the region trajectories of the sample
+model's held-out clips) was 0.55, below the 0.71-0.84 the paper measures on real
+speakers; with batons it is 0.66 (version 2 of the footage; a style without `baton`
+makes none).  The head nods down on each beat (and by half as much on every unstressed
+syllable) and tilts towards the gesturing arm; the mouth opens with the syllable
+envelope.  Nothing moves that the audio did not cause, except the breathing.
 
 Everything is a function of (style, seed, seconds, fps, size) through numpy Generators:
 the same arguments give byte-identical audio and frames.

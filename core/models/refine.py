@@ -23,8 +23,9 @@ Loss (an addition to the paper's L1 on the residuals): the L1 of the residuals' 
 to-frame differences is added (weight VELOCITY_WEIGHT).  The VQ decodes 8 frames per
 code and smears the timing of the strokes (on the version-1 synthetic footage the speed
 minima of its decoded ground-truth motion lay within a frame of an audio onset for 14 %
-of the onsets, against 40 % for the real motion); the velocity term makes the refiner restore that timing, which the
-positional L1 alone, dominated by slow offsets, hardly rewards.
+of the onsets, against 40 % for the real motion); the velocity term makes the refiner
+restore that timing, which the positional L1 alone, dominated by slow offsets, hardly
+rewards.
 """
 from __future__ import annotations
 
