@@ -52,6 +52,26 @@ def run(cmd, env=None):
         raise SystemExit(f"make_sample_model: step failed (exit {r.returncode}): {' '.join(cmd)}")
 
 
+def drop_stale_run(work: str, runs: str, settings: dict) -> bool:
+    """A finished stage is not trained again, so a run folder trained with other settings
+    (steps, batches, refinement windows, ...; WORK/train_settings.json, written here) is
+    removed before training.  Returns whether it was removed."""
+    path = os.path.join(work, "train_settings.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            old = json.load(f)
+    except (OSError, ValueError):
+        old = None
+    stale = os.path.isdir(runs) and old != json.loads(json.dumps(settings))
+    if stale:
+        print(f"make_sample_model: {runs} was trained with other settings; removing it",
+              file=sys.stderr)
+        shutil.rmtree(runs)
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(settings, f, indent=1, sort_keys=True)
+    return stale
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", default=os.path.join(ROOT, "out", "sample-model"))
@@ -106,21 +126,9 @@ def main(argv=None) -> int:
                                    "--clip-seconds", "20"], env))
     step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
                                  "--config", "tiny", "--seed", str(SEED)], env))
-    # a finished stage is not trained again, so stages trained with other settings
-    # (steps, batches, refinement windows, ...) are removed before training starts
-    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS}, "batch": BATCH, "lr": LR,
-                "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED}
-    settings_path = os.path.join(work, "train_settings.json")
-    try:
-        with open(settings_path, encoding="utf-8") as f:
-            old_settings = json.load(f)
-    except (OSError, ValueError):
-        old_settings = None
-    if os.path.isdir(runs) and old_settings != settings:
-        print(f"make_sample_model: {runs} was trained with other settings; removing it", file=sys.stderr)
-        shutil.rmtree(runs)
-    with open(settings_path, "w", encoding="utf-8") as f:
-        json.dump(settings, f, indent=1, sort_keys=True)
+    drop_stale_run(work, runs, {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS},
+                                "batch": BATCH, "lr": LR, "vq_traj_weight": VQ_TRAJ_WEIGHT,
+                                "refine": REFINE, "seed": SEED})
     train = [py, "-m", "core", "train", "--all", "--config", "tiny", "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
