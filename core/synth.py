@@ -391,15 +391,14 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
     # nearest in time (the main arm in a phrase without one); drawn after every stroke so
     # that the strokes and the breathing of a seed do not depend on them
     main = {"right": ("r",), "left": ("l",), "both": ("r", "l"), "alternate": ("r",)}[g["arms"]]
-    beat_t = np.array([b["time"] for b in beat_info]) if beat_info else np.zeros(0)
+    beat_t = np.array([b["time"] for b in beat_info], np.float64)
     starts = np.array([a for a, _ in tl["phrases"]] or [0.0])
-    phrase_of = lambda x: int(np.searchsorted(starts, x + 1e-9)) - 1  # noqa: E731
-    beat_phrase = np.array([phrase_of(x) for x in beat_t], int)
+    beat_phrase = np.searchsorted(starts, beat_t + 1e-9) - 1       # phrase index of each stroke
     for s in tl["syllables"]:
         if s["stressed"]:
             continue
         ts = float(s["onset"])
-        same = np.flatnonzero(beat_phrase == phrase_of(ts))
+        same = np.flatnonzero(beat_phrase == np.searchsorted(starts, ts + 1e-9) - 1)
         if same.size:
             b = beat_info[int(same[np.argmin(np.abs(beat_t[same] - ts))])]
             arms = {"both": ("r", "l"), "right": ("r",), "left": ("l",)}[b["arms"]]
@@ -407,12 +406,12 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
             arms = main
         a = float(g["amp"]) * float(g.get("baton", 0.0)) * float(s["amp"])
         gate = released(ts)
-        p = _stroke_profile(t - ts, float(g["attack"]), 0.6 * float(g["decay"])) * gate
+        prof = _stroke_profile(t - ts, float(g["attack"]), 0.6 * float(g["decay"]))
+        p = prof * gate
         vec = np.asarray(BATON) * rng.uniform(0.85, 1.15, 3)
         for arm in arms:
             act[arm] += a * p[:, None] * vec[None, :]
-        nod += 0.5 * float(s["amp"]) * _stroke_profile(t - ts, float(g["attack"]),
-                                                       0.6 * float(g["decay"])) * gate
+        nod += 0.5 * float(s["amp"]) * prof * gate
     lim = np.array([1.25 * max(abs(STROKES[n][c]) for n in names) + 1e-6 for c in range(3)])
     for arm, pre in (("r", "r_"), ("l", "l_")):
         d = lim * np.tanh(act[arm] / lim)

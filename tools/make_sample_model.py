@@ -126,9 +126,9 @@ def main(argv=None) -> int:
                                    "--clip-seconds", "20"], env))
     step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
                                  "--config", "tiny", "--seed", str(SEED)], env))
-    drop_stale_run(work, runs, {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS},
-                                "batch": BATCH, "lr": LR, "vq_traj_weight": VQ_TRAJ_WEIGHT,
-                                "refine": REFINE, "seed": SEED})
+    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS}, "batch": BATCH, "lr": LR,
+                "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED}
+    drop_stale_run(work, runs, settings)
     train = [py, "-m", "core", "train", "--all", "--config", "tiny", "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
@@ -178,9 +178,7 @@ def main(argv=None) -> int:
         times["ship_info"] = info
     step("ship", ship)
     times["total"] = round(time.monotonic() - t_all, 1)
-    times["settings"] = {"minutes_per_speaker": a.minutes, "steps": {s: getattr(a, f"steps_{s}") for s in STEPS},
-                         "batch": BATCH, "lr": LR, "vq_traj_weight": VQ_TRAJ_WEIGHT,
-                         "refine": REFINE, "threads": a.threads, "seed": SEED}
+    times["settings"] = {"minutes_per_speaker": a.minutes, **settings, "threads": a.threads}
     with open(os.path.join(work, "timings.json"), "w") as f:
         json.dump(times, f, indent=1)
     for k, v in times.items():
