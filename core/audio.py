@@ -84,6 +84,7 @@ import numpy as np
 
 from .config import AudioConfig
 from .errors import AngieInputError
+from .framerate import NATIVE_FPS
 
 __all__ = [
     "AudioFeatures", "audio_duration", "detect_beats", "extract", "load_audio", "mfcc",
@@ -607,3 +608,21 @@ def extract(wave: np.ndarray, n_frames: Optional[int] = None, fps=25,
     fps = _check_frames(n_frames, fps)
     return AudioFeatures(mfcc=mfcc_windows(wave, n_frames, fps, cfg),
                          onset=onset_features(wave, n_frames, fps, cfg), fps=fps)
+
+
+def features_for(wave: np.ndarray, n_native: int, cfg):
+    """MFCC windows (n_native, 28, 12) and per-frame onset features (n_native, D) of the
+    first n_native frames at the native rate, the wave zero-padded to cover them (the
+    same at inference and in data preparation)."""
+    need = int(math.ceil(n_native / NATIVE_FPS * cfg.audio.sample_rate)) + cfg.audio.onset_hop
+    if wave.shape[0] < need:
+        wave = np.concatenate([wave, np.zeros(need - wave.shape[0], np.float32)])
+    feats = extract(wave, n_native, NATIVE_FPS, cfg.audio)
+    return feats.mfcc, feats.onset
+
+
+def motion_inputs(wave: np.ndarray, n_native: int, cfg):
+    """What the motion predictor reads: MFCC windows (n_native, 28, 12) and the onset
+    features pooled to the code rate (n_codes, D)."""
+    mfcc, onset = features_for(wave, n_native, cfg)
+    return mfcc, pool_to_codes(onset, cfg.vq.downsample)

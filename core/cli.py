@@ -15,12 +15,12 @@ import traceback
 from .errors import AngieCancelled, AngieInputError
 
 COMMANDS = {
-    "infer": ("core.pipeline", "generate a gesture video from speech and one image"),
-    "synth": ("core.synth", "render the synthetic speaker benchmark"),
-    "prepare": ("core.data", "prepare a dataset of talking-speaker videos"),
-    "train": ("core.train", "train a stage (motion, vq, gpt) or --all"),
-    "eval": ("core.evaluate", "FGD, BC and Diversity of a model on a dataset"),
-    "bench": ("core.bench", "speed and memory benchmark"),
+    "infer": ("core.infer", "generate a gesture video from speech and one image"),
+    "synth": ("core.lab.synth", "render the synthetic speaker benchmark"),
+    "prepare": ("core.lab.data", "prepare a dataset of talking-speaker videos"),
+    "train": ("core.lab.train", "train a stage (motion, vq, gpt) or --all"),
+    "eval": ("core.lab.evaluate", "FGD, BC and Diversity of a model on a dataset"),
+    "bench": ("core.lab.bench", "speed and memory benchmark"),
     "info": ("core.checkpoint", "show what a model file holds"),
     "env": ("core.envinfo", "which torch, which device, where it lives"),
     "init-model": ("core.models.angie", "write a randomly initialised model (for tests)"),
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
-        module = importlib.import_module(COMMANDS[name][0])
+        module = _import(COMMANDS[name][0])
         return int(module.main(rest) or 0)
     except AngieInputError as e:
         _report("error", str(e), as_json)
@@ -71,6 +71,18 @@ def main(argv: list[str] | None = None) -> int:
         _report("error", f"internal error ({type(e).__name__}: {e}); please report it with the "
                 "traceback above", as_json)
         return 1
+
+
+def _import(module: str):
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if module.startswith("core.lab") and e.name in ("core.lab", module):
+            # the extension zip ships the runtime only
+            raise AngieInputError(f"'{module.split('.')[-1]}' belongs to the training lab, which the "
+                                  "extension does not ship; run it from a source checkout of the "
+                                  "project") from None
+        raise
 
 
 def _report(event: str, message: str, as_json: bool) -> None:

@@ -245,3 +245,13 @@ def warp(features: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     flow = resize_flow(flow, *features.shape[2:])
     return F.grid_sample(features, flow.to(features.dtype), mode="bilinear",
                          padding_mode="zeros", align_corners=ALIGN_CORNERS)
+
+
+def regions_to_pixels(mu: torch.Tensor, cov: torch.Tensor, width: int, height: int):
+    """Grid coordinates in [-1, 1] to continuous pixel coordinates (origin at the top-left
+    corner of the image, pixel (c, r) covering [c, c+1) x [r, r+1))."""
+    scale = torch.tensor([width / 2.0, height / 2.0], dtype=mu.dtype, device=mu.device)
+    mu_px = (mu + 1.0) * scale
+    cov_px = cov * (scale[:, None] * scale[None, :])
+    return mu_px, cov_px
+

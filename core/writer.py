@@ -33,10 +33,14 @@ No torch here.
 from __future__ import annotations
 
 import errno
+import json
 import os
+import queue
 import secrets
 import shutil
 import sys
+import threading
+import time
 
 import numpy as np
 
@@ -375,3 +379,131 @@ class OutputDir:
     def __exit__(self, exc_type, exc, tb) -> bool:
         self.abort()
         return False
+
+
+# --------------------------------------------------------------------------- a job's files
+class RegionsFile:
+    """regions.json, written frame by frame (memory does not grow with the audio).
+    An OSError (disk full, ...) becomes the writer's one-line AngieInputError."""
+
+    def __init__(self, path, fps, n_frames, width, height, num_regions):
+        self.path = os.fspath(path)
+        self.f = self._io(open, self.path, "w", encoding="utf-8")
+        head = {"format": "angie-regions", "version": 1, "fps": fps, "n_frames": n_frames,
+                "width": width, "height": height, "num_regions": num_regions,
+                "coordinates": "pixels; origin top-left corner; x right, y down; "
+                               "pixel (c, r) covers [c, c+1) x [r, r+1)"}
+        self._io(self.f.write, json.dumps(head)[:-1] + ', "frames": [\n')
+        self.n = 0
+
+    def _io(self, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except OSError as e:
+            raise AngieInputError(_os_error_message(e, "regions.json", os.path.dirname(self.path))) from None
+
+    def add(self, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
+        rec = {"mu": np.round(mu_px, 4).tolist(), "cov": np.round(cov_px, 4).tolist()}
+        self._io(self.f.write, ("" if self.n == 0 else ",\n") + json.dumps(rec))
+        self.n += 1
+
+    def close(self) -> None:
+        self._io(self.f.write, "\n]}\n")
+        self._io(self.f.close)
+
+    def discard(self) -> None:
+        """Close without finishing the file (the job failed; its folder is deleted)."""
+        if not self.f.closed:
+            try:
+                self.f.close()
+            except OSError:     # the flush of a full disk; the first error is the one reported
+                pass
+
+
+
+class FrameFiles:
+    """The files of a job's frames: folder/frames, folder/overlay (opts.overlay) and
+    folder/regions.json, written batch by batch in frame order."""
+
+    def __init__(self, folder, opts, n_frames: int, width: int, height: int,
+                 num_regions: int):
+        from .overlay import draw_regions
+        from .writer import SequenceWriter
+        self._draw = draw_regions
+        self.opts = opts
+        self.frames_w = SequenceWriter(os.path.join(folder, "frames"), opts.fmt)
+        self.overlay_w = SequenceWriter(os.path.join(folder, "overlay"), opts.fmt) if opts.overlay else None
+        self.regions = RegionsFile(os.path.join(folder, "regions.json"), opts.fps, n_frames, width,
+                                   height, num_regions)
+        self.written = 0
+
+    def write_batch(self, start: int, imgs: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
+        """imgs (B, H, W, 3) float32 in [0, 1] are frames start+1 .. start+B; mu_px
+        (B, K, 2) and cov_px (B, K, 2, 2) their regions in pixels."""
+        o = self.opts
+        h, w = imgs.shape[1:3]
+        for j in range(imgs.shape[0]):
+            self.regions.add(mu_px[j], cov_px[j])
+            self.frames_w.write(start + j + 1, imgs[j])
+            if self.overlay_w is not None:
+                ov = self._draw(mu_px[j], cov_px[j], w, h, colors=o.overlay_colors,
+                                line_width=o.overlay_width, labels=o.overlay_labels)
+                self.overlay_w.write(start + j + 1, ov)
+            self.written += 1
+
+    def close(self) -> None:
+        self.regions.close()
+
+    def discard(self) -> None:
+        self.regions.discard()
+
+
+class FrameWriter:
+    """The one writer thread of a job: `FrameFiles.write_batch` in order, from a bounded
+    queue of batches (`max_batches`), so rendering overlaps writing and memory stays
+    bounded; rendering waits only when the writer is that far behind.  An error in the
+    thread (disk full, ...) is raised in the rendering thread by the next `put` or by
+    `close`."""
+
+    def __init__(self, files: FrameFiles, max_batches: int = 2):
+        self.files = files
+        self.q: queue.Queue = queue.Queue(maxsize=max(1, int(max_batches)))
+        self.error: BaseException | None = None
+        self.busy_s = 0.0
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, name="angie-writer", daemon=True)
+        self.thread.start()
+
+    def put(self, start: int, imgs: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
+        if self.error is not None:
+            raise self.error
+        self.q.put((start, imgs, mu_px, cov_px))
+
+    def _run(self) -> None:
+        while True:
+            item = self.q.get()
+            if item is None:
+                return
+            if self.error is not None or self._stop:
+                continue                      # drain: the job is failing
+            t = time.perf_counter()
+            try:
+                self.files.write_batch(*item)
+            except BaseException as e:        # noqa: BLE001 - handed to the rendering thread
+                self.error = e
+            self.busy_s += time.perf_counter() - t
+
+    def close(self) -> None:
+        """Wait for every frame to be written; raises the writer's error, if any."""
+        self.q.put(None)
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+        self.files.close()
+
+    def abort(self) -> None:
+        self._stop = True
+        self.q.put(None)
+        self.thread.join()
+        self.files.discard()
+

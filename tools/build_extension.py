@@ -22,7 +22,7 @@ import zipfile
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MUST_HAVE = ("blender_manifest.toml", "__init__.py", "addon/__init__.py", "operators/__init__.py",
              "core/__init__.py", "pyproject.toml", "tools/pins.py")
-MUST_NOT_PREFIX = ("tests/", ".ci/", ".venv", "dist/", "build/", "out/", "docs/", ".git",
+MUST_NOT_PREFIX = ("core/lab/", "tests/", ".ci/", ".venv", "dist/", "build/", "out/", "docs/", ".git",
                    "runs/", "data/", "Makefile")
 
 

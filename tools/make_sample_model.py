@@ -111,7 +111,7 @@ def main(argv=None) -> int:
                 m = json.load(f)
         except (OSError, ValueError):
             return False
-        from core.synth import VERSION as SYNTH_VERSION
+        from core.lab.synth import VERSION as SYNTH_VERSION
         return (m.get("version") == SYNTH_VERSION and m.get("minutes") == a.minutes
                 and m.get("seed") == SEED and m.get("size") == 64
                 and len(m.get("speakers", [])) == 2)

@@ -6,7 +6,7 @@ import zipfile
 
 import bpy
 
-from angie_bpy import PKG, ROOT, ZIP, addon_module
+from angie_bpy import PKG, ROOT, WORKER_PYTHON, ZIP, addon_module
 
 
 def test_manifest_validates_with_blender_ext():
@@ -30,6 +30,7 @@ def test_zip_holds_the_addon_core_and_samples_but_no_tests():
         assert not n.startswith(("tests/", ".ci/", ".venv", "docs/", "dist/", ".git", "out/")), n
         assert "__pycache__" not in n and not n.endswith(".pyc"), n
         assert n not in ("Makefile",), n
+        assert not n.startswith("core/lab/"), n       # the lab (training, eval, bench, synth) stays out
         if n.startswith("tools/"):
             assert n == "tools/pins.py", n
 
@@ -47,3 +48,23 @@ def test_installed_as_an_extension_package():
 
 def test_blender_never_imports_torch():
     assert "torch" not in sys.modules
+
+
+def test_the_zip_alone_runs_a_job_and_refuses_lab_commands(tmp_path, media, tiny_model):
+    """The runtime in the zip is complete: `python -m core infer` from the unpacked zip
+    (no source tree on the path) writes the frames; a lab command says it is not shipped."""
+    unpacked = tmp_path / "zip"
+    with zipfile.ZipFile(ZIP) as z:
+        z.extractall(unpacked)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = tmp_path / "out"
+    proc = subprocess.run([WORKER_PYTHON, "-s", "-m", "core", "infer", "--audio", media["wav"],
+                           "--image", media["png"], "--model", tiny_model, "--out", str(out),
+                           "--frames", "3", "--device", "cpu"],
+                          cwd=unpacked, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert sorted(os.listdir(out / "frames")) == [f"frame_00000{i}.png" for i in (1, 2, 3)]
+    proc = subprocess.run([WORKER_PYTHON, "-s", "-m", "core", "train", "--all"], cwd=unpacked, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "training lab" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

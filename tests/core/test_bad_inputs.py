@@ -432,7 +432,7 @@ def siblings(out) -> list:
 
 
 def options(case: Case):
-    from core.pipeline import GenerateOptions
+    from core.options import GenerateOptions
     return GenerateOptions(frames=case.frames, device="cpu", batch_size=4)
 
 
@@ -479,7 +479,8 @@ def base(tmp_path_factory, tiny_model):
 @pytest.fixture(scope="module")
 def previous(base):
     """A previous good result (written by run_job), to copy where a run must not touch it."""
-    from core.pipeline import GenerateOptions, run_job
+    from core.infer import run_job
+    from core.options import GenerateOptions
     out = os.path.join(base.dir, "previous")
     run_job(base.audio, base.image, base.model, out, GenerateOptions(frames=3, device="cpu"))
     return out
@@ -500,7 +501,7 @@ def _copy_previous(previous, out):
 # ----------------------------------------------------------------------------- API
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_api(case, base, previous, tmp_path, no_unpickling):
-    from core.pipeline import run_job
+    from core.infer import run_job
     a = base.args(case, str(tmp_path / "out"))
     keep = _copy_previous(previous, a["out"]) if case.kind != "out" else None
     if case.ok:
@@ -614,7 +615,8 @@ def test_length_limit_holds_while_decoding_without_a_header_length(base, monkeyp
 
 def test_disk_full_mid_run(base, previous, tmp_path, monkeypatch):
     """ENOSPC after 5 frames: a one-line refusal, no partial folder, previous result intact."""
-    from core.pipeline import GenerateOptions, run_job
+    from core.infer import run_job
+    from core.options import GenerateOptions
     from core.writer import SequenceWriter
     out = str(tmp_path / "out")
     keep = _copy_previous(previous, out)
@@ -643,8 +645,9 @@ def test_disk_full_mid_run(base, previous, tmp_path, monkeypatch):
 def test_disk_full_while_writing_regions_json(base, previous, tmp_path, monkeypatch):
     """regions.json is written by the pipeline itself: a full disk there is the same
     one-line refusal (it was a bare OSError, an "internal error" at the command line)."""
-    import core.pipeline as pipeline
-    from core.pipeline import GenerateOptions, run_job
+    import core.writer as writer
+    from core.infer import run_job
+    from core.options import GenerateOptions
     out = str(tmp_path / "out")
     keep = _copy_previous(previous, out)
 
@@ -665,12 +668,12 @@ def test_disk_full_while_writing_regions_json(base, previous, tmp_path, monkeypa
         def close(self):
             self.f.close()
 
-    real_init = pipeline.RegionsFile.__init__
+    real_init = writer.RegionsFile.__init__
 
     def init(self, *a, **k):
         real_init(self, *a, **k)
         self.f = FullFile(self.f)
-    monkeypatch.setattr(pipeline.RegionsFile, "__init__", init)
+    monkeypatch.setattr(writer.RegionsFile, "__init__", init)
     with pytest.raises(AngieInputError) as e:
         run_job(base.audio, base.image, base.model, out, GenerateOptions(frames=6, device="cpu", batch_size=2))
     msg = str(e.value)
@@ -827,7 +830,7 @@ def _table(argv) -> int:
     ap.add_argument("--no-cli", action="store_true")
     ap.add_argument("--only", default="")
     opt = ap.parse_args(argv)
-    from core.pipeline import run_job
+    from core.infer import run_job
     tmp = tempfile.mkdtemp(prefix="angie-bad-")
     base = make_base(tmp)
     cases = [c for c in CASES if not opt.only or c.id.startswith(opt.only)]
@@ -876,11 +879,12 @@ def _disk_full_rows(base, tmp):
     import io
     import signal
 
-    import core.pipeline as pipeline
+    import core.infer as infer
+    import core.writer as writer
     from core import cli
     from core.writer import SequenceWriter
     rows = []
-    real_write, real_init = SequenceWriter._write_file, pipeline.RegionsFile.__init__
+    real_write, real_init = SequenceWriter._write_file, writer.RegionsFile.__init__
     count = {"n": 0}
 
     def filling(self, path, array):
@@ -917,11 +921,11 @@ def _disk_full_rows(base, tmp):
                 if patch[0] == "frames":
                     SequenceWriter._write_file = patch[1]
                 else:
-                    pipeline.RegionsFile.__init__ = patch[1]
+                    writer.RegionsFile.__init__ = patch[1]
                 try:
                     if via == "api":
                         try:
-                            pipeline.run_job(base.audio, base.image, base.model, out,
+                            infer.run_job(base.audio, base.image, base.model, out,
                                              options(Case("x", "out", "", None, frames=8)))
                             got.append("no error")
                         except AngieInputError as e:
@@ -935,7 +939,7 @@ def _disk_full_rows(base, tmp):
                         ev = last_event(so.getvalue())
                         got.append(f"exit {rc}, `{ev['event']}`: {ev.get('message', '')}")
                 finally:
-                    SequenceWriter._write_file, pipeline.RegionsFile.__init__ = real_write, real_init
+                    SequenceWriter._write_file, writer.RegionsFile.__init__ = real_write, real_init
             left = [n for n in os.listdir(os.path.dirname(out))]
             got[0] += f" (left in the folder: {left or 'nothing'})"
             rows.append((what, got))

@@ -2,7 +2,7 @@
 import json
 import math
 
-from core import bench
+from core.lab import bench
 
 
 def test_bench_tiny_reports_everything(tmp_path, capsys):

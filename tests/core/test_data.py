@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from core.config import ModelConfig
-from core.data import (ClipDataset, clip_starts, cut_square, n_clips, prepare, split_videos,
+from core.lab.data import (ClipDataset, clip_starts, cut_square, n_clips, prepare, split_videos,
                        square_box)
 
 # a config smaller than `tiny`: 32 px, clips of 32 frames every 16 (4 codes per clip)
@@ -49,7 +49,7 @@ def synth_folders(root, speakers=2, clips=2, seconds=SYNTH_SECONDS, size=32):
     """DIR/speaker_<i>/clip_<j>/frames/*.png + audio.wav + meta.json, rendered in-process."""
     import soundfile as sf
 
-    from core import synth
+    from core.lab import synth
     for i in range(speakers):
         for j in range(clips):
             audio, frames, meta = synth.render_clip(synth.speaker_style(i), seed=100 * i + j,

@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from conftest import speechlike, write_wav
-from core import evaluate as E
-from core.evaluate import ROWS
+from core.lab import evaluate as E
+from core.lab.evaluate import ROWS
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -55,7 +55,7 @@ def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from core.config import tiny
-    from core.data import prepare
+    from core.lab.data import prepare
     src = str(tmp_path_factory.mktemp("src"))
     out = str(tmp_path_factory.mktemp("data"))
     _make_sources(src)

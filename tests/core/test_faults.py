@@ -8,7 +8,7 @@ byte-identical output of two separate processes.
   intact, no partial folder left.
 * Determinism across processes: two `python -m core infer` runs with the same inputs
   and seed (EXR frames, seeded sampling) give files with the same sha256, regions.json
-  included.  (test_pipeline.py already compares two run_job calls in one process.)
+  included.  (test_infer.py already compares two run_job calls in one process.)
 """
 import json
 import os
@@ -22,7 +22,8 @@ import time
 import pytest
 
 from conftest import tree_digest
-from core.pipeline import GenerateOptions, run_job
+from core.infer import run_job
+from core.options import GenerateOptions
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from core import metrics as M
+from core.lab import metrics as M
 from core.config import tiny
 from core.models.motion_ae import MotionAutoencoder, load_from_file
 

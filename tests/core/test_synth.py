@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from core import synth
+from core.lab import synth
 
 FPS = 25
 SIZE = 32
@@ -147,7 +147,7 @@ def test_batons_put_motion_beats_on_the_syllables():
 
     import librosa
 
-    from core import metrics
+    from core.lab import metrics
     for i in (0, 1):
         scores = {}
         for baton in (None, 0.0):

@@ -13,7 +13,7 @@ import torch
 
 from test_data import prepared_synth
 
-from core import train as T
+from core.lab import train as T
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -224,11 +224,12 @@ def test_all_assembles_a_loadable_model(data, run_dirs):
 
 
 def test_refinement_target_matches_inference_pattern():
-    """GT = pattern + residual, with the pattern computed exactly as pipeline.predict_motion
+    """GT = pattern + residual, with the pattern computed exactly as motion.predict_motion
     does from codes by default (VQ decode + drift-anchored sum from the first frame)."""
     from core.config import tiny
     from core.models.angie import Angie
-    from core.pipeline import GenerateOptions, predict_motion
+    from core.motion import predict_motion
+    from core.options import GenerateOptions
     cfg = tiny()
     torch.manual_seed(0)
     model = Angie(cfg).eval()

@@ -71,10 +71,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .config import ModelConfig, load_config
-from .errors import AngieInputError
+from ..config import ModelConfig, load_config
+from ..framerate import NATIVE_FPS
+from ..errors import AngieInputError
 
-NATIVE_FPS = 25
 INDEX_FORMAT = "angie-dataset"
 INDEX_VERSION = 1
 VIDEO_EXTS = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v")
@@ -442,7 +442,7 @@ def _read_image_uint8(path: str) -> np.ndarray:
 
 def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
                    frames_fps: float) -> dict:
-    from .images import load_reference
+    from ..images import load_reference
     fdir = os.path.join(s.path, "frames")
     names = sorted((f for f in os.listdir(fdir) if f.lower().endswith(IMAGE_EXTS)), key=_natural_key)
     if not names:
@@ -492,23 +492,12 @@ def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
             "video_start": 0.0, "audio_start": 0.0, "n_video": sink.n, "box": list(box or [])}
 
 
-def _features(wave: np.ndarray, n: int, cfg: ModelConfig):
-    """MFCC windows and per-frame onset features of n frames at 25 fps, computed as
-    pipeline.features_for does at inference (the wave padded to cover the frames)."""
-    from . import audio as A
-    need = int(math.ceil(n / NATIVE_FPS * cfg.audio.sample_rate)) + cfg.audio.onset_hop
-    if wave.shape[0] < need:
-        wave = np.concatenate([wave, np.zeros(need - wave.shape[0], np.float32)])
-    feats = A.extract(wave, n, NATIVE_FPS, cfg.audio)
-    return feats.mfcc, feats.onset
-
-
 def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: float,
                 min_frames: int) -> dict:
     """Prepare one source into out_videos/<id>; -> its meta dict.  Raises Skip."""
     import soundfile as sf
 
-    from . import audio as A
+    from .. import audio as A
     sig = _signature(s, cfg, crop, frames_fps)
     final = os.path.join(out_videos, s.vid)
     meta_path = os.path.join(final, "meta.json")
@@ -562,7 +551,7 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
             if not sink.f.closed:
                 sink.f.close()
         wave = wave[:int(math.ceil(n / NATIVE_FPS * cfg.audio.sample_rate))]
-        mf, on = _features(wave, n, cfg)
+        mf, on = A.features_for(wave, n, cfg)
         np.save(os.path.join(tmp, "mfcc.npy"), mf.astype(np.float32))
         np.save(os.path.join(tmp, "onset.npy"), on.astype(np.float32))
         sf.write(os.path.join(tmp, "audio.wav"), wave, cfg.audio.sample_rate, subtype="FLOAT")
@@ -774,7 +763,7 @@ class ClipDataset:
 
 
 def pool_onset(onset: np.ndarray, frames_per_code: int) -> np.ndarray:
-    from .audio import pool_to_codes
+    from ..audio import pool_to_codes
     return pool_to_codes(onset, frames_per_code)
 
 
@@ -783,7 +772,7 @@ def pool_onset(onset: np.ndarray, frames_per_code: int) -> np.ndarray:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m core prepare",
                                 description="Prepare a dataset of talking-speaker videos "
-                                            "(see core/data.py for the rules).")
+                                            "(see core/lab/data.py for the rules).")
     p.add_argument("--src", required=True, help="folder of videos and/or frame folders")
     p.add_argument("--out", required=True, help="dataset folder to write (DATA)")
     p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON; "

@@ -19,8 +19,11 @@ import torch
 
 from core.audio import audio_duration, load_audio
 from core.errors import AngieCancelled, AngieInputError
-from core.pipeline import (FrameRenderer, GenerateOptions, Motion, audio_frames_needed, output_frames,
-                           parse_fps, resample_motion, run_job)
+from core.framerate import parse_fps
+from core.infer import run_job
+from core.motion import Motion, audio_frames_needed, output_frames, resample_motion
+from core.options import GenerateOptions
+from core.render import FrameRenderer
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -24,7 +24,7 @@ a CPU.  What is measured (JSON keys):
   networks for the 10 s speech (reference regions and encoding, GPT, VQ decoder,
   refinement; the LSTM is not counted).
 * `utilisation`: the networks' achieved GFLOP/s in the real frame loop (networks with
-  writing overlapped, `pipeline.stream_frames`) / the machine's peak measured in this
+  writing overlapped, `render.stream_frames`) / the machine's peak measured in this
   run, the better of a large fp32 matmul and a large 3x3 convolution (contiguous or
   channels-last) with all threads.  On a machine shared with other work the peak a
   moment ago says little about this moment, so the loop is run once more with the
@@ -67,10 +67,10 @@ import time
 
 import numpy as np
 
-from .errors import AngieInputError
+from ..errors import AngieInputError
+from ..framerate import NATIVE_FPS
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-NATIVE_FPS = 25
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 KEYS = ("fps_end_to_end", "realtime_factor", "gflop_per_frame", "utilisation", "speedup_vs_naive",
         "peak_rss_mb_10s", "peak_rss_mb_120s", "gpt_s_10s", "gpt_s_120s", "device", "config")
 
@@ -107,7 +107,7 @@ def _device_name(device) -> str:
                     break
     except OSError:
         pass
-    from .pipeline import cpu_cores
+    from ..runtime import cpu_cores
     return f"cpu: {name} ({cpu_cores()} cores, {torch.get_num_threads()} threads)"
 
 
@@ -188,9 +188,10 @@ def naive_frames(model, source, mu_all, Lp_all, folder, opts, on_frame=None, amp
     import contextlib
 
     import torch
-    from .models.hourglass import inference_forms
-    from .pipeline import FrameFiles, regions_to_pixels
-    from .regions import L_to_cov
+    from ..models.hourglass import inference_forms
+    from ..regions import regions_to_pixels
+    from ..writer import FrameFiles
+    from ..regions import L_to_cov
     n, K = mu_all.shape[:2]
     H, W = source.shape[-2:]
     files = FrameFiles(folder, opts, n, W, H, K)
@@ -325,11 +326,15 @@ def job_children(jobs, fps: float, python=sys.executable) -> list:
 def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size=None, threads=None,
         rss_fps=25.0, log=print) -> dict:
     import torch
-    from .config import load_config, tiny
-    from .models.angie import Angie, load_model, save_model
-    from .pipeline import (FrameRenderer, GenerateOptions, default_batch, features_for, gpt_threads,
-                           predict_motion, resample_motion, resolve_device, run_job, setup_worker, stream_frames)
-    from .images import load_reference
+    from ..config import load_config, tiny
+    from ..models.angie import Angie, load_model, save_model
+    from ..audio import motion_inputs
+    from ..infer import run_job
+    from ..motion import gpt_threads, predict_motion, resample_motion
+    from ..options import GenerateOptions
+    from ..render import FrameRenderer, default_batch, stream_frames
+    from ..runtime import resolve_device, setup_worker
+    from ..images import load_reference
 
     settings = setup_worker(threads)
     dev = resolve_device(device)
@@ -369,9 +374,9 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
     log(f"bench: peak {max(peaks[0].values()):.1f} GFLOP/s ({', '.join(f'{k} {v:.1f}' for k, v in peaks[0].items())})")
 
     # audio features, GPT, refinement
-    features_for(wave10[:16000], NATIVE_FPS, cfg)            # warm-up: librosa's imports compile numba code
-    t_feat, (mfcc10, onset10) = _timed(lambda: features_for(wave10, n10 + 1, cfg), dev)
-    t_feat120, (mfcc120, onset120) = _timed(lambda: features_for(wave120, 120 * NATIVE_FPS + 1, cfg), dev)
+    motion_inputs(wave10[:16000], NATIVE_FPS, cfg)            # warm-up: librosa's imports compile numba code
+    t_feat, (mfcc10, onset10) = _timed(lambda: motion_inputs(wave10, n10 + 1, cfg), dev)
+    t_feat120, (mfcc120, onset120) = _timed(lambda: motion_inputs(wave120, 120 * NATIVE_FPS + 1, cfg), dev)
     gpt_opts = GenerateOptions(seed=0)
 
     def gpt_time(onset):
@@ -404,7 +409,7 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         t_regions = _timed(lambda: model.region_predictor(source), dev)[0]
         t_encode = _timed(lambda: model.generator.encode(source), dev)[0]
     n_native = n_frames + 2
-    mfcc_n, onset_n = features_for(wave10, max(n_native, 1), cfg)
+    mfcc_n, onset_n = motion_inputs(wave10, max(n_native, 1), cfg)
     motion = predict_motion(model, mfcc_n, onset_n, renderer.mu0, renderer.Lp0, gpt_opts)
     mu_all, Lp_all = resample_motion(motion, n_frames, 25.0)
 
@@ -433,7 +438,7 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
     # FLOPs
     with torch.inference_mode():
         B = min(batch, n_frames)
-        from .regions import L_to_cov
+        from ..regions import L_to_cov
 
         def per_frame_nets():
             fo = model.flow.forward_prepared(renderer.flow_prep, {"mu": mu_all[:B], "cov": L_to_cov(Lp_all[:B])})
@@ -589,8 +594,9 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
 def _write_only(work, renderer, mu_all, Lp_all, opts) -> float:
     """Time of writing the frames alone (frame, overlay, regions.json), in one thread."""
     import torch
-    from .pipeline import FrameFiles, regions_to_pixels
-    from .regions import L_to_cov
+    from ..regions import regions_to_pixels
+    from ..writer import FrameFiles
+    from ..regions import L_to_cov
     n, K = mu_all.shape[:2]
     H, W = renderer.source.shape[-2:]
     with torch.inference_mode():

@@ -105,8 +105,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .config import ModelConfig, load_config
-from .errors import AngieInputError
+from ..config import ModelConfig, load_config
+from ..errors import AngieInputError
 
 STAGE_ORDER = ("motion", "vq", "gpt", "fgd")
 STAGE_ID = {s: i for i, s in enumerate(STAGE_ORDER)}
@@ -161,7 +161,7 @@ class Dist:
     """The torchrun environment (or a single process)."""
 
     def __init__(self, device_name: str):
-        from .pipeline import resolve_device
+        from ..runtime import resolve_device
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
         self.local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -305,7 +305,7 @@ class RandomTPS:
         return A[:, None] + grad[:, :, None, :]
 
     def transform_frame(self, frame: torch.Tensor) -> torch.Tensor:
-        from .regions import ALIGN_CORNERS, make_grid
+        from ..regions import ALIGN_CORNERS, make_grid
         b, _, h, w = frame.shape
         grid = make_grid(h, w, frame.device, frame.dtype).reshape(1, h * w, 2).expand(b, -1, -1)
         grid = self.warp(grid).view(b, h, w, 2)
@@ -324,7 +324,7 @@ class MotionStage(nn.Module):
 
     def __init__(self, model, vgg: VGG19Features | None = None):
         super().__init__()
-        from .models.hourglass import AntiAliasInterpolation2d
+        from ..models.hourglass import AntiAliasInterpolation2d
         self.region_predictor = model.region_predictor
         self.flow = model.flow
         self.generator = model.generator
@@ -335,7 +335,7 @@ class MotionStage(nn.Module):
         self.pyramid = nn.ModuleList(AntiAliasInterpolation2d(3, s) for s in scales)
 
     def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS):
-        from .regions import inv2x2
+        from ..regions import inv2x2
         src = self.region_predictor(source)
         drv = self.region_predictor(driving)
         out = self.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
@@ -535,7 +535,7 @@ def _restore_rng(tensors: dict) -> None:
 
 def save_train_ckpt(path: str, cfg: ModelConfig, stage: str, module_state: dict,
                     opt: torch.optim.Optimizer, step: int, opts: dict) -> None:
-    from .checkpoint import save_checkpoint
+    from ..checkpoint import save_checkpoint
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in module_state.items()}
     ot, om = _flatten_optimizer(opt)
     tensors.update(ot)
@@ -590,10 +590,10 @@ def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
     """GT motion (B, T, K, 2), (B, T, K, 3) -> (codes_mu, codes_L (B, T/8), residual
     (B, T, K, 5)): the VQ codes of the motion's deltas and GT - pattern, the pattern being
     the cumulative sum from the GT first frame of the VQ-decoded deltas of those codes
-    (what pipeline.predict_motion computes from codes before it adds the refinement),
+    (what motion.predict_motion computes from codes before it adds the refinement),
     with the drift anchor inference uses by default (regions.ANCHOR_S)."""
-    from .data import NATIVE_FPS
-    from .regions import ANCHOR_S, anchor_decay, from_deltas
+    from ..framerate import NATIVE_FPS
+    from ..regions import ANCHOR_S, anchor_decay, from_deltas
     B, T, K = mu.shape[:3]
     d_mu, d_L = StageRun._deltas(mu, Lp)
     codes_mu, codes_L = vq.encode_codes(d_mu, d_L)
@@ -634,8 +634,8 @@ class StageRun:
 
     # --- models -------------------------------------------------------------------------
     def build_model(self):
-        from .models.angie import Angie
-        from .models.angie import load_model
+        from ..models.angie import Angie
+        from ..models.angie import load_model
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             model = Angie(self.cfg)
@@ -652,7 +652,7 @@ class StageRun:
 
     def _stage_file(self, need: str) -> str:
         if self.init_from:
-            from .checkpoint import read_header
+            from ..checkpoint import read_header
             meta, _ = read_header(self.init_from)
             if need in meta.get("stages", "").split(","):
                 return self.init_from
@@ -784,7 +784,7 @@ class StageRun:
             self.dist.broadcast_([b for b in self.module.buffers()])
 
     def _finish(self) -> None:
-        from .models.angie import save_model
+        from ..models.angie import save_model
         self._sync_buffers()
         if os.environ.get("ANGIE_TRAIN_RANK_DUMP") == "1":
             from safetensors.torch import save_file
@@ -822,7 +822,7 @@ class StageRun:
 
     @staticmethod
     def _deltas(mu, Lp):
-        from .regions import to_deltas
+        from ..regions import to_deltas
         d_mu, d_L = to_deltas(mu, Lp)
         B, T, K = mu.shape[:3]
         return d_mu.reshape(B, T, 2 * K).transpose(1, 2).contiguous(), \
@@ -840,7 +840,7 @@ class StageRun:
         if self.stage == "vq":
             return self._deltas(mu, Lp)
         # gpt: codes of the frozen VQ, onset pooled to codes, MFCC, refinement target
-        from .audio import pool_to_codes
+        from ..audio import pool_to_codes
         T = self.ds.T
         codes_mu, codes_L, residual = refine_target(self.model.vq, mu, Lp)
         # the refiner sees the first refine_batch clips, each on a random window of
@@ -958,7 +958,7 @@ class StageRun:
             ae = train_motion_ae(motions, self.cfg, steps=self.steps, seed=self.seed,
                                  progress=progress, batch_size=self.batch, lr=self.lr,
                                  device=self.dist.device)
-            from .checkpoint import save_checkpoint
+            from ..checkpoint import save_checkpoint
             save_checkpoint(self.final_path, self.cfg, ae.state_for_file(), ["fgd"],
                             {"trained_steps": str(self.steps), "seed": str(self.seed),
                              "final_loss": f"{ae.loss_history[-1]:.6g}",
@@ -983,8 +983,8 @@ def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | No
 
     The fgd autoencoder is included only when models.angie.load_model accepts it (the
     stage 'fgd' is known to STAGES); otherwise it stays in RUN/fgd.safetensors."""
-    from .checkpoint import load_checkpoint, save_checkpoint
-    from .models import angie as A
+    from ..checkpoint import load_checkpoint, save_checkpoint
+    from ..models import angie as A
     model = None
     for st in A.ALL_STAGES:
         path = os.path.join(run, f"{st}.safetensors")
@@ -1013,7 +1013,7 @@ def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | No
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m core train",
                                 description="Train one ANGIE stage, or all of them (--all); "
-                                            "see core/train.py for losses and options.")
+                                            "see core/lab/train.py for losses and options.")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--stage", choices=STAGE_ORDER)
     g.add_argument("--all", action="store_true", help="motion, vq, gpt, fgd in order, then "
@@ -1142,7 +1142,7 @@ def _stage_done(final: str, steps: int, stage: str, run: str) -> bool:
     if not os.path.exists(final):
         return False
     try:
-        from .checkpoint import read_header
+        from ..checkpoint import read_header
         meta, _ = read_header(final)
         if int(meta.get("trained_steps", "-1")) != steps:
             return False

@@ -54,7 +54,7 @@ import time
 
 import numpy as np
 
-from .errors import AngieInputError
+from ..errors import AngieInputError
 
 SAMPLE_RATE = 16000
 FORMAT = "angie-synth"

@@ -143,7 +143,7 @@ def train_motion_ae(motions: Sequence[np.ndarray], cfg, steps: int = 2000, seed:
     clips cut with stride cfg.clip_stride.  `progress(step, steps, loss)` is called
     every step.  Returns the autoencoder in eval mode; its `loss_history` lists the
     loss of every step.  Deterministic for a seed; the global RNG is left untouched."""
-    from .models.motion_ae import SCALE_FLOOR, MotionAutoencoder
+    from ..models.motion_ae import SCALE_FLOOR, MotionAutoencoder
     T = cfg.clip_frames
     motions = [np.asarray(m, np.float32) for m in motions if np.asarray(m).shape[0] >= T]
     if not motions:

@@ -5,7 +5,7 @@
                         [--noquant-steps N] [--pairs N] [--device auto|cpu|cuda]
                         [--threads N]
 
-What is measured (core/metrics.py has the formulas)
+What is measured (core/lab/metrics.py has the formulas)
 ---------------------------------------------------
 The clips of the split (default `test`, the held-out videos; `all` for a dataset the
 model never saw): every clip of cfg.clip_frames frames at the dataset's stride
@@ -19,7 +19,7 @@ GT                      the real motion.  FGD is 0 by definition (the paper's 0.
                         the FGD between two halves of the real clips (alternate clips
                         of the sorted list) is reported beside it as
                         "gt_fgd_halves" for scale.
-ANGIE                   `pipeline.predict_motion`: GPT top-1 codes (conditioned on the
+ANGIE                   `motion.predict_motion`: GPT top-1 codes (conditioned on the
                         audio and the reference's regions), VQ decoder, cumulative sum
                         from the reference with the drift anchor
                         (GenerateOptions.anchor_s, regions.ANCHOR_S), + refinement.
@@ -86,7 +86,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from . import metrics as Mx
-from .errors import AngieInputError
+from ..errors import AngieInputError
+from ..framerate import NATIVE_FPS
 
 ROWS = ("GT", "ANGIE", "ANGIE w/o refinement", "ANGIE w/o quantization", "random codes",
         "mismatched audio", "ANGIE w/o drift anchor", "ANGIE w/o reference condition")
@@ -96,7 +97,6 @@ NOQUANT_LR = 1e-3
 NOQUANT_HIDDEN = 128
 FGD_STEPS = 1500
 STAGE1_PAIRS = 64
-NATIVE_FPS = 25
 
 
 def _log(msg: str) -> None:
@@ -137,7 +137,7 @@ class ContinuousRegressor(nn.Module):
     @torch.no_grad()
     def predict(self, feats: np.ndarray, mu0: torch.Tensor, Lp0: torch.Tensor) -> np.ndarray:
         """Features (T, F), reference (K, 2), (K, 3) -> motion (T, K, 5)."""
-        from .regions import from_deltas, positive_L
+        from ..regions import from_deltas, positive_L
         x = torch.from_numpy(np.ascontiguousarray(feats, np.float32))[None]
         d = self(x) * self.out_std.view(1, 1, self.K, 5)
         mu, Lp = from_deltas(d[..., :2], d[..., 2:], mu0[None].float(), Lp0[None].float())
@@ -247,7 +247,7 @@ def stage1_table(m: dict) -> str:
 def _video_audio_onsets(ds, vi: int, cfg) -> np.ndarray:
     import soundfile as sf
 
-    from .audio import onset_times
+    from ..audio import onset_times
     path = os.path.join(ds.video_dir(vi), "audio.wav")
     try:
         wave, sr = sf.read(path, dtype="float32", always_2d=False)
@@ -278,11 +278,13 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              train_fgd_ae: bool = False, fgd_ae_path: str | None = None,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
              pairs: int = STAGE1_PAIRS, device: str = "auto") -> dict:
-    from .audio import pool_to_codes
+    from ..audio import pool_to_codes
     from .data import ClipDataset, frames_to_tensor
-    from .models.angie import load_model
-    from .models.motion_ae import load_from_file
-    from .pipeline import GenerateOptions, predict_motion, resolve_device
+    from ..models.angie import load_model
+    from ..models.motion_ae import load_from_file
+    from ..motion import predict_motion
+    from ..options import GenerateOptions
+    from ..runtime import resolve_device
 
     if split not in ("test", "all"):
         raise AngieInputError(f"--split '{split}' is not test or all")
@@ -467,7 +469,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m core eval",
                                 description="FGD, BC and Diversity of a model on a prepared dataset "
-                                            "(see core/evaluate.py for the rows).")
+                                            "(see core/lab/evaluate.py for the rows).")
     p.add_argument("--model", required=True, help="model file (.safetensors, all stages)")
     p.add_argument("--data", required=True, help="dataset folder from `python -m core prepare`")
     p.add_argument("--split", choices=("test", "all"), default="test",
