@@ -7,14 +7,15 @@ and the operator reports the first one and returns CANCELLED.
 """
 from __future__ import annotations
 
-import json
 import os
 import re
-import struct
 from dataclasses import dataclass, field
 
 import bpy
 
+from ..core.checkpoint import peek
+from ..core.errors import AngieInputError
+from ..core.overlay import palette
 from . import compat, env
 from .properties import TAG_JOB, TAG_SOURCE, TAG_SOUND_ID
 
@@ -160,30 +161,11 @@ def resolve_output(scene, settings, strip_name: str) -> tuple[str, str, str]:
 
 # --------------------------------------------------------------------------- model header
 def model_num_regions(path: str) -> int | None:
-    """K from a safetensors header's metadata (the config), without loading tensors."""
+    """K from the model file's header (no tensor read); None when it is not a model."""
     try:
-        with open(path, "rb") as f:
-            head = f.read(8)
-            if len(head) != 8:
-                return None
-            (n,) = struct.unpack("<Q", head)
-            if n <= 0 or n > 16 * 1024 * 1024:
-                return None
-            meta = json.loads(f.read(n).decode("utf-8")).get("__metadata__") or {}
-    except (OSError, ValueError, UnicodeDecodeError):
+        return peek(path)[0].num_regions
+    except AngieInputError:
         return None
-    cfg = meta.get("config")
-    try:
-        cfg = json.loads(cfg) if isinstance(cfg, str) else cfg
-        return int(cfg["region"]["num_regions"])
-    except (TypeError, ValueError, KeyError):
-        return None
-
-
-def palette(k: int, alpha: float = 1.0) -> list[tuple]:
-    """Evenly spaced hues (as core's default palette), with an alpha."""
-    import colorsys
-    return [colorsys.hsv_to_rgb(i / max(k, 1), 0.9, 1.0) + (alpha,) for i in range(k)]
 
 
 def overlay_colors(settings, model_path: str) -> list[tuple] | None:

@@ -13,13 +13,15 @@ it never raises (an error is printed once).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 
 import bpy
 
-from . import checks, compat
+from ..core.errors import AngieInputError
+from ..core.overlay import palette
+from ..core.regions_file import read_regions
+from . import compat
 from .properties import TAG_DIR, TAG_ROLE
 
 N_SIGMA = 1.0          # the same contour as core.overlay.draw_regions (1 sigma)
@@ -44,11 +46,8 @@ def load_regions(path: str) -> dict | None:
     if hit is not None and hit[0] == key:
         return hit[1]
     try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-        if data.get("format") != "angie-regions" or not isinstance(data.get("frames"), list):
-            data = None
-    except (OSError, ValueError):
+        data = read_regions(path)
+    except AngieInputError:
         data = None
     if len(_cache) > 16:
         _cache.clear()
@@ -207,7 +206,7 @@ def _draw(context):
     try:
         for strip in strips:
             lines = strip_lines(strip, frame)
-            cols = checks.palette(len(lines))
+            cols = palette(len(lines))
             for i, pts in enumerate(lines):
                 if settings.overlay_color_mode == "SINGLE":
                     col = tuple(settings.overlay_color)

@@ -1,76 +1,6 @@
 """Audio loading and the two audio features of ANGIE (supplement G).
 
-No torch and no bpy here: numpy in, numpy out.
-
-Loading
--------
-`load_audio(path)` decodes any common container (WAV 8/16/24/32-bit int or float,
-FLAC, OGG, MP3 through libsndfile; anything else, e.g. M4A/AAC or Opus, through PyAV)
-to float32 mono at 16 kHz: channels are averaged, the rate is converted with soxr
-(`soxr_hq`).  Every unusable input raises `AngieInputError` with one line naming the
-file and what to do.  Non-finite samples (NaN/inf in a float WAV) are replaced by 0 and
-samples beyond +-1000 (60 dB over full scale, only float files can hold them) are clipped.
-
-Video frames
-------------
-Video frame n shows time n / fps; `n_video_frames(d, fps)` = max(1, ceil(d * fps))
-frames cover d seconds of audio (fractional rates such as 24000/1001 work).
-
-MFCC, (N, 28, 12)
------------------
-12 cepstra per 10 ms step: 25 ms Hann window (400 samples) zero-padded to an FFT of
-512, power spectrum, 26 mel filters (librosa/Slaney), 10*log10(max(mel, 1e-10)) in
-dB with a FIXED reference (1.0) and no clip-relative top-dB floor, DCT-II
-(orthonormal), 13 cepstra with c0 dropped.  This equals
-``librosa.feature.mfcc(S=librosa.power_to_db(mel, top_db=None), n_mfcc=13)[1:]`` with
-``melspectrogram(n_fft=512, win_length=400, hop_length=160, n_mels=26, center=True)``,
-computed in blocks so an hour of audio needs little memory.  MFCC frame i is centred
-at i * 10 ms.  Digital silence gives exactly 0 in every kept cepstrum.
-For video frame n (t = n / fps), its window is the 28 MFCC frames with indices
-round(t * 100) - 14 ... round(t * 100) + 13 (index 14 of the window is centred on t),
-repeated at the edges of the clip.
-
-Onset feature, (N, 426)
------------------------
-librosa at 16 kHz, hop 512 (31.25 onset frames per second), lag 1, tempogram window
-384.  One onset-strength envelope (librosa.onset.onset_strength: 128-band mel of an
-FFT of 2048, dB with the clip's maximum as reference and an 80 dB floor, first
-difference with lag 1, half-wave rectified, mean over bands) drives everything but
-the chromagram.  Channels, in this order:
-
-====== ===== ==============================================================
-offset width channel
-====== ===== ==============================================================
-0      12    constant-Q chromagram: librosa.feature.chroma_cqt(hop 512,
-             tuning 0), each frame scaled to max 1
-12     384   tempogram: librosa.feature.tempogram(onset envelope,
-             win_length 384), each frame scaled to max 1
-396    1     onset strength: the envelope divided by a robust per-clip
-             scale (99th percentile, or the maximum where that is 0),
-             clipped to [0, 4]
-397    1     onset beat: 1 at the video frame nearest to each beat of
-             librosa.beat.beat_track(onset envelope, bpm = librosa's global
-             tempo estimate from the tempogram above), else 0
-398    28    onset tempo: per-frame local tempo of
-             librosa.feature.tempo(tg=the tempogram above, aggregate=None)
-             as a Gaussian soft one-hot (sums to 1, sigma one bin) over 28
-             log-spaced BPM bins from 40 to 320; 0 where the tempogram is 0
-====== ===== ==============================================================
-
-12 + 384 + 1 + 1 + 28 = 426 = `AudioConfig.onset_dim` (the widths follow the
-config: n_chroma, tempogram_win, n_tempo_bins).  Chroma, tempogram and tempo take, for
-video frame n, the onset frame nearest to n / fps.  The onset strength takes the
-maximum over that frame and every onset frame whose nearest video frame is n, and the
-beat channel marks the video frame nearest to each beat time, so neither onset peaks
-nor beats vanish when fps < 31.25.  (librosa's envelope of an impulse peaks about one
-onset frame, 20-30 ms, after it; that convention is kept.)  A clip whose
-peak is below 1e-5 (under one 16-bit step) counts as digital silence and gives an
-all-zero onset feature; no channel can be NaN or inf (every division is guarded).
-
-`detect_beats` and `onset_times` give beat and onset times in seconds from the same
-envelope, for the metrics (onset_detect with librosa's peak picking, its 30 ms
-local-maximum and wait spans raised to one onset frame so that one onset is not
-reported on two neighbouring frames).
+Details: docs/ARCHITECTURE.md, "core/audio.py".
 """
 from __future__ import annotations
 
@@ -83,7 +13,7 @@ from typing import Optional
 import numpy as np
 
 from .config import AudioConfig
-from .errors import AngieInputError
+from .errors import AngieInputError, one_line
 from .framerate import NATIVE_FPS
 
 __all__ = [
@@ -108,12 +38,8 @@ _BLOCK_FRAMES = 2048           # frames per block in the blocked spectrograms
 
 # ----------------------------------------------------------------------------- loading
 
-def _one_line(s: object) -> str:
-    return " ".join(str(s).split())
-
-
 def _bad(path: str, what: str, fix: str) -> AngieInputError:
-    return AngieInputError(_one_line(f"audio file '{path}' {what}; {fix}"))
+    return AngieInputError(one_line(f"audio file '{path}' {what}; {fix}", None))
 
 
 _FIX_FORMAT = "choose a WAV, FLAC, OGG, MP3 or M4A file that plays in a media player"

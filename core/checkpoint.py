@@ -1,16 +1,6 @@
 """The one checkpoint format: safetensors with ANGIE metadata.
 
-A model file is a safetensors file whose string metadata holds
-`{"format": "angie", "format_version": "1", "config": ModelConfig JSON,
-"stages": "region,flow,generator,..."}` plus any `extra` strings.
-
-Loading never unpickles anything: `.pt`/`.pth`/`.ckpt`/`.pkl` files and files that
-begin with a pickle or zip (torch.save) signature are refused before they are read.
-`read_header` parses and checks the safetensors header itself (length, JSON, dtypes,
-offsets, shapes, total size) without allocating a tensor, so a truncated, crafted or
-mismatched file is refused from its header; only then does `load_checkpoint` hand the
-file to `safetensors.torch.load_file`, whose allocation is then bounded by the file
-size.  Every refusal is an `AngieInputError` of one line naming the file and the fix.
+Details: docs/ARCHITECTURE.md, "core/checkpoint.py".
 """
 from __future__ import annotations
 
@@ -273,7 +263,7 @@ def check_metadata(path: str, meta: dict, stages_required=None) -> tuple[ModelCo
             RecursionError) as e:
         raise AngieInputError(f"model file '{path}' has an unreadable config "
                               f"({type(e).__name__}); {_FIX}") from None
-    stages = [s for s in meta.get("stages", "").split(",") if s]
+    stages = stages_of(meta)
     missing = [s for s in (stages_required or []) if s not in stages]
     if missing:
         have = _show(", ".join(stages), 120) or "none"
@@ -281,6 +271,17 @@ def check_metadata(path: str, meta: dict, stages_required=None) -> tuple[ModelCo
                               f"{', '.join(missing)} (it has: {have}); train those stages "
                               "or choose a complete model")
     return cfg, stages
+
+
+def stages_of(meta: dict) -> list[str]:
+    """The trained stages a file's metadata lists."""
+    return [s for s in str(meta.get("stages", "")).split(",") if s]
+
+
+def peek(path) -> tuple[ModelConfig, list]:
+    """(config, stages) of a model file from its header alone, no tensor read; raises
+    the one-line AngieInputError of read_header / check_metadata."""
+    return check_metadata(os.fspath(path), read_header(path)[0])
 
 
 def check_expected(path: str, entries: dict, expected: dict) -> None:

@@ -12,7 +12,7 @@ import os
 import sys
 import traceback
 
-from .errors import AngieCancelled, AngieInputError
+from .errors import AngieCancelled, AngieInputError, one_line
 
 COMMANDS = {
     "infer": ("core.infer", "generate a gesture video from speech and one image"),
@@ -86,7 +86,7 @@ def _import(module: str):
 
 
 def _report(event: str, message: str, as_json: bool) -> None:
-    message = " ".join(str(message).split())  # always one line
+    message = one_line(message, None)
     if as_json:
         print(json.dumps({"event": event, "message": message}), flush=True)
     print(f"angie: {message}" if event != "error" else f"angie: error: {message}",

@@ -14,13 +14,17 @@ import json
 from dataclasses import dataclass, field
 
 from .errors import AngieInputError
+from .framerate import NATIVE_FPS
+
+
+_LAYER_COUNTS = ("num_blocks", "num_down_blocks", "num_bottleneck_blocks", "n_layer", "lstm_layers")
 
 
 @dataclass(frozen=True)
 class AudioConfig:
     """Audio features (supplement G)."""
     sample_rate: int = 16000
-    fps: int = 25                   # the model's native video rate
+    fps: int = NATIVE_FPS           # the model's native video rate (framerate.NATIVE_FPS)
     # MFCC: 25 ms window, 10 ms step, 13 cepstra (first dropped -> 12), 26 filters, FFT 512
     mfcc_win_ms: float = 25.0
     mfcc_step_ms: float = 10.0
@@ -106,6 +110,10 @@ class RefineConfig:
     fc_dims: tuple = (2048, 256, 128)
     lstm_hidden: int = 128
     lstm_layers: int = 1
+    # the drift anchor (s) of the motion pattern the refiner is trained against and
+    # inference sums with: decoded deltas relax towards the reference pose with this time
+    # constant (0: the paper's plain cumulative sum); README "Drift anchor" has the numbers
+    anchor_s: float = 6.0
 
 
 @dataclass(frozen=True)
@@ -170,6 +178,8 @@ class ModelConfig:
         # a model file's config drives work done before its tensors are checked (the audio
         # features run while the model loads): keep the audio numbers in a sane range
         a = self.audio
+        if a.fps != NATIVE_FPS:
+            raise AngieInputError(f"audio.fps {a.fps} is not the networks' native rate {NATIVE_FPS}")
         if not 8000 <= a.sample_rate <= 96000:
             raise AngieInputError(f"audio.sample_rate {a.sample_rate} is outside 8000..96000 Hz")
         for name in ("fps", "n_cepstra", "n_filters", "n_fft", "mfcc_window", "onset_hop",
@@ -183,6 +193,23 @@ class ModelConfig:
                                   f"the VQ downsampling {self.vq.downsample}")
         if self.gpt.n_head < 1 or self.gpt.n_embd % self.gpt.n_head:
             raise AngieInputError("gpt.n_embd must be divisible by gpt.n_head (at least 1)")
+        # structure bounds: a crafted config is sized on the meta device before anything is
+        # allocated, but a million layers would take long to build even there
+        for section in (self.region, self.flow, self.generator, self.vq, self.gpt, self.refine):
+            for f in dataclasses.fields(section):
+                v = getattr(section, f.name)
+                items = v if isinstance(v, tuple) else (v,)
+                if isinstance(v, tuple) and len(v) > 16:
+                    raise AngieInputError(f"{f.name} has {len(v)} entries, more than 16")
+                for x in items:
+                    if isinstance(x, int) and not isinstance(x, bool) and not 0 <= x <= 1 << 20:
+                        raise AngieInputError(f"{f.name} {x} is outside 0..{1 << 20}")
+            for name in _LAYER_COUNTS:
+                n = getattr(section, name, 0)
+                if isinstance(n, int) and n > 64:
+                    raise AngieInputError(f"{name} {getattr(section, name)} is over 64 layers")
+        if not 0.0 <= float(self.refine.anchor_s) <= 3600.0:
+            raise AngieInputError(f"refine.anchor_s {self.refine.anchor_s} is outside 0..3600 s")
         if self.image_size < 4 or self.image_size % 4:
             raise AngieInputError("image_size must be a positive multiple of 4")
 

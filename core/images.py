@@ -1,36 +1,6 @@
 """Reference pictures in, and the sRGB transfer function.
 
-`load_reference(path, size)` turns any picture a user is likely to pick (PNG 8/16-bit,
-palette, grayscale, with or without alpha; JPEG; EXR half/float; TIFF) into the
-network's input: a float32 tensor (1, 3, size, size), RGB, display-referred
-(sRGB-encoded values) in [0, 1], plus a `Framing` that records how the picture was cut.
-
-Decisions (see docs/ARCHITECTURE.md, "Conventions"):
-
-* Colour.  8/16-bit data (PNG, JPEG, 8/16-bit TIFF) is taken as sRGB-encoded.  Scene-
-  linear data (EXR, HDR, and float TIFF without a colour-space tag, following
-  OpenImageIO's convention that untagged float data is linear) is encoded with the
-  exact piecewise sRGB transfer function and clamped to [0, 1]; values above 1
-  (highlights) clip to white.
-* Alpha.  A picture with alpha is composited over WHITE, in the space its data lives
-  in: straight alpha (PNG, TIFF) as c * a + (1 - a) on the encoded values, as a
-  browser or an image viewer shows it; premultiplied alpha (EXR) as c + (1 - a) on the
-  linear values, before the sRGB encoding.  White, not black or grey, because a cut-out
-  speaker on a transparent background is then seen on a plain light backdrop, as the
-  paper's training frames show speakers on plain backgrounds.
-* Framing.  The picture is centre-cropped to its largest square (the paper's frames are
-  256 x 256 with the speaker centred, so a portrait or landscape photo keeps its centre
-  and loses equal margins on the two long sides), then resized to `size` x `size` with
-  an anti-aliased (area-weighted) bilinear filter on the sRGB-encoded values.  EXIF
-  orientation (JPEG/TIFF from cameras) is applied first, so `src_w`/`src_h` are the
-  size as displayed.
-* Limits.  At least 32 x 32 pixels; at most 16384 pixels on a side and 100 megapixels,
-  checked from the file header before any pixel is read.
-
-Refusals are `AngieInputError` with one line naming the file and the fix.
-
-`srgb_to_linear` and `linear_to_srgb` work on numpy arrays and on torch tensors alike.
-Importing this module does not import torch (only `load_reference` does).
+Details: docs/ARCHITECTURE.md, "core/images.py".
 """
 from __future__ import annotations
 
@@ -39,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import AngieInputError
+from .errors import AngieInputError, one_line
 
 MIN_SIDE = 32
 MAX_SIDE = 16384
@@ -109,11 +79,6 @@ def linear_to_srgb(x):
 
 
 # --------------------------------------------------------------------------- header
-def _one_line(msg: str) -> str:
-    msg = " ".join(str(msg).split())
-    return msg if len(msg) <= 200 else msg[:197] + "..."
-
-
 def _check_path(path: str) -> None:
     if not os.path.exists(path):
         raise AngieInputError(f"reference image '{path}' does not exist; check the path "
@@ -135,7 +100,7 @@ def _open(path: str, config=None):
     import OpenImageIO as oiio
     inp = oiio.ImageInput.open(path, config) if config is not None else oiio.ImageInput.open(path)
     if inp is None:
-        err = _one_line(oiio.geterror()) or "unknown format"
+        err = one_line(oiio.geterror(), 200) or "unknown format"
         raise AngieInputError(f"reference image '{path}' cannot be read as a picture ({err}); "
                               f"re-save it as {_SUPPORTED}")
     return inp
@@ -195,17 +160,21 @@ def _is_linear(fmt_name: str, colorspace: str, is_float: bool) -> bool:
 
 
 # --------------------------------------------------------------------------- load
-def load_reference(path, size: int):
-    """Read a reference picture -> (tensor (1, 3, size, size) float32 sRGB-encoded in
-    [0, 1], Framing).  See the module docstring for colour, alpha and framing rules."""
-    import OpenImageIO as oiio
-    import torch
-    import torch.nn.functional as F
+@dataclass
+class _Pixels:
+    """A picture as read: pixels (H, W, C) as stored (reoriented for display) and how
+    to read them (scale to [0, 1], alpha channel, straight or premultiplied, linear)."""
+    data: np.ndarray
+    scale: float
+    colour_chs: list
+    alpha_ch: int
+    straight: bool
+    linear: bool
 
-    path = os.fspath(path)
-    size = int(size)
-    if size < 1:
-        raise ValueError(f"size must be positive, got {size}")
+
+def _read_pixels(path: str) -> _Pixels:
+    import OpenImageIO as oiio
+
     _check_path(path)
     # Ask for straight (unassociated) alpha where the format stores it so (PNG, TIFF);
     # the spec then says oiio:UnassociatedAlpha = 1.  EXR data stays premultiplied.
@@ -239,7 +208,7 @@ def load_reference(path, size: int):
                                   "memory; scale it down") from None
         err = inp.geterror() if inp.has_error else ""
         if pixels is None or err:
-            err = _one_line(err or oiio.geterror()) or "no pixel data"
+            err = one_line(err or oiio.geterror(), 200) or "no pixel data"
             raise AngieInputError(f"reference image '{path}' is damaged or truncated ({err}); "
                                   f"re-save it as {_SUPPORTED}")
     finally:
@@ -251,49 +220,75 @@ def load_reference(path, size: int):
     if pixels.ndim != 3 or pixels.shape[0] != h or pixels.shape[1] != w:
         raise AngieInputError(f"reference image '{path}' has an unsupported layout "
                               f"(deep or volume image); re-save it as {_SUPPORTED}")
-    pixels = _reorient(pixels, orientation)
-    src_h, src_w = pixels.shape[:2]
-
     # channels: colour (1 = grey or 3 = RGB) and optional alpha
     if alpha_ch < 0 or alpha_ch >= nch:
         alpha_ch = 1 if nch == 2 else -1   # grey + alpha; otherwise extra channels (Z, ...) are ignored
     colour_chs = [c for c in range(nch) if c != alpha_ch][:3]
     if len(colour_chs) == 2:
         colour_chs = colour_chs[:1]
-    linear = _is_linear(fmt_name, colorspace, is_float)
+    return _Pixels(_reorient(pixels, orientation), scale, colour_chs, alpha_ch, straight,
+                   _is_linear(fmt_name, colorspace, is_float))
 
-    side = min(src_w, src_h)
-    cx, cy = (src_w - side) // 2, (src_h - side) // 2
-    crop = pixels[cy:cy + side, cx:cx + side]
-    del pixels
 
-    def channel(src: np.ndarray, c: int):
-        a = np.ascontiguousarray(src[:, :, c])
+def _display_channels(px: _Pixels, crop: np.ndarray, size: int | None = None) -> list:
+    """The display-referred colour channels of `crop` (a cut of px.data) as float32 torch
+    tensors in [0, 1], over white, resized to size x size when given."""
+    import torch
+    import torch.nn.functional as F
+
+    def channel(c: int):
+        a = np.ascontiguousarray(crop[:, :, c])
         t = torch.from_numpy(a).to(torch.float32)
-        if scale != 1.0:
-            t /= scale
+        if px.scale != 1.0:
+            t /= px.scale
         return torch.nan_to_num_(t, nan=0.0, posinf=1.0, neginf=0.0)
 
-    alpha = channel(crop, alpha_ch).clamp_(0.0, 1.0) if alpha_ch >= 0 else None
+    alpha = channel(px.alpha_ch).clamp_(0.0, 1.0) if px.alpha_ch >= 0 else None
+    side = crop.shape[0]
     out = []
-    for c in colour_chs:
-        t = channel(crop, c)
+    for c in px.colour_chs:
+        t = channel(c)
         if alpha is not None:
-            if straight:
+            if px.straight:
                 t.mul_(alpha)
             t.add_(1.0 - alpha)          # over white: (premultiplied) c + (1 - a) * 1
-        if linear:
+        if px.linear:
             t = linear_to_srgb(t)
         t.clamp_(0.0, 1.0)
-        if side != size:
+        if size is not None and side != size:
             t = F.interpolate(t[None, None], size=(size, size), mode="bilinear",
                               align_corners=False, antialias=side > size)[0, 0]
             t.clamp_(0.0, 1.0)
         out.append(t)
-    del crop, alpha
-    if len(out) == 1:
-        out = out * 3
+    return out * 3 if len(out) == 1 else out
+
+
+def load_reference(path, size: int):
+    """Read a reference picture -> (tensor (1, 3, size, size) float32 sRGB-encoded in
+    [0, 1], Framing).  See the module docstring for colour, alpha and framing rules."""
+    import torch
+
+    path = os.fspath(path)
+    size = int(size)
+    if size < 1:
+        raise ValueError(f"size must be positive, got {size}")
+    px = _read_pixels(path)
+    src_h, src_w = px.data.shape[:2]
+    side = min(src_w, src_h)
+    cx, cy = (src_w - side) // 2, (src_h - side) // 2
+    out = _display_channels(px, px.data[cy:cy + side, cx:cx + side], size)
+    del px
     img = torch.stack(out, 0)[None].contiguous()
     framing = Framing(src_w=int(src_w), src_h=int(src_h), crop_x=int(cx), crop_y=int(cy),
                       crop_w=int(side), crop_h=int(side), out_size=size)
     return img, framing
+
+
+def read_picture(path) -> np.ndarray:
+    """A whole picture, uncut, as load_reference sees it: (H, W, 3) uint8 display sRGB over
+    white (for data preparation's own crops of footage frames)."""
+    path = os.fspath(path)
+    px = _read_pixels(path)
+    chans = _display_channels(px, px.data)
+    import torch
+    return (torch.stack(chans, -1).numpy() * 255.0 + 0.5).astype(np.uint8)

@@ -22,7 +22,6 @@ from .errors import AngieInputError
 from .framerate import parse_fps
 from .motion import audio_frames_needed, output_frames, predict_motion, resample_motion
 from .options import GenerateOptions
-from .regions import ANCHOR_S
 from .render import FrameRenderer, autocast_dtype, stream_frames
 from .runtime import release_memory, resolve_device, setup_worker
 
@@ -54,10 +53,9 @@ class _Background:
 def _peek_config(model_path):
     """The model's config from the file header alone (no tensor read), or None when the
     header cannot tell it (load_model then says why)."""
-    from .checkpoint import check_metadata, read_header
+    from .checkpoint import peek
     try:
-        meta, _ = read_header(model_path)
-        return check_metadata(os.fspath(model_path), meta)[0]
+        return peek(model_path)[0]
     except Exception:   # noqa: BLE001 - load_model reports it properly
         return None
 
@@ -169,9 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="auto: fp32 on the CPU, bf16 (or fp16) autocast on a GPU")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: every core)")
     p.add_argument("--no-refine", dest="refine", action="store_false", help="skip the motion refinement")
-    p.add_argument("--anchor-s", type=float, default=ANCHOR_S,
+    p.add_argument("--anchor-s", type=float, default=None,
                    help="drift anchor: decoded motion relaxes to the reference pose with this time "
-                        "constant in seconds (0: the paper's plain cumulative sum)")
+                        "constant in seconds (0: the paper's plain cumulative sum); default: the "
+                        "model's own, the only one its refinement accepts (else add --no-refine)")
     p.add_argument("--no-overlay", dest="overlay", action="store_false")
     p.add_argument("--overlay-width", type=float, default=2.0)
     p.add_argument("--overlay-labels", action="store_true")

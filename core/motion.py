@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from . import audio as audio_mod
+from .errors import AngieInputError
 from .framerate import NATIVE_FPS
 from .options import GenerateOptions
 
@@ -62,6 +63,19 @@ def gpt_threads(device):
         torch.set_num_threads(was)
 
 
+def drift_anchor(cfg, opts: GenerateOptions) -> float:
+    """The drift anchor of a job: the model's own, or another one without refinement (the
+    refiner's residuals belong to the pattern it was trained against)."""
+    trained = float(cfg.refine.anchor_s)
+    if opts.anchor_s is None or float(opts.anchor_s) == trained:
+        return trained
+    if opts.refine:
+        raise AngieInputError(f"--anchor-s {opts.anchor_s:g} differs from the model's drift anchor "
+                              f"({trained:g} s), which its refinement was trained against; leave "
+                              "--anchor-s out, or add --no-refine to try another anchor")
+    return float(opts.anchor_s)
+
+
 @torch.inference_mode()
 def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.Tensor,
                    Lp0: torch.Tensor, opts: GenerateOptions, codes=None,
@@ -96,7 +110,7 @@ def predict_motion(model, mfcc: np.ndarray, onset_codes: np.ndarray, mu0: torch.
         d_mu = torch.cat([d_mu, d_mu.new_zeros(1, pad, K, 2)], 1)
         d_L = torch.cat([d_L, d_L.new_zeros(1, pad, K, 3)], 1)
     d_mu, d_L = d_mu[:, :n_native], d_L[:, :n_native]
-    decay = anchor_decay(opts.anchor_s, NATIVE_FPS)
+    decay = anchor_decay(drift_anchor(model.cfg, opts), NATIVE_FPS)
     mu, Lp = from_deltas(d_mu, d_L, mu0[None], Lp0[None], decay=decay)
     if opts.refine:
         m = torch.from_numpy(np.require(mfcc, np.float32, ['C', 'W'])).to(dev)[None]   # a copy only if read-only

@@ -3,8 +3,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .regions import ANCHOR_S
-
 
 @dataclass
 class GenerateOptions:
@@ -17,7 +15,7 @@ class GenerateOptions:
     device: str = "auto"
     batch_size: int | None = None       # frames per network batch (default by device)
     refine: bool = True                 # add the rhythmic refinement residuals
-    anchor_s: float = ANCHOR_S          # drift anchor time constant (s); 0 = the paper's plain sum
+    anchor_s: float | None = None       # drift anchor (s); None: the model's (cfg.refine.anchor_s)
     fmt: str = "png"                    # "png" (sRGB 8-bit) or "exr" (half, scene-linear)
     overlay: bool = True
     overlay_width: float = 2.0

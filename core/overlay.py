@@ -1,18 +1,6 @@
 """Region ellipses as an RGBA overlay (numpy only, no torch).
 
-`draw_regions(mu_px, cov_px, width, height)` draws, for each of K regions, the
-anti-aliased outline of the ellipse {x : (x - mu)^T C^-1 (x - mu) = n_sigma^2}, a small
-filled centre dot and optionally the region's index (0-based, as in regions.json and
-the tensors) in a built-in 3 x 5 digit font.  Coordinates are pixels, origin top-left,
-x right, y down; pixel (c, r) is sampled at its centre (c + 0.5, r + 0.5), the same
-convention as regions.json (pixel x = (z + 1) / 2 * W for MRAA's grid z).
-
-The outline's distance to the ellipse is the first-order estimate |q - 1| / |grad q|
-with q = d^T A d, A = C^-1 / n_sigma^2, evaluated only over each region's bounding
-box; coverage = clip(line_width / 2 + 0.5 - distance, 0, 1).  Regions are composited
-with the "over" operator in region order (region K-1 on top).  The result is float32
-(H, W, 4), straight (not premultiplied) alpha in [0, 1], colour in display sRGB values:
-hand it to `writer.SequenceWriter`, which premultiplies for EXR.
+Details: docs/ARCHITECTURE.md, "core/overlay.py".
 """
 from __future__ import annotations
 
@@ -37,12 +25,16 @@ _GLYPHS = {k: np.array([[(row >> (2 - c)) & 1 for c in range(3)] for row in v], 
            for k, v in _DIGITS.items()}
 
 
-def default_palette(k: int) -> np.ndarray:
-    """K distinct opaque colours (K, 4) float32: evenly spaced hues on the HSV wheel,
-    saturation 0.9, value 1."""
+def palette(k: int, alpha: float = 1.0) -> list[tuple]:
+    """K distinct colours (r, g, b, a): evenly spaced hues on the HSV wheel, saturation
+    0.9, value 1 (the add-on's swatches are these too)."""
     k = int(k)
-    cols = [colorsys.hsv_to_rgb(i / max(k, 1), 0.9, 1.0) + (1.0,) for i in range(k)]
-    return np.asarray(cols, np.float32).reshape(k, 4)
+    return [colorsys.hsv_to_rgb(i / max(k, 1), 0.9, 1.0) + (float(alpha),) for i in range(k)]
+
+
+def default_palette(k: int) -> np.ndarray:
+    """palette(k) as a (K, 4) float32 array."""
+    return np.asarray(palette(k), np.float32).reshape(int(k), 4)
 
 
 _MASKS: dict = {}

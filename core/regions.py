@@ -1,18 +1,6 @@
 """The motion representation (MRAA regions, ANGIE's Cholesky form), batched torch.
 
-Coordinates are MRAA's grid z = (x, y) in [-1, 1]^2, x to the right, y downwards,
-sampled at pixel centres: pixel (c, r) of a W x H image is x = (2c + 1)/W - 1,
-y = (2r + 1)/H - 1.  This is the convention of
-`torch.nn.functional.grid_sample(..., align_corners=False)`, which every warp here
-uses, so warping with the identity grid returns the input exactly.
-
-Every function works on any leading batch dimensions (..., K, ...) and stays on the
-input's device: nothing goes through the CPU or loops over frames.
-
-Per region: mean mu (..., 2), covariance C (..., 2, 2), and the Cholesky factor of C
-stored as its three free entries Lp (..., 3) = (l1, l2, l3), L = [[l1, 0], [l2, l3]]
-(Theorem 1 of the paper: for C symmetric positive definite this L with l1, l3 > 0
-exists and is unique).
+Details: docs/ARCHITECTURE.md, "core/regions.py".
 """
 from __future__ import annotations
 
@@ -176,18 +164,6 @@ def to_deltas(mu: torch.Tensor, Lp: torch.Tensor) -> tuple[torch.Tensor, torch.T
     def d(x):
         return torch.cat([torch.zeros_like(x[:, :1]), x[:, 1:] - x[:, :-1]], dim=1)
     return d(mu), d(Lp)
-
-
-#: the drift anchor's default time constant, seconds (GenerateOptions.anchor_s and the
-#: pattern the refinement is trained against).  Measured with the sample model of the
-#: version-1 synthetic footage (strokes only, no batons) on held-out speech of one
-#: speaker (4 test videos, 80 s, one reference): the mean distance of the regions
-#: from the reference pose over 10 s at 0, 30, 60 and 90 s, in
-#: grid units x 1e-3: ground truth 15-17; the plain sum 16, 52, 97, 196 (drifts away);
-#: 1 s 12-13; 4 s 13-19; 6 s 13-24; 10 s 14-34.  On 4 s clips the anchor costs a little
-#: FGD (0.84 at 6 s, 0.23 without), so the longest time constant that keeps minutes of
-#: speech within about 1.5x of the real range was taken.
-ANCHOR_S = 6.0
 
 
 def anchor_decay(anchor_s: float, fps: float) -> float:

@@ -33,7 +33,6 @@ No torch here.
 from __future__ import annotations
 
 import errno
-import json
 import os
 import queue
 import secrets
@@ -44,7 +43,8 @@ import time
 
 import numpy as np
 
-from .errors import AngieInputError
+from .errors import AngieInputError, errno_from_text
+from .errors import os_error_message as _os_error_message
 from .images import srgb_to_linear
 
 MARKER = ".angie-output"
@@ -53,38 +53,6 @@ MARKER = ".angie-output"
 PNG_LEVEL = 1
 PNG_FILTER = 0x20
 FORMATS = ("exr", "png")
-
-
-# --------------------------------------------------------------------------- errors
-def _os_error_message(e: OSError, what: str, folder: str) -> str:
-    """One line for an OSError hit while writing `what` in `folder`."""
-    code = e.errno
-    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
-        return (f"disk full while writing {what} in '{folder}'; free space and run again; "
-                "the previous result is untouched")
-    if code in (errno.EACCES, errno.EPERM):
-        return (f"no permission to write {what} in '{folder}'; choose an output folder you "
-                "can write to; the previous result is untouched")
-    if code == errno.EROFS:
-        return (f"'{folder}' is on a read-only disk; choose an output folder on a writable "
-                "disk; the previous result is untouched")
-    if code in (errno.ENOTDIR, errno.EEXIST):
-        return (f"cannot write {what} in '{folder}': a file is in the way of the folder; "
-                "choose another output folder")
-    why = e.strerror or str(e) or type(e).__name__
-    return (f"cannot write {what} in '{folder}' ({why}); check the output folder and run "
-            "again; the previous result is untouched")
-
-
-def _errno_from_text(text: str) -> int:
-    t = text.lower()
-    if "no space" in t or "disk full" in t or "quota" in t:
-        return errno.ENOSPC
-    if "permission" in t or "access" in t:
-        return errno.EACCES
-    if "read-only" in t:
-        return errno.EROFS
-    return errno.EIO
 
 
 # --------------------------------------------------------------------------- frames
@@ -197,7 +165,7 @@ class SequenceWriter:
             ok = out.close() and ok
         if not ok:
             err = out.geterror() or oiio.geterror() or "write failed"
-            code = _errno_from_text(err)
+            code = errno_from_text(err)
             if code == errno.EIO:
                 try:
                     if shutil.disk_usage(self.folder).free < array.nbytes + (1 << 20):
@@ -382,43 +350,7 @@ class OutputDir:
 
 
 # --------------------------------------------------------------------------- a job's files
-class RegionsFile:
-    """regions.json, written frame by frame (memory does not grow with the audio).
-    An OSError (disk full, ...) becomes the writer's one-line AngieInputError."""
-
-    def __init__(self, path, fps, n_frames, width, height, num_regions):
-        self.path = os.fspath(path)
-        self.f = self._io(open, self.path, "w", encoding="utf-8")
-        head = {"format": "angie-regions", "version": 1, "fps": fps, "n_frames": n_frames,
-                "width": width, "height": height, "num_regions": num_regions,
-                "coordinates": "pixels; origin top-left corner; x right, y down; "
-                               "pixel (c, r) covers [c, c+1) x [r, r+1)"}
-        self._io(self.f.write, json.dumps(head)[:-1] + ', "frames": [\n')
-        self.n = 0
-
-    def _io(self, fn, *args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except OSError as e:
-            raise AngieInputError(_os_error_message(e, "regions.json", os.path.dirname(self.path))) from None
-
-    def add(self, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
-        rec = {"mu": np.round(mu_px, 4).tolist(), "cov": np.round(cov_px, 4).tolist()}
-        self._io(self.f.write, ("" if self.n == 0 else ",\n") + json.dumps(rec))
-        self.n += 1
-
-    def close(self) -> None:
-        self._io(self.f.write, "\n]}\n")
-        self._io(self.f.close)
-
-    def discard(self) -> None:
-        """Close without finishing the file (the job failed; its folder is deleted)."""
-        if not self.f.closed:
-            try:
-                self.f.close()
-            except OSError:     # the flush of a full disk; the first error is the one reported
-                pass
-
+from .regions_file import RegionsFile  # noqa: E402  (FrameFiles writes it)
 
 
 class FrameFiles:

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 import sys
 
 import bpy
 
 from ..addon import compat, env
-from .worker import one_line
+from ..core.errors import AngieInputError, one_line
+from ..core.framerate import parse_fps
+from ..core.regions_file import read_header
 
 COMMAND_ID = "angie"
 _handle = None
@@ -58,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="output folder (frames/, overlay/, regions.json); default: "
                    "the scene's setting, //angie/<strip>/")
     g.add_argument("--model", help="model file (.safetensors); default: the sample model")
-    g.add_argument("--fps", type=float, default=None, help="frame rate of a new scene (default 25)")
+    g.add_argument("--fps", default=None, help="frame rate of a new scene, e.g. 25, 29.97, 30000/1001 (default 25)")
     g.add_argument("--format", choices=("png", "exr"), default="png")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--sampling", choices=("top1", "sample"), default="top1")
@@ -114,14 +115,10 @@ def _run_operator(sound_name: str) -> str:
 
 def _regions_size(folder: str) -> tuple[int, int] | None:
     try:
-        with open(os.path.join(folder, "regions.json"), encoding="utf-8") as f:
-            head = f.read(4096)
-        # the header precedes the frames: parse just enough of it
-        i = head.find('"frames"')
-        data = json.loads(head[:i].rstrip().rstrip(",") + "}") if i > 0 else json.loads(head)
-        return int(data["width"]), int(data["height"])
-    except (OSError, ValueError, KeyError, TypeError):
+        head = read_header(os.path.join(folder, "regions.json"))
+    except AngieInputError:
         return None
+    return head["width"], head["height"]
 
 
 def save_blend(path: str) -> None:
@@ -166,6 +163,10 @@ def render_movie(scene, path: str) -> str:
 def cmd_generate(a) -> int:
     if not a.audio and not a.blend:
         raise CliError("generate: give --audio (a new scene) or --blend (an existing one)")
+    try:
+        fps = parse_fps(a.fps) if a.fps else None
+    except AngieInputError as e:
+        raise CliError(str(e)) from None
     image = _abs(a.image)
     if a.blend:
         blend = _abs(a.blend)
@@ -177,8 +178,8 @@ def cmd_generate(a) -> int:
         bpy.ops.wm.read_homefile(use_empty=True)
         new_scene = True
     scene = bpy.context.scene
-    if new_scene or a.fps:
-        compat.set_scene_fps(scene, a.fps or 25.0)
+    if new_scene or fps:
+        compat.set_scene_fps(scene, fps or 25.0)
     ed = scene.sequence_editor_create()
     sound_name = a.strip
     if a.audio:

@@ -21,7 +21,8 @@ import bpy
 from bpy.props import BoolProperty
 
 from ..addon import env, state
-from .worker import Worker, one_line
+from ..core.errors import one_line
+from .worker import Worker
 
 OFFLINE_MESSAGE = ("Online access is disabled: allow it in Preferences > System > Network > "
                    "Allow Online Access (or start Blender with --online-mode), then install again")

@@ -23,6 +23,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
+from ..core.errors import one_line
+
 TAIL_LINES = 20
 KILL_AFTER_S = 5.0
 ACTIVE: set = set()             # running workers (stopped when the add-on unregisters)
@@ -36,11 +38,6 @@ class Result:
     frames: int = 0
     returncode: int | None = None
     info: dict = field(default_factory=dict)
-
-
-def one_line(text: str, limit: int = 400) -> str:
-    text = " ".join(str(text).split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class Worker:

@@ -49,17 +49,13 @@ def parse(argv):
 
 
 def _fps(text: str) -> float:
+    sys.path.insert(0, ROOT)          # core.framerate is standard library only
+    from core.errors import AngieInputError
+    from core.framerate import parse_fps
     try:
-        if "/" in text:
-            n, d = text.split("/", 1)
-            v = float(n) / float(d)
-        else:
-            v = float(text)
-    except (ValueError, ZeroDivisionError):
-        raise Fail(f"--fps '{text}' is not a frame rate (e.g. 25, 29.97, 30000/1001)") from None
-    if not 0 < v <= 240:
-        raise Fail(f"--fps '{text}' is out of range (0, 240]")
-    return v
+        return parse_fps(text)
+    except AngieInputError as e:
+        raise Fail(str(e)) from None
 
 
 def _zip() -> str:

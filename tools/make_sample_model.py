@@ -152,8 +152,9 @@ def main(argv=None) -> int:
         mb = os.path.getsize(dst) / 1e6
         if mb > MAX_MB:
             raise SystemExit(f"make_sample_model: {dst} is {mb:.1f} MB, over {MAX_MB} MB")
-        from core.checkpoint import read_header
-        stages = read_header(dst)[0].get("stages", "").split(",")
+        from core.audio import load_audio
+        from core.checkpoint import peek, read_header, stages_of
+        stages = stages_of(read_header(dst)[0])
         if "fgd" not in stages:
             raise SystemExit(f"make_sample_model: {dst} has no fgd stage (stages {stages})")
         with open(os.path.join(data, "index.json")) as f:
@@ -161,7 +162,8 @@ def main(argv=None) -> int:
         test = [v for v in idx["videos"] if v["split"] == "test"]
         v = test[0]
         vdir = os.path.join(data, "videos", v["id"])
-        wave, sr = sf.read(os.path.join(vdir, "audio.wav"), dtype="float32")
+        sr = peek(dst)[0].audio.sample_rate
+        wave = load_audio(os.path.join(vdir, "audio.wav"), sr)
         wave = wave[:int(a.demo_seconds * sr)]
         sf.write(os.path.join(ship, "speech.wav"), wave, sr, subtype="PCM_16")
         frame = np.load(os.path.join(vdir, "frames.npy"), mmap_mode="r")[0]

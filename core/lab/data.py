@@ -1,60 +1,6 @@
 """Datasets of talking-speaker videos: `python -m core prepare` and the clip loader.
 
-    python -m core prepare --src DIR --out DATA [--config tiny|paper|file.json]
-                           [--fps 25] [--crop x,y,w,h] [--seed 0] [--frames-fps 25]
-
-Sources
--------
-`DIR` is searched recursively for
-
-* video files (.mp4 .mov .mkv .avi .webm .m4v), any frame rate and size, with the
-  speech as an audio track inside; decoded with PyAV (FFmpeg);
-* frame folders: any folder holding a `frames/` subfolder of images (PNG, JPEG, EXR,
-  TIFF; read in natural name order) and exactly one audio file (wav, flac, ogg, mp3,
-  m4a; `audio.*` wins when there are several).  This is the layout `python -m core
-  synth` writes (DIR/speaker_<i>/clip_<j>/frames/*.png + audio.wav + meta.json).  The
-  frames' rate is `fps` from a meta.json beside them, else `--frames-fps` (25).
-
-The speaker of a video is the name of the folder it sits in (for a frame folder, the
-folder above it).  A video's id is its path relative to DIR with `/` written `__`.
-
-What each video becomes
------------------------
-* Time: 25 fps (the model's native rate).  Output frame n is the source frame shown
-  at time n / 25 s, counted from the first video frame: the last source frame whose
-  presentation time is <= n / 25.  The audio is aligned to the same origin (the audio
-  stream's start time is honoured) and resampled to 16 kHz mono (channels averaged).
-  The video keeps the frames the audio covers (the shorter of the two decides).
-* Framing: by default the centred largest square of the picture (side min(w, h),
-  origin ((w - side) // 2, (h - side) // 2)), resized to image_size x image_size with
-  the anti-aliased bilinear filter of `core.images.load_reference`: the very framing
-  a reference picture gets at inference, so training and inference see the speaker
-  the same way (frame folders without --crop are read by load_reference itself).
-  `--crop x,y,w,h` (source pixels) instead takes the square of side max(w, h) centred
-  on that rectangle; parts of it outside the picture are filled by repeating the edge
-  pixels.  Display rotation and non-square pixel aspect are not applied.
-* Files: DATA/videos/<id>/frames.npy (uint8 (T, S, S, 3), RGB, sRGB-encoded; open it
-  with mmap_mode='r'), mfcc.npy (float32 (T, 28, 12), `audio.mfcc_windows`),
-  onset.npy (float32 (T, 426), `audio.onset_features`), audio.wav (16 kHz mono
-  float), meta.json.  Every video is written to a temporary folder and renamed into
-  place; a video already prepared from the same unchanged source with the same
-  settings is reused, so an interrupted prepare continues where it stopped.
-* DATA/index.json: the settings, every usable video (id, speaker, split, n_frames,
-  n_clips) and what was skipped and why.
-
-Split and clips
----------------
-The split is by video (never two clips of one video on both sides): 10 % of the videos
-(`--test-fraction`; at least one when there are two or more and the fraction is > 0)
-go to `test`, the rest to `train`, drawn with a seeded generator (`--seed`, default 0)
-from the sorted ids, so the same sources give the same split.  Test videos are spread
-over the speakers round-robin, and a speaker's last remaining video stays in `train`
-while another choice exists.
-Clips are T = cfg.clip_frames frames (96) every cfg.clip_stride frames (32):
-a video of n >= T frames gives (n - T) // stride + 1 clips; shorter videos are skipped.
-
-Skipped (reported, never fatal unless nothing is left: exit 2): no audio track,
-too short, unreadable (not a video, damaged, no frames, no readable audio).
+Details: docs/ARCHITECTURE.md, "core/lab/data.py".
 """
 from __future__ import annotations
 
@@ -416,33 +362,9 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float) 
         container.close()
 
 
-def _read_image_uint8(path: str) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of one frame picture (for --crop)."""
-    import OpenImageIO as oiio
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise Skip(f"unreadable: frame '{os.path.basename(path)}' ({oiio.geterror().strip()})")
-    try:
-        spec = inp.spec()
-        px = inp.read_image(0, 0, 0, spec.nchannels, "float")
-    finally:
-        inp.close()
-    if px is None:
-        raise Skip(f"unreadable: frame '{os.path.basename(path)}' has no pixels")
-    px = np.asarray(px, np.float32)
-    if px.ndim == 2:
-        px = px[:, :, None]
-    nch = px.shape[2]
-    if nch in (2, 4):
-        a = px[:, :, -1:]
-        px = px[:, :, :-1] * a + (1.0 - a)      # straight alpha over white
-    rgb = np.repeat(px[:, :, :1], 3, axis=2) if px.shape[2] < 3 else px[:, :, :3]
-    return (np.clip(rgb, 0, 1) * 255.0 + 0.5).astype(np.uint8)
-
-
 def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
                    frames_fps: float) -> dict:
-    from ..images import load_reference
+    from ..images import load_reference, read_picture
     fdir = os.path.join(s.path, "frames")
     names = sorted((f for f in os.listdir(fdir) if f.lower().endswith(IMAGE_EXTS)), key=_natural_key)
     if not names:
@@ -480,7 +402,7 @@ def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
                     sink.f.write(to_uint8(t).tobytes())
                     sink.n += 1
             else:
-                img = _read_image_uint8(path)
+                img = read_picture(path)
                 src_h, src_w = img.shape[:2]
                 box = square_box(src_w, src_h, crop)
                 sink.add(np.ascontiguousarray(cut_square(img, box)), rep)

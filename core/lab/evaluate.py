@@ -1,75 +1,6 @@
 """`python -m core eval`: FGD, BC and Diversity of a model on a prepared dataset.
 
-    python -m core eval --model M --data DATA [--split test|all] [--json OUT.json]
-                        [--seed S] [--train-fgd-ae] [--fgd-ae FILE] [--fgd-steps N]
-                        [--noquant-steps N] [--pairs N] [--device auto|cpu|cuda]
-                        [--threads N]
-
-What is measured (core/lab/metrics.py has the formulas)
----------------------------------------------------
-The clips of the split (default `test`, the held-out videos; `all` for a dataset the
-model never saw): every clip of cfg.clip_frames frames at the dataset's stride
-(cfg.clip_stride) of every video of the split.  The ground-truth motion (mu, Lp of
-every frame) is the model's own stage-1 region predictor run on the real frames; the
-reference of a clip is its first frame (its GT regions), the audio features are the
-dataset's cached MFCC windows and onset features of the clip's frames, pooled to the
-code rate as at inference.  Rows:
-
-GT                      the real motion.  FGD is 0 by definition (the paper's 0.00);
-                        the FGD between two halves of the real clips (alternate clips
-                        of the sorted list) is reported beside it as
-                        "gt_fgd_halves" for scale.
-ANGIE                   `motion.predict_motion`: GPT top-1 codes (conditioned on the
-                        audio and the reference's regions), VQ decoder, cumulative sum
-                        from the reference with the drift anchor
-                        (GenerateOptions.anchor_s, regions.ANCHOR_S), + refinement.
-ANGIE w/o refinement    the same codes, refinement off (GenerateOptions.refine=False).
-ANGIE w/o drift anchor  the same codes, the paper's plain cumulative sum (anchor_s=0).
-ANGIE w/o reference condition
-                        the GPT given the mean reference instead of the clip's first
-                        frame (`predict_motion(..., ref_condition=False)`), otherwise as
-                        ANGIE: what the reference condition adds.
-ANGIE w/o quantization  a continuous regression of the same motion (the paper's
-                        ablation): `ContinuousRegressor`, per frame onset features and
-                        the mean and standard deviation over the MFCC window ->
-                        Linear -> Conv1d k5 -> BiLSTM -> Linear to d_mu, d_L of every
-                        region; L1 on the per-channel-normalised GT deltas.  Trained
-                        here (Adam 1e-3, --noquant-steps steps, default 600, batches
-                        of 16 clips at random offsets) on the GT motion of DATA's train
-                        split (of all of DATA when the train split is empty), seeded.
-                        Its deltas are integrated from the reference; no refinement.
-random codes            every code drawn uniformly from the M entries of each codebook
-                        (seeded), decoded by the VQ, + refinement: the GPT's choice
-                        replaced by chance.
-mismatched audio        predict_motion (as ANGIE) from the audio features of another
-                        clip of the split whose frames do not overlap this clip (another
-                        video, or at least T frames away in the same one), assigned as a
-                        seeded derangement; BC is measured against the clip's own audio.
-
-FGD against the GT clips of the split; BC per clip against librosa onsets of the
-clip's audio (`audio.onset_times` of the whole video's cached 16 kHz audio, then the
-onsets inside the clip), mean over clips; Diversity over the row's clips (400 pairs, 5 seeds).
-
-The motion autoencoder: the model file's `fgd` stage when it has one; `--fgd-ae FILE`
-takes it from another file (e.g. RUN/fgd.safetensors); otherwise (or always with
---train-fgd-ae) one is trained here with `metrics.train_motion_ae` (--fgd-steps,
-default 1500): on the train split's GT motion, or on all of DATA with --train-fgd-ae
-(for a dataset the model never saw).  The JSON says which ("fgd_ae").
-
-Stage 1: `metrics.stage1_metrics` on --pairs (default 64) (source, driving) frame pairs
-of the split's clips (`ClipDataset.frame_pairs`, seeded): reconstruction L1 and the
-region-mean distance, under "motion" in the JSON.
-
-BC per motion beat (`metrics.beat_precision`, not in the paper) is reported beside:
-the paper's BC averages over audio onsets and so rewards any motion with many speed
-minima, this one averages over motion beats and counts the ones away from onsets.
-
-Output: a markdown table on stdout (method | FGD | BC | Diversity | BC per motion
-beat), the stage-1 table, and with --json: {"rows": {method: {"FGD", "BC",
-"Diversity", "Diversity_std", "BC_motion"}},
-"motion": {...}, "split", "clips", "fgd_ae", ...}.  Non-finite numbers are written as
-null.  Progress goes to stderr.  Everything is seeded: the same options give the same
-numbers on the same machine.
+Details: docs/ARCHITECTURE.md, "core/lab/evaluate.py".
 """
 from __future__ import annotations
 
@@ -79,6 +10,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -101,6 +33,59 @@ STAGE1_PAIRS = 64
 
 def _log(msg: str) -> None:
     print(f"eval: {msg}", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class Variant:
+    """A row generated by `motion.predict_motion`: what it changes against ANGIE."""
+    name: str
+    refine: bool = True
+    anchor_s: float | None = None      # None: the model's drift anchor
+    codes: str = "gpt"                  # "gpt": its own GPT run; "angie": ANGIE's codes; "random"
+    mismatched: bool = False            # the audio of another clip (a derangement)
+    ref_condition: bool = True
+
+
+VARIANTS = (
+    Variant("ANGIE"),
+    Variant("ANGIE w/o refinement", refine=False, codes="angie"),
+    Variant("ANGIE w/o drift anchor", refine=False, anchor_s=0.0, codes="angie"),
+    Variant("ANGIE w/o reference condition", ref_condition=False),
+    Variant("random codes", codes="random"),
+    Variant("mismatched audio", mismatched=True),
+)
+
+
+def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, seed: int, dev) -> dict:
+    """{variant name: [motion (T, K, 5) per clip]}, every clip starting from its GT first frame."""
+    from ..motion import predict_motion
+    from ..options import GenerateOptions
+    M_mu, M_L = model.vq.quant_mu.M, model.vq.quant_L.M
+    gen = torch.Generator().manual_seed(seed + 11)       # the random codes, clip by clip
+    rows: dict[str, list] = {v.name: [] for v in VARIANTS}
+    t0 = time.monotonic()
+    for i in range(len(mfcc)):
+        g = torch.from_numpy(gt[i, 0]).to(dev)
+        mu0, Lp0 = g[:, :2], g[:, 2:]
+        angie_codes = None
+        for v in VARIANTS:
+            opts = GenerateOptions(seed=seed, refine=v.refine, anchor_s=v.anchor_s, device=str(dev))
+            j = perm[i] if v.mismatched else i
+            codes = None
+            if v.codes == "angie":
+                codes = angie_codes
+            elif v.codes == "random":
+                n_codes = angie_codes[0].shape[1]
+                codes = (torch.randint(0, M_mu, (1, n_codes), generator=gen),
+                         torch.randint(0, M_L, (1, n_codes), generator=gen))
+            m = predict_motion(model, mfcc[j], onset_codes[j], mu0, Lp0, opts, codes=codes,
+                               ref_condition=v.ref_condition)
+            if v.name == "ANGIE":
+                angie_codes = (m.codes_mu[None], m.codes_L[None])
+            rows[v.name].append(torch.cat([m.mu, m.Lp], -1).float().cpu().numpy())
+        if (i + 1) % 20 == 0 or i + 1 == len(mfcc):
+            _log(f"generated {i + 1}/{len(mfcc)} clips ({time.monotonic() - t0:.1f} s)")
+    return rows
 
 
 # ------------------------------------------------------------------ w/o quantization
@@ -245,19 +230,8 @@ def stage1_table(m: dict) -> str:
 
 
 def _video_audio_onsets(ds, vi: int, cfg) -> np.ndarray:
-    import soundfile as sf
-
-    from ..audio import onset_times
-    path = os.path.join(ds.video_dir(vi), "audio.wav")
-    try:
-        wave, sr = sf.read(path, dtype="float32", always_2d=False)
-    except Exception as e:  # noqa: BLE001
-        raise AngieInputError(f"dataset audio '{path}' is unreadable ({e}); prepare the data again") from None
-    if wave.ndim > 1:
-        wave = wave.mean(axis=1)
-    if sr != cfg.audio.sample_rate:
-        raise AngieInputError(f"dataset audio '{path}' is {sr} Hz, the model needs "
-                              f"{cfg.audio.sample_rate}; prepare the data again")
+    from ..audio import load_audio, onset_times
+    wave = load_audio(os.path.join(ds.video_dir(vi), "audio.wav"), cfg.audio.sample_rate)
     return onset_times(wave, cfg.audio)
 
 
@@ -282,8 +256,6 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     from .data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
     from ..models.motion_ae import load_from_file
-    from ..motion import predict_motion
-    from ..options import GenerateOptions
     from ..runtime import resolve_device
 
     if split not in ("test", "all"):
@@ -358,40 +330,9 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     onset_codes = [pool_to_codes(o, cfg.vq.downsample) for o in onset]
 
     # --- generated motion -------------------------------------------------------------
-    opts = GenerateOptions(seed=seed, refine=True, device=str(dev))
-    opts_noref = GenerateOptions(seed=seed, refine=False, device=str(dev))
-    opts_noanchor = GenerateOptions(seed=seed, refine=True, anchor_s=0.0, device=str(dev))
-    rows_motion: dict[str, list] = {r: [] for r in ROWS if r != "GT"}
     perm = derangement(ds.clips, T, np.random.default_rng(seed + 7))
-    M_mu, M_L = model.vq.quant_mu.M, model.vq.quant_L.M
-    gen = torch.Generator().manual_seed(seed + 11)
-
-    def as_np(m):
-        return torch.cat([m.mu, m.Lp], -1).float().cpu().numpy()
-
-    t0 = time.monotonic()
-    for i in range(len(clips)):
-        g = torch.from_numpy(gt[i, 0]).to(dev)
-        mu0, Lp0 = g[:, :2], g[:, 2:]
-        m = predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts)
-        rows_motion["ANGIE"].append(as_np(m))
-        codes = (m.codes_mu[None], m.codes_L[None])
-        rows_motion["ANGIE w/o refinement"].append(
-            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noref, codes=codes)))
-        rows_motion["ANGIE w/o drift anchor"].append(   # the paper's plain cumulative sum
-            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts_noanchor, codes=codes)))
-        rows_motion["ANGIE w/o reference condition"].append(
-            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts, ref_condition=False)))
-        n_codes = m.codes_mu.shape[0]
-        rc_mu = torch.randint(0, M_mu, (1, n_codes), generator=gen)
-        rc_L = torch.randint(0, M_L, (1, n_codes), generator=gen)
-        rows_motion["random codes"].append(
-            as_np(predict_motion(model, mfcc[i], onset_codes[i], mu0, Lp0, opts, codes=(rc_mu, rc_L))))
-        j = perm[i]
-        rows_motion["mismatched audio"].append(
-            as_np(predict_motion(model, mfcc[j], onset_codes[j], mu0, Lp0, opts)))
-        if (i + 1) % 20 == 0 or i + 1 == len(clips):
-            _log(f"generated {i + 1}/{len(clips)} clips ({time.monotonic() - t0:.1f} s)")
+    rows_motion = generate_rows(model, gt, mfcc, onset_codes, perm, seed, dev)
+    rows_motion["ANGIE w/o quantization"] = []
 
     # --- w/o quantization -------------------------------------------------------------
     tr_feats, tr_mot = [], []

@@ -1,60 +1,6 @@
 """The paper's metrics, measured on region trajectories (no bpy; torch and numpy).
 
-The paper measures 2D skeletons; this project has none, so every motion metric reads
-the motion itself: per frame and region mu (2) and the Cholesky triple Lp (3), i.e.
-arrays (T, K, 5) (PAPER_FACTS.md, "How the metrics are computed").
-
-FGD
-    Frechet distance |m1 - m2|^2 + Tr(S1 + S2 - 2 (S1 S2)^(1/2)) between the latent
-    features (`MotionAutoencoder.features`) of real and generated clips of
-    cfg.clip_frames frames.  The trace of the matrix square root is computed as
-    Tr (S1^(1/2) S2 S1^(1/2))^(1/2) from two symmetric eigendecompositions in float64
-    (eigenvalues clipped at 0), which is exact for positive semi-definite S1, S2,
-    needs no complex arithmetic and is stable when N < D (rank-deficient covariances).
-    Sample covariances use N - 1; each set needs at least 2 clips.
-
-BC (beat consistency, HA2G style)
-    Motion speed per frame: mean over regions of |d mu| per frame (central
-    differences, so the speed of frame t is centred on frame t), divided by the
-    clip's maximum speed (HA2G normalises the angle change).  No smoothing by default
-    (`SPEED_SMOOTH_FRAMES` = 0): measured on the synthetic speaker's skeleton joints
-    (core.synth, 16 s clips, 96-frame windows), a stroke peaks in speed two frames
-    before its apex and a Gaussian of even 1 frame fills the apex's dip: BC against
-    the designed stroke beats fell from 0.85 to 0.25, and against onsets, own audio
-    vs another clip's audio, from 0.53 vs 0.40 to 0.34 vs 0.28; jitter of 0.002 grid
-    units (0.06 px at 64 px) left it unchanged.
-    Motion beats are the local minima of that normalised speed whose drop, i.e. the
-    topographic prominence (the speed must rise by at least that much on both sides
-    before a lower minimum is reached), is at least
-    `BEAT_DROP` = 0.03, HA2G's threshold; minima at the first and last frame do not
-    count.  A clip whose maximum speed is below `MIN_SPEED` grid units per frame is
-    still and has no beats.
-    BC = mean over audio beats a (librosa onsets inside the clip, `core.audio.
-    onset_times`, passed by the caller) of exp(-min_m (a - m)^2 / (2 sigma^2)),
-    sigma = 0.1 s.  No motion beat gives 0 per audio beat; no audio beat gives NaN
-    (the clip does not count; `mean_bc` skips it).
-
-BC per motion beat (a supplementary number, not the paper's)
-    The same exp(-d^2 / (2 sigma^2)) averaged the other way round: over the motion
-    beats inside the clip, d the distance to the nearest audio onset
-    (`beat_precision`).  The paper's BC averages over the audio onsets, so it grows with
-    the number of motion beats whatever their timing: on the synthetic benchmark
-    random code sequences, with a kink at almost every code boundary, score at least
-    as high as the real motion.  Averaged over motion beats, every beat that lands
-    away from an onset counts against the motion.  Clips without motion beats or
-    without audio beats do not count.
-
-Diversity
-    Mean L1 distance (sum of absolute differences) between the autoencoder features
-    of random pairs of distinct generated clips, `pairs` = 400 pairs per seed,
-    `seeds` = 5 seeds; returns (mean over seeds, standard deviation over seeds).
-
-Stage 1 (motion estimator + generator, self-reconstruction)
-    `stage1_metrics`: mean absolute error of the reconstruction of a driving frame
-    from a source frame of the same clip (images in [0, 1]), and the distance between
-    the region means the region predictor finds on the driving frame and on its
-    reconstruction (mean Euclidean distance over regions, in grid units and in
-    pixels of the model resolution).
+Details: docs/ARCHITECTURE.md, "core/lab/metrics.py".
 """
 from __future__ import annotations
 

@@ -1,45 +1,6 @@
 """Synthetic talking speakers whose gestures are caused by their audio.
 
-A benchmark that can be made, learnt and measured on a 2-core CPU: every clip is a
-speech-like audio track and a video of an articulated upper body whose motion is a
-function of that audio's event timeline.
-
-Audio (16 kHz mono): phrases of syllables (about 4-6 per second) separated by pauses
-of 0.3-1.2 s of silence.  A syllable is a voiced harmonic tone shaped by a vowel's
-formants (sometimes preceded by a short noise burst, a plosive), or, for a few
-unstressed ones, an amplitude-modulated noise band (a fricative).  Pitch falls along
-each phrase (declination) and rises and falls on accents; stressed syllables are
-louder, longer and higher, and their onsets are the beats.  Each phrase has its own
-loudness.
-
-Video: a front view of head, neck, torso, upper arms, forearms and hands drawn with
-anti-aliased signed distance fields over a static procedural background.  Each beat
-triggers a gesture stroke of the speaker's style: a fast attack (raised cosine,
-`attack` seconds) whose apex lands exactly on the beat time, then a smooth decay
-((1 + u/tau) exp(-u/tau)); its amplitude is the beat syllable's loudness.  A gate closes
-within `release` seconds after a phrase ends, so in pauses the arms are at rest and only
-a slight breathing moves the shoulders (a fraction of a pixel).  Between the strokes,
-every unstressed syllable gets a baton (McNeill's beat gesture): a small forearm lift
-and wrist flick (`BATON`, scaled by the style's `baton` and the syllable's loudness,
-about a fifth of a stroke) whose apex lands on the syllable's onset, by the arm(s) of
-the phrase's nearest stroke.  Real speakers move on most syllables, not only on the
-stressed ones: with strokes alone the motion's speed minima met 40 % of the audio
-onsets and its BC (the paper's metric, on the region trajectories of the sample
-model's held-out clips) was 0.55, below the 0.71-0.84 the paper measures on real
-speakers; with batons it is 0.66 (version 2 of the footage; a style without `baton`
-makes none).  The head nods down on each beat (and by half as much on every unstressed
-syllable) and tilts towards the gesturing arm; the mouth opens with the syllable
-envelope.  Nothing moves that the audio did not cause, except the breathing.
-
-Everything is a function of (style, seed, seconds, fps, size) through numpy Generators:
-the same arguments give byte-identical audio and frames.
-
-Python API: `render_clip(style, seed, seconds, fps, size) -> (audio, frames, meta)`,
-`SPEAKERS` (style dicts), `speaker_style(i)` (SPEAKERS[i], procedural beyond).
-Command line: `python -m core synth --out DIR --speakers N --minutes M --seed S`
-writes `DIR/speaker_<i>/clip_<j>/{frames/000001.png..., audio.wav, meta.json}` and
-`DIR/manifest.json`.  The environment variable ANGIE_SYNTH_WORKERS sets the number of
-worker processes (default: min(2, CPUs)).
+Details: docs/ARCHITECTURE.md, "core/lab/synth.py".
 """
 from __future__ import annotations
 

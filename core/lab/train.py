@@ -1,94 +1,6 @@
 """Training of the three ANGIE stages (and the FGD motion autoencoder).
 
-    python -m core train --stage motion|vq|gpt|fgd --config tiny --data DATA --out RUN
-                         [--steps N] [--batch B] [--lr X] [--seed S]
-                         [--device auto|cpu|cuda] [--vgg19 FILE] [--ckpt-every N]
-                         [--threads N] [--from MODEL] [--refine-batch N --refine-frames F]
-    python -m core train --all --config tiny --data DATA --out RUN
-                         [--steps-motion N --steps-vq N --steps-gpt N --steps-fgd N]
-
-Stages
-------
-motion  MRAA self-reconstruction: the region predictor, flow predictor and generator
-        rebuild a driving frame from a source frame of the same clip (two frames drawn
-        uniformly from one clip drawn uniformly).  Losses (MRAA's weights):
-        * pyramid perceptual loss at scales 1, 0.5, 0.25, 0.125, weight 10 per term.
-          With `--vgg19 FILE` (a local torchvision-layout VGG19 state dict in
-          safetensors: `features.<i>.weight/bias`) it is MRAA's: L1 between VGG19
-          features relu1_1, relu2_1, relu3_1, relu4_1, relu5_1 of the ImageNet-
-          normalised images, summed over slices and scales; scales smaller than 16 px
-          are left out (relu5_1 sits behind four 2x poolings).  Without it (the
-          default, no download) it is, per scale, the L1 of the images plus the L1 of
-          their horizontal and vertical differences (image gradients), each weight 10.
-        * equivariance of shift and of affine (MRAA), weight 10 each: the driving
-          frame is warped by a random affine + thin-plate-spline transform T (sigma
-          affine 0.05, sigma TPS 0.005, 5 x 5 control points, MRAA's defaults), with
-          transformed(z) = driving(T(z)); its regions must map back:
-          |mu_drv - T(mu_tr)| and |I - A_drv^-1 J_T(mu_tr) A_tr| (sign-fixed).
-        Adam lr 2e-4, betas (0.5, 0.999); lr x 0.1 at 60 % and 90 % of the steps
-        (MRAA's milestones 60/90 of 100 epochs).
-vq      The frozen stage-1 region predictor (eval mode) extracts mu, Lp of every frame
-        of the training videos (cached in RUN/motion_cache.npz, keyed by the stage-1
-        weights and the dataset); clips of T frames give d_mu, d_L (regions.to_deltas),
-        the loss is the model's (VQMotion.forward), in units of the per-channel
-        standard deviation of the training deltas (`delta_std`, set once before the
-        first step and saved as the VQ's scale buffers).  Adam, betas (0.9, 0.999): the
-        paper's lr 3e-5 for the paper preset; other presets default to 3e-4 (the tiny
-        model has far fewer steps to learn in).  Dead-code reset every 100 steps
-        (VQMotion.reset_dead_codes, threshold 1 hit; --vq-reset-every), rank 0's reset
-        broadcast to every rank under DDP.  --vq-traj-weight W (default 0, the paper's
-        loss only) adds W x the L1 between the cumulative sums of decoded and GT deltas
-        (the trajectory the pattern is built from, in the same normalised units): the
-        paper's per-frame loss alone leaves a small per-frame bias whose cumulative sum
-        drifts (the sample model uses W = 1).
-gpt     Codes of the frozen VQ for each training clip, onset features pooled to the
-        code rate, the clip's first-frame regions as the reference condition (its
-        standardisation, `ref_stats`, set once before the first step): the GPT's
-        cross-entropy (CoSpeechGPT.loss, start token first).  Motion refinement in
-        the same stage: the pattern is the drift-anchored sum (regions.ANCHOR_S, as
-        inference uses by default), from the clip's first GT frame, of the VQ-decoded
-        deltas of the GT codes, the target is GT - pattern, the loss the L1 of
-        MotionRefiner in units of the targets' per-channel standard deviation, with the
-        MFCC standardised per cepstrum (both measured on the training data before the
-        first step, `_refine_normalisation`; weight REFINE_WEIGHT = 1; the two networks
-        share no parameter, so with Adam the weight only sets the printed total).
-        Adam lr 3e-4 (not given by the paper; Bailando's GPT lr).  The refiner's
-        per-frame audio encoder dominates the cost on a CPU, so --refine-batch N and
-        --refine-frames F let it train on the first N clips of each batch, each on a
-        random window of F frames (default: every clip, whole); its BiLSTM runs over
-        sequences of any length, at inference over the whole speech.
-fgd     The motion autoencoder of the FGD / Diversity metrics
-        (core.metrics.train_motion_ae) on the training videos' region trajectories
-        (mu and Lp, (T, K, 5)) from the same cache.  It has no checkpoints (it is
-        short); it is deterministic for a seed.
-
-In the vq and gpt stages a clip's start is its dataset start (stride cfg.clip_stride)
-plus a random offset below the stride (kept inside the video): every window of the
-training videos can be seen, not only the 1-in-32 ones.
-
-Determinism, checkpoints, resume
---------------------------------
-The initial weights are a function of --seed; before step s every random choice
-(which clips and frames, the TPS transform, dropout, dead-code resets) is drawn from
-generators seeded by (seed, stage, s, rank), so a run is a pure function of its
-options.  Every --ckpt-every steps (and at the end) RUN/<stage>/ckpt.safetensors is
-written atomically (temp file + os.replace): the stage's weights and buffers, Adam's
-state flattened to tensors (optim.<param index>.<name>), the RNG states as uint8
-tensors, the step and the options in the metadata; no pickle anywhere.  A run that
-finds that file continues from it (options must match; --steps may grow), so
-kill -9 and starting again gives the weights a straight run gives.  At the end
-RUN/<stage>.safetensors holds the stage's weights (models.angie.save_model with
-stages=[stage]), which the next stage loads (load_model(..., stages_required=...)).
-
-Devices: --device auto takes the GPU when torch sees one.  Under torchrun (RANK,
-WORLD_SIZE, LOCAL_RANK in the environment) the trainable networks are wrapped in
-DistributedDataParallel (backend nccl on GPUs, gloo on the CPU); each rank draws its
-own batch of --batch clips (the global batch is world_size x batch); only rank 0
-writes files; BatchNorm and VQ buffers are taken from rank 0.
-
-For tests only: ANGIE_TRAIN_PAUSE_AT=N makes the process sleep in the middle of step
-N + 1 (after its backward pass, before the optimizer step), so that a test can kill -9
-it there; ANGIE_TRAIN_RANK_DUMP=1 makes every rank write RUN/<stage>/rank<r>.safetensors.
+Details: docs/ARCHITECTURE.md, "core/lab/train.py".
 """
 from __future__ import annotations
 
@@ -120,26 +32,6 @@ REFINE_WEIGHT = 1.0
 VQ_RESET_EVERY = 100
 TPS = {"sigma_affine": 0.05, "sigma_tps": 0.005, "points_tps": 5}
 CKPT_FORMAT = "angie-train-ckpt"
-
-
-def default_lr(stage: str, cfg: ModelConfig) -> float:
-    if stage == "motion":
-        return 2e-4
-    if stage == "vq":
-        return 3e-5 if cfg.name == "paper" else 3e-4
-    if stage == "gpt":
-        return 3e-4
-    return 1e-3
-
-
-def lr_factor(stage: str, step: int, total: int) -> float:
-    if stage == "motion":
-        f = 1.0
-        for m in (0.6, 0.9):
-            if step >= int(m * total):
-                f *= 0.1
-        return f
-    return 1.0
 
 
 def _log(msg: str) -> None:
@@ -585,57 +477,88 @@ def delta_std(motion: dict, ds) -> tuple[torch.Tensor, torch.Tensor]:
 
 # ============================================================================ the loop
 
+def vq_streams(mu: torch.Tensor, Lp: torch.Tensor):
+    """Motion (B, T, K, 2), (B, T, K, 3) -> the VQ's channels-first delta streams
+    d_mu (B, 2K, T), d_L (B, 3K, T)."""
+    from ..regions import to_deltas
+    d_mu, d_L = to_deltas(mu, Lp)
+    B, T, K = mu.shape[:3]
+    return d_mu.reshape(B, T, 2 * K).transpose(1, 2).contiguous(), \
+        d_L.reshape(B, T, 3 * K).transpose(1, 2).contiguous()
+
+
 @torch.no_grad()
-def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
+def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor, anchor_s: float):
     """GT motion (B, T, K, 2), (B, T, K, 3) -> (codes_mu, codes_L (B, T/8), residual
     (B, T, K, 5)): the VQ codes of the motion's deltas and GT - pattern, the pattern being
     the cumulative sum from the GT first frame of the VQ-decoded deltas of those codes
     (what motion.predict_motion computes from codes before it adds the refinement),
-    with the drift anchor inference uses by default (regions.ANCHOR_S)."""
+    with the model's drift anchor `anchor_s` (cfg.refine.anchor_s, as inference sums)."""
     from ..framerate import NATIVE_FPS
-    from ..regions import ANCHOR_S, anchor_decay, from_deltas
+    from ..regions import anchor_decay, from_deltas
     B, T, K = mu.shape[:3]
-    d_mu, d_L = StageRun._deltas(mu, Lp)
+    d_mu, d_L = vq_streams(mu, Lp)
     codes_mu, codes_L = vq.encode_codes(d_mu, d_L)
     r_mu, r_L = vq.decode_codes(codes_mu, codes_L)
     r_mu = r_mu.transpose(1, 2).reshape(B, T, K, 2)
     r_L = r_L.transpose(1, 2).reshape(B, T, K, 3)
-    p_mu, p_L = from_deltas(r_mu, r_L, mu[:, 0], Lp[:, 0], decay=anchor_decay(ANCHOR_S, NATIVE_FPS))
+    p_mu, p_L = from_deltas(r_mu, r_L, mu[:, 0], Lp[:, 0], decay=anchor_decay(anchor_s, NATIVE_FPS))
     return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
 
 
 class StageRun:
-    """One stage: options, model, optimizer, resume, the step loop, the files."""
+    """One stage's run: data, model, optimizer, resume, the step loop and the files.
 
-    def __init__(self, stage: str, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
-                 lr: float, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
-                 init_from: str | None = None, log_every: float = 10.0,
-                 refine_batch: int | None = None, refine_frames: int | None = None,
-                 vq_reset_every: int = VQ_RESET_EVERY, vq_traj_weight: float = 0.0):
-        self.stage, self.cfg, self.data, self.run = stage, cfg, data, run
-        self.steps, self.batch, self.lr, self.seed = int(steps), int(batch), float(lr), int(seed)
+    A subclass per stage says what differs: its default learning rate and schedule,
+    what trains (`setup`), the batches (`make_batch`) and work after a step."""
+
+    stage = ""
+    #: option keys a checkpoint must share with the run that resumes it
+    RESUME_KEYS = ("stage", "seed", "batch", "world_size", "config", "vgg19", "data")
+
+    def __init__(self, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
+                 lr: float | None, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
+                 init_from: str | None = None, log_every: float = 10.0):
+        self.cfg, self.data, self.run = cfg, data, run
+        self.steps, self.batch, self.seed = int(steps), int(batch), int(seed)
+        self.lr = float(lr if lr is not None else self.default_lr(cfg))
         self.dist, self.ckpt_every, self.vgg19 = dist, int(ckpt_every), vgg19
         self.init_from = init_from
         self.log_every = log_every
-        self.refine_batch = min(self.batch, int(refine_batch or self.batch))
-        self.refine_frames = min(cfg.clip_frames, int(refine_frames or cfg.clip_frames))
-        self.stage_dir = os.path.join(run, stage)
+        self.stage_dir = os.path.join(run, self.stage)
         self.ckpt_path = os.path.join(self.stage_dir, "ckpt.safetensors")
-        self.final_path = os.path.join(run, f"{stage}.safetensors")
-        self.opts = {"stage": stage, "seed": self.seed, "batch": self.batch, "world_size": dist.world,
+        self.final_path = os.path.join(run, f"{self.stage}.safetensors")
+        self.opts = {"stage": self.stage, "seed": self.seed, "batch": self.batch, "world_size": dist.world,
                      "config": cfg.to_json(), "vgg19": bool(vgg19), "data": None}
-        self.vq_reset_every = int(vq_reset_every)
-        if stage == "gpt":
-            self.opts["refine"] = [self.refine_batch, self.refine_frames]
-        self.vq_traj_weight = float(vq_traj_weight)
-        if stage == "vq":
-            self.opts["vq_reset_every"] = self.vq_reset_every
-            self.opts["vq_traj_weight"] = self.vq_traj_weight
+
+    # --- what a stage says ------------------------------------------------------------
+    @staticmethod
+    def default_lr(cfg: ModelConfig) -> float:
+        return 1e-3
+
+    def lr_factor(self, step: int) -> float:
+        return 1.0
+
+    @classmethod
+    def options_from_args(cls, a) -> dict:
+        """The stage's own keyword options from the command line."""
+        return {}
+
+    def setup(self, model) -> tuple[nn.Module, torch.optim.Optimizer]:
+        raise NotImplementedError
+
+    def make_batch(self, step: int, rng: np.random.Generator, gen: torch.Generator):
+        raise NotImplementedError
+
+    def after_step(self, step: int, batch, gen: torch.Generator) -> None:
+        pass
+
+    def optimizer_step(self, step: int) -> None:
+        self.opt.step()
 
     # --- models -------------------------------------------------------------------------
     def build_model(self):
-        from ..models.angie import Angie
-        from ..models.angie import load_model
+        from ..models.angie import Angie, load_model
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(self.seed)
             model = Angie(self.cfg)
@@ -652,9 +575,9 @@ class StageRun:
 
     def _stage_file(self, need: str) -> str:
         if self.init_from:
-            from ..checkpoint import read_header
+            from ..checkpoint import read_header, stages_of
             meta, _ = read_header(self.init_from)
-            if need in meta.get("stages", "").split(","):
+            if need in stages_of(meta):
                 return self.init_from
         path = os.path.join(self.run, f"{need}.safetensors")
         if not os.path.exists(path):
@@ -663,48 +586,24 @@ class StageRun:
                                   f"{need}` first (same --out) or give --from MODEL")
         return path
 
-    # --- the run ------------------------------------------------------------------------
-    def execute(self) -> dict:
+    def _dataset(self):
         from .data import ClipDataset
-        if self.stage == "fgd":
-            return self._run_fgd()
         ds = ClipDataset(self.data, "train", self.cfg)
         if len(ds) == 0:
             raise AngieInputError(f"dataset '{self.data}' has no training clips of "
                                   f"{self.cfg.clip_frames} frames")
         self.ds = ds
         self.opts["data"] = _dataset_digest(ds)
-        model = self.build_model()
-        self.model = model
+        return ds
+
+    # --- the run ------------------------------------------------------------------------
+    def execute(self) -> dict:
+        self._dataset()
+        self.model = self.build_model()
+        module, opt = self.setup(self.model)
         dev = self.dist.device
-        if self.stage == "motion":
-            vgg = VGG19Features.from_file(self.vgg19).to(dev) if self.vgg19 else None
-            module = MotionStage(model, vgg)
-            params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
-            opt = torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
-            stages = ["motion"]
-        elif self.stage == "vq":
-            self.motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
-            model.vq.set_normalisation(*delta_std(self.motion, ds))
-            module = VQStage(model, self.vq_traj_weight)
-            params = list(module.parameters())
-            opt = torch.optim.Adam(params, lr=self.lr)
-            stages = ["vq"]
-        elif self.stage == "gpt":
-            self.motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
-            model.vq.eval()
-            for p in model.vq.parameters():
-                p.requires_grad_(False)
-            model.refine.set_normalisation(*self._refine_normalisation(model))
-            model.gpt.set_normalisation(*ref_stats(self.motion, ds))
-            module = GPTStage(model)
-            params = list(module.parameters())
-            opt = torch.optim.Adam(params, lr=self.lr)
-            stages = ["gpt"]
-        else:
-            raise AngieInputError(f"unknown stage '{self.stage}'")
         module.to(dev).train()
-        self.module, self.opt, self.stages = module, opt, stages
+        self.module, self.opt, self.stages = module, opt, [self.stage]
         start = self._resume()
         net = module
         if self.dist.active:
@@ -714,29 +613,6 @@ class StageRun:
         info = self._loop(start)
         self._finish()
         return info
-
-    @torch.no_grad()
-    def _refine_normalisation(self, model):
-        """MFCC mean and std per cepstrum over the training videos, and the per-channel
-        std of the refinement targets over every training clip (the refiner's units)."""
-        s1 = s2 = 0.0
-        n = 0
-        for vi in range(len(self.ds.videos)):
-            mf = np.asarray(self.ds.arrays(vi)[1], np.float64).reshape(-1, self.cfg.audio.n_mfcc)
-            s1, s2, n = s1 + mf.sum(0), s2 + (mf * mf).sum(0), n + len(mf)
-        mean = s1 / n
-        std = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
-        res = []
-        clips = list(self.ds.clips)
-        for a in range(0, len(clips), 64):
-            mu, Lp = self._motion_batch(clips[a:a + 64])
-            res.append(refine_target(model.vq, mu, Lp)[2].flatten(0, 1).cpu())
-        res_std = torch.cat(res).flatten(1).std(dim=0)
-        return torch.from_numpy(mean).float(), torch.from_numpy(std).float(), res_std
-
-    def _cache_key(self, model) -> str:
-        return hashlib.sha256((_tensor_digest(model.stage_state(["motion"])) + _dataset_digest(self.ds))
-                              .encode()).hexdigest()[:32]
 
     def _state(self) -> dict:
         return self.model.stage_state(self.stages)
@@ -754,17 +630,15 @@ class StageRun:
             if self.dist.main:
                 os.remove(self.ckpt_path)
             return 0
-        for k in ("stage", "seed", "batch", "world_size", "config", "vgg19", "data", "refine",
-                  "vq_reset_every", "vq_traj_weight"):
+        for k in self.RESUME_KEYS:
             if old.get(k) != self.opts.get(k):
                 raise AngieInputError(f"'{self.ckpt_path}' was made with other options ({k}: "
                                       f"{str(old.get(k))[:60]} vs {str(self.opts.get(k))[:60]}); use the "
                                       f"same options to resume, or delete '{self.stage_dir}' to start over")
         state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
-        own = self._state()
-        if set(state) != set(own):
+        if set(state) != set(self._state()):
             raise AngieInputError(f"'{self.ckpt_path}' does not match the model; delete it to start over")
-        missing, unexpected = self.model.load_state_dict(state, strict=False)
+        self.model.load_state_dict(state, strict=False)
         _unflatten_optimizer(self.opt, tensors, json.loads(meta["optimizer"]))
         _restore_rng(tensors)
         step = int(meta["step"])
@@ -786,11 +660,6 @@ class StageRun:
     def _finish(self) -> None:
         from ..models.angie import save_model
         self._sync_buffers()
-        if os.environ.get("ANGIE_TRAIN_RANK_DUMP") == "1":
-            from safetensors.torch import save_file
-            os.makedirs(self.stage_dir, exist_ok=True)
-            save_file({k: v.detach().cpu().contiguous() for k, v in self._state().items()},
-                      os.path.join(self.stage_dir, f"rank{self.dist.rank}.safetensors"))
         if self.dist.main:
             save_model(self.model, self.final_path, stages=self.stages,
                        extra={"trained_steps": str(self.steps), "seed": str(self.seed),
@@ -800,7 +669,104 @@ class StageRun:
             _log(f"train {self.stage}: wrote {self.final_path}")
         self.dist.barrier()
 
-    # --- batches ------------------------------------------------------------------------
+    def _log_start(self, start: int) -> None:
+        n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
+        _log(f"train {self.stage}: steps {start + 1}..{self.steps}, batch {self.batch} x "
+             f"{self.dist.world} rank(s), lr {self.lr:g}, {n / 1e6:.2f} M parameters, "
+             f"device {self.dist.device}, {len(self.ds)} training clips")
+
+    def _log_step(self, done: int, start: int, t0: float, lv: float, parts: dict) -> None:
+        ips = (done - start) / max(time.monotonic() - t0, 1e-9)
+        eta = (self.steps - done) / max(ips, 1e-9)
+        ptxt = " ".join(f"{k} {float(v):.4g}" for k, v in parts.items())
+        extra = ""
+        if self.last_reset is not None:
+            extra = f" (last dead-code reset {self.last_reset[0]}+{self.last_reset[1]})"
+        _log(f"train {self.stage}: step {done}/{self.steps} loss {lv:.5g} ({ptxt}) "
+             f"{ips:.2f} it/s ETA {_fmt_time(eta)}{extra}")
+
+    def _loop(self, start: int) -> dict:
+        self.last_loss = float("nan")
+        self.last_reset = None
+        if start >= self.steps:
+            if self.dist.main:
+                _log(f"train {self.stage}: already at step {start} of {self.steps}")
+            return {"steps": start, "resumed_at": start}
+        if self.dist.main:
+            self._log_start(start)
+        t0 = time.monotonic()
+        last_log = t0
+        history, parts_history = [], []
+        for step in range(start, self.steps):
+            s = step_seed(self.seed, self.stage, step, self.dist.rank)
+            torch.manual_seed(s)
+            rng = np.random.default_rng(s)
+            gen = torch.Generator().manual_seed(s)
+            for g in self.opt.param_groups:
+                g["lr"] = self.lr * self.lr_factor(step)
+            batch = self.make_batch(step, rng, gen)
+            loss, parts = self.net(*batch)
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer_step(step)
+            self.after_step(step, batch, gen)
+            lv = float(loss.detach())
+            if not math.isfinite(lv):
+                raise RuntimeError(f"train {self.stage}: the loss is {lv} at step {step + 1}; "
+                                   "lower --lr or check the data")
+            self.last_loss = lv
+            history.append(lv)
+            parts_history.append({k: float(v) for k, v in parts.items()})
+            done = step + 1
+            if done % self.ckpt_every == 0 or done == self.steps:
+                self._save_ckpt(done)
+            now = time.monotonic()
+            if self.dist.main and (now - last_log >= self.log_every or done == self.steps
+                                   or done == start + 1):
+                last_log = now
+                self._log_step(done, start, t0, lv, parts)
+        return {"steps": self.steps, "resumed_at": start, "history": history,
+                "parts": parts_history, "seconds": time.monotonic() - t0}
+
+
+class MotionRun(StageRun):
+    """Stage 1: MRAA self-reconstruction of frame pairs (docs/ARCHITECTURE.md, Training)."""
+
+    stage = "motion"
+
+    @staticmethod
+    def default_lr(cfg: ModelConfig) -> float:
+        return 2e-4
+
+    def lr_factor(self, step: int) -> float:
+        # MRAA's milestones (60 and 90 of 100 epochs)
+        return 0.1 ** sum(step >= int(m * self.steps) for m in (0.6, 0.9))
+
+    def setup(self, model):
+        vgg = VGG19Features.from_file(self.vgg19).to(self.dist.device) if self.vgg19 else None
+        module = MotionStage(model, vgg)
+        params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
+        return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
+
+    def make_batch(self, step, rng, gen):
+        from .data import frames_to_tensor
+        dev = self.dist.device
+        src, drv = self.ds.frame_pairs(rng, self.batch)
+        tps = RandomTPS(self.batch, dev, gen, **TPS)
+        return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
+
+
+class _OnMotionRun(StageRun):
+    """Stages that learn from the frozen stage-1 regions of the training videos (cached)."""
+
+    def _motion(self, model) -> dict:
+        self.motion = motion_cache(model, self.ds, self.run, self.dist, self._cache_key(model))
+        return self.motion
+
+    def _cache_key(self, model) -> str:
+        return hashlib.sha256((_tensor_digest(model.stage_state(["motion"])) + _dataset_digest(self.ds))
+                              .encode()).hexdigest()[:32]
+
     def _clip_starts(self, rng: np.random.Generator, n: int):
         """n (video index, start) pairs: a random clip plus a random offset below the stride."""
         ds = self.ds
@@ -820,29 +786,105 @@ class StageRun:
         dev = self.dist.device
         return torch.from_numpy(mu).to(dev), torch.from_numpy(Lp).to(dev)
 
-    @staticmethod
-    def _deltas(mu, Lp):
-        from ..regions import to_deltas
-        d_mu, d_L = to_deltas(mu, Lp)
-        B, T, K = mu.shape[:3]
-        return d_mu.reshape(B, T, 2 * K).transpose(1, 2).contiguous(), \
-            d_L.reshape(B, T, 3 * K).transpose(1, 2).contiguous()
 
-    def make_batch(self, step: int, rng: np.random.Generator, gen: torch.Generator):
+class VQRun(_OnMotionRun):
+    """Stage 2a: the VQ-Motion Extractor on d_mu, d_L of the cached regions."""
+
+    stage = "vq"
+    RESUME_KEYS = StageRun.RESUME_KEYS + ("vq_reset_every", "vq_traj_weight")
+
+    def __init__(self, *args, vq_reset_every: int = VQ_RESET_EVERY, vq_traj_weight: float = 0.0, **kw):
+        super().__init__(*args, **kw)
+        self.vq_reset_every = int(vq_reset_every)
+        self.vq_traj_weight = float(vq_traj_weight)
+        self.opts["vq_reset_every"] = self.vq_reset_every
+        self.opts["vq_traj_weight"] = self.vq_traj_weight
+
+    @staticmethod
+    def default_lr(cfg: ModelConfig) -> float:
+        return 3e-5 if cfg.name == "paper" else 3e-4       # the paper's lr; small presets learn faster
+
+    @classmethod
+    def options_from_args(cls, a) -> dict:
+        return {"vq_reset_every": a.vq_reset_every, "vq_traj_weight": a.vq_traj_weight}
+
+    def setup(self, model):
+        model.vq.set_normalisation(*delta_std(self._motion(model), self.ds))
+        module = VQStage(model, self.vq_traj_weight)
+        return module, torch.optim.Adam(list(module.parameters()), lr=self.lr)
+
+    def make_batch(self, step, rng, gen):
+        return vq_streams(*self._motion_batch(self._clip_starts(rng, self.batch)))
+
+    def after_step(self, step, batch, gen) -> None:
+        if (step + 1) % self.vq_reset_every == 0 and step + 1 < self.steps:
+            d_mu, d_L = batch
+            n_mu, n_L = self.model.vq.reset_dead_codes(d_mu, d_L, threshold=1.0, generator=gen)
+            if self.dist.active:     # rank 0's reset wins
+                vq = self.model.vq
+                self.dist.broadcast_([vq.quant_mu.codebook, vq.quant_L.codebook,
+                                      vq.quant_mu.usage, vq.quant_L.usage])
+            self.last_reset = (n_mu, n_L)
+
+
+class GPTRun(_OnMotionRun):
+    """Stage 2b: the Co-Speech GPT on the frozen VQ's codes, and the motion refinement."""
+
+    stage = "gpt"
+    RESUME_KEYS = StageRun.RESUME_KEYS + ("refine",)
+
+    def __init__(self, *args, refine_batch: int | None = None, refine_frames: int | None = None, **kw):
+        super().__init__(*args, **kw)
+        self.refine_batch = min(self.batch, int(refine_batch or self.batch))
+        self.refine_frames = min(self.cfg.clip_frames, int(refine_frames or self.cfg.clip_frames))
+        self.opts["refine"] = [self.refine_batch, self.refine_frames]
+
+    @staticmethod
+    def default_lr(cfg: ModelConfig) -> float:
+        return 3e-4                                         # Bailando's GPT lr (the paper gives none)
+
+    @classmethod
+    def options_from_args(cls, a) -> dict:
+        return {"refine_batch": a.refine_batch, "refine_frames": a.refine_frames}
+
+    def setup(self, model):
+        motion = self._motion(model)
+        model.vq.eval()
+        for p in model.vq.parameters():
+            p.requires_grad_(False)
+        model.refine.set_normalisation(*self._refine_normalisation(model))
+        model.gpt.set_normalisation(*ref_stats(motion, self.ds))
+        module = GPTStage(model)
+        return module, torch.optim.Adam(list(module.parameters()), lr=self.lr)
+
+    @torch.no_grad()
+    def _refine_normalisation(self, model):
+        """MFCC mean and std per cepstrum over the training videos, and the per-channel
+        std of the refinement targets over every training clip (the refiner's units)."""
+        s1 = s2 = 0.0
+        n = 0
+        for vi in range(len(self.ds.videos)):
+            mf = np.asarray(self.ds.arrays(vi)[1], np.float64).reshape(-1, self.cfg.audio.n_mfcc)
+            s1, s2, n = s1 + mf.sum(0), s2 + (mf * mf).sum(0), n + len(mf)
+        mean = s1 / n
+        std = np.sqrt(np.maximum(s2 / n - mean * mean, 0.0))
+        res = []
+        clips = list(self.ds.clips)
+        for a in range(0, len(clips), 64):
+            mu, Lp = self._motion_batch(clips[a:a + 64])
+            res.append(refine_target(model.vq, mu, Lp, model.cfg.refine.anchor_s)[2].flatten(0, 1).cpu())
+        res_std = torch.cat(res).flatten(1).std(dim=0)
+        return torch.from_numpy(mean).float(), torch.from_numpy(std).float(), res_std
+
+    def make_batch(self, step, rng, gen):
+        """Codes of the frozen VQ, onset pooled to codes, the reference condition, MFCC
+        and the refinement target of a batch of clips."""
+        from ..audio import pool_to_codes
         dev = self.dist.device
-        if self.stage == "motion":
-            from .data import frames_to_tensor
-            src, drv = self.ds.frame_pairs(rng, self.batch)
-            tps = RandomTPS(self.batch, dev, gen, **TPS)
-            return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
         picks = self._clip_starts(rng, self.batch)
         mu, Lp = self._motion_batch(picks)
-        if self.stage == "vq":
-            return self._deltas(mu, Lp)
-        # gpt: codes of the frozen VQ, onset pooled to codes, MFCC, refinement target
-        from ..audio import pool_to_codes
         T = self.ds.T
-        codes_mu, codes_L, residual = refine_target(self.model.vq, mu, Lp)
+        codes_mu, codes_L, residual = refine_target(self.model.vq, mu, Lp, self.model.cfg.refine.anchor_s)
         # the refiner sees the first refine_batch clips, each on a random window of
         # refine_frames frames (its BiLSTM runs over any length; this bounds the cost)
         nb, nf = self.refine_batch, self.refine_frames
@@ -860,91 +902,22 @@ class StageRun:
         ref = torch.cat([mu[:, 0], Lp[:, 0]], dim=-1)        # (B, K, 5) the clips' first frames
         return (codes_mu, codes_L, onset, ref, mfcc, residual)
 
-    def _after_step(self, step: int, batch, gen: torch.Generator) -> None:
-        if self.stage == "vq" and (step + 1) % self.vq_reset_every == 0 and step + 1 < self.steps:
-            d_mu, d_L = batch
-            n_mu, n_L = self.model.vq.reset_dead_codes(d_mu, d_L, threshold=1.0, generator=gen)
-            if self.dist.active:     # rank 0's reset wins
-                vq = self.model.vq
-                self.dist.broadcast_([vq.quant_mu.codebook, vq.quant_L.codebook,
-                                      vq.quant_mu.usage, vq.quant_L.usage])
-            self.last_reset = (n_mu, n_L)
 
-    def _loop(self, start: int) -> dict:
-        self.last_loss = float("nan")
-        self.last_reset = None
-        pause_at = os.environ.get("ANGIE_TRAIN_PAUSE_AT")
-        pause_at = int(pause_at) if pause_at else None
-        if start >= self.steps:
-            if self.dist.main:
-                _log(f"train {self.stage}: already at step {start} of {self.steps}")
-            return {"steps": start, "resumed_at": start}
-        if self.dist.main:
-            n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
-            _log(f"train {self.stage}: steps {start + 1}..{self.steps}, batch {self.batch} x "
-                 f"{self.dist.world} rank(s), lr {self.lr:g}, {n / 1e6:.2f} M parameters, "
-                 f"device {self.dist.device}, {len(self.ds)} training clips")
-        t0 = time.monotonic()
-        last_log = t0
-        history, parts_history = [], []
-        for step in range(start, self.steps):
-            s = step_seed(self.seed, self.stage, step, self.dist.rank)
-            torch.manual_seed(s)
-            rng = np.random.default_rng(s)
-            gen = torch.Generator().manual_seed(s)
-            for g in self.opt.param_groups:
-                g["lr"] = self.lr * lr_factor(self.stage, step, self.steps)
-            batch = self.make_batch(step, rng, gen)
-            loss, parts = self.net(*batch)
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            if pause_at is not None and step == pause_at:
-                _log(f"train {self.stage}: pausing in step {step + 1} (ANGIE_TRAIN_PAUSE_AT)")
-                while True:
-                    time.sleep(1.0)
-            self.opt.step()
-            self._after_step(step, batch, gen)
-            lv = float(loss.detach())
-            if not math.isfinite(lv):
-                raise RuntimeError(f"train {self.stage}: the loss is {lv} at step {step + 1}; "
-                                   "lower --lr or check the data")
-            self.last_loss = lv
-            history.append(lv)
-            parts_history.append({k: float(v) for k, v in parts.items()})
-            done = step + 1
-            if done % self.ckpt_every == 0 or done == self.steps:
-                self._save_ckpt(done)
-            now = time.monotonic()
-            if self.dist.main and (now - last_log >= self.log_every or done == self.steps
-                                   or done == start + 1):
-                last_log = now
-                ips = (done - start) / max(now - t0, 1e-9)
-                eta = (self.steps - done) / max(ips, 1e-9)
-                ptxt = " ".join(f"{k} {float(v):.4g}" for k, v in parts.items())
-                extra = ""
-                if self.last_reset is not None:
-                    extra = f" (last dead-code reset {self.last_reset[0]}+{self.last_reset[1]})"
-                _log(f"train {self.stage}: step {done}/{self.steps} loss {lv:.5g} ({ptxt}) "
-                     f"{ips:.2f} it/s ETA {_fmt_time(eta)}{extra}")
-        return {"steps": self.steps, "resumed_at": start, "history": history,
-                "parts": parts_history, "seconds": time.monotonic() - t0}
+class FGDRun(_OnMotionRun):
+    """The motion autoencoder of the FGD / Diversity metrics, on the cached trajectories."""
 
-    # --- fgd --------------------------------------------------------------------------------
-    def _run_fgd(self) -> dict:
+    stage = "fgd"
+
+    def execute(self) -> dict:
         from .data import ClipDataset
-        try:
-            from .metrics import train_motion_ae
-        except ImportError:
-            raise AngieInputError("this version has no motion autoencoder (core.metrics."
-                                  "train_motion_ae); the fgd stage is not available") from None
-        ds = ClipDataset(self.data, "train", self.cfg)
-        self.ds = ds
+        from .metrics import train_motion_ae
+        self.ds = ClipDataset(self.data, "train", self.cfg)
         model = self.build_model()
         self.model = model
-        motion = motion_cache(model, ds, self.run, self.dist, self._cache_key(model))
+        motion = self._motion(model)
         if self.dist.main:
             motions = [np.concatenate([mu, Lp], axis=-1) for mu, Lp in
-                       (motion[v["id"]] for v in ds.videos)]
+                       (motion[v["id"]] for v in self.ds.videos)]
             t0 = time.monotonic()
             last = [t0]
 
@@ -968,21 +941,24 @@ class StageRun:
         return {"steps": self.steps}
 
 
+RUNS = {r.stage: r for r in (MotionRun, VQRun, GPTRun, FGDRun)}
+
+
+def default_lr(stage: str, cfg: ModelConfig) -> float:
+    return RUNS[stage].default_lr(cfg)
+
+
+def stage_run(stage: str, *args, **kw) -> StageRun:
+    """The run of `stage` (motion, vq, gpt, fgd) with StageRun's arguments."""
+    if stage not in RUNS:
+        raise AngieInputError(f"unknown stage '{stage}'; stages: {', '.join(RUNS)}")
+    return RUNS[stage](*args, **kw)
+
+
 # ============================================================================ assembly
 
-def fgd_available() -> bool:
-    try:
-        from .metrics import train_motion_ae  # noqa: F401
-        return True
-    except ImportError:
-        return False
-
-
 def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | None = None) -> list:
-    """RUN/motion, vq, gpt (+ fgd) .safetensors -> one model file; returns its stages.
-
-    The fgd autoencoder is included only when models.angie.load_model accepts it (the
-    stage 'fgd' is known to STAGES); otherwise it stays in RUN/fgd.safetensors."""
+    """RUN/motion, vq, gpt (+ fgd) .safetensors -> one model file; returns its stages."""
     from ..checkpoint import load_checkpoint, save_checkpoint
     from ..models import angie as A
     model = None
@@ -999,7 +975,7 @@ def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | No
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.stage_state(stages).items()}
     fgd_path = os.path.join(run, "fgd.safetensors")
     extra = dict(extra or {})
-    if include_fgd and os.path.exists(fgd_path) and "fgd" in A.STAGES:
+    if include_fgd and os.path.exists(fgd_path):
         _, ft, _ = load_checkpoint(fgd_path, stages_required=["fgd"])
         tensors.update(ft)
         stages.append("fgd")
@@ -1068,10 +1044,9 @@ def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist) -> dict:
     steps, batch, lr = _stage_opts(a, stage, cfg)
     if a.ckpt_every < 1 or a.vq_reset_every < 1:
         raise AngieInputError("--ckpt-every and --vq-reset-every must be at least 1")
-    r = StageRun(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
-                 vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
-                 refine_batch=a.refine_batch, refine_frames=a.refine_frames,
-                 vq_reset_every=a.vq_reset_every, vq_traj_weight=a.vq_traj_weight)
+    r = stage_run(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
+                  vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
+                  **RUNS[stage].options_from_args(a))
     return r.execute()
 
 
@@ -1088,16 +1063,12 @@ def main(argv: list[str]) -> int:
             os.makedirs(a.out, exist_ok=True)
         dist.barrier()
         if not a.all:
-            if a.stage == "fgd" and not fgd_available():
-                raise AngieInputError("core.metrics has no train_motion_ae; the fgd stage is not available")
             t0 = time.monotonic()
             run_stage(a, a.stage, cfg, dist)
             if dist.main:
                 _log(f"train {a.stage}: done in {_fmt_time(time.monotonic() - t0)}")
             return 0
-        stages = [s for s in STAGE_ORDER if s != "fgd" or (not a.no_fgd and fgd_available())]
-        if "fgd" not in stages and dist.main and not a.no_fgd:
-            _log("train: core.metrics.train_motion_ae is not there; the fgd stage is left out")
+        stages = [s for s in STAGE_ORDER if s != "fgd" or not a.no_fgd]
         times = {}
         for st in stages:
             t0 = time.monotonic()
@@ -1117,9 +1088,6 @@ def main(argv: list[str]) -> int:
                            extra={"trained_by": "python -m core train --all",
                                   "steps": json.dumps({s: _stage_opts(a, s, cfg)[0] for s in stages}),
                                   "seed": str(a.seed)})
-            if "fgd" in stages and "fgd" not in got:
-                _log("train: the fgd autoencoder stays in RUN/fgd.safetensors: models.angie does "
-                     "not know the stage 'fgd' yet")
             size = os.path.getsize(out) / 1e6
             _log(f"train: wrote {out} ({size:.1f} MB, stages {', '.join(got)})")
         dist.barrier()

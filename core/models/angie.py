@@ -9,7 +9,6 @@ subset of stages and `load_model` knows which networks it restores.
 from __future__ import annotations
 
 import argparse
-import math
 
 import torch
 from torch import nn
@@ -62,71 +61,31 @@ def save_model(model: Angie, path, stages=ALL_STAGES, extra: dict | None = None)
 
 
 # A model file's config decides how much Angie(cfg) allocates before the tensor shapes
-# can be compared with the header.  The paper model is 0.73 GB; a crafted config may
+# can be compared with the header.  The paper model is 0.74 GB; a crafted config may
 # ask for at most this much (plus twice the file's size) and this many tensors.
 _BUILD_BYTES = 2 << 30
 _BUILD_TENSORS = 20_000
 
 
-class _BuildLimit(torch.overrides.TorchFunctionMode):
-    """Counts the tensors the factory functions create while a model is built and
-    refuses (AngieInputError) once they pass a byte or count budget."""
-
-    _SIZED = {torch.empty, torch.zeros, torch.ones, torch.rand, torch.randn, torch.full}
-
-    def __init__(self, path: str, budget: int):
-        super().__init__()
-        self.path, self.budget, self.bytes, self.count = path, budget, 0, 0
-
-    @staticmethod
-    def _numel(func, args, kwargs) -> int:
-        if func is torch.arange:
-            nums = [float(a) for a in args if isinstance(a, (int, float))]
-            start, end, step = ([0.0] + nums + [1.0])[:3] if len(nums) == 1 else (nums + [1.0])[:3]
-            return max(0, math.ceil((end - start) / step)) if step else 0
-        if func is torch.eye:
-            n = int(args[0]) if args else int(kwargs.get("n", 0))
-            m = args[1] if len(args) > 1 and isinstance(args[1], int) else kwargs.get("m", n)
-            return n * int(m)
-        size = args[0] if args else kwargs.get("size", ())
-        if func is not torch.full and args and not isinstance(args[0], (tuple, list, torch.Size)):
-            size = args                                     # torch.empty(3, 4)
-        n = 1
-        for d in size:
-            n *= max(0, int(d))
-        return n
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        if func in self._SIZED or func is torch.arange or func is torch.eye:
-            dtype = kwargs.get("dtype") or torch.get_default_dtype()
-            try:
-                item = torch.empty((), dtype=dtype, device="meta").element_size() \
-                    if isinstance(dtype, torch.dtype) else 8
-                nbytes = self._numel(func, args, kwargs) * item
-            except (TypeError, ValueError, OverflowError):
-                nbytes = 0                                  # torch itself will complain
-            self.bytes += nbytes
-            self.count += 1
-            if self.bytes > self.budget or self.count > _BUILD_TENSORS:
-                raise AngieInputError(
-                    f"model file '{self.path}' has a config that asks for more than "
-                    f"{self.budget / 2**30:.1f} GB or {_BUILD_TENSORS} tensors; it is damaged or "
-                    "crafted; use a model trained by this add-on")
-        return func(*args, **kwargs)
-
-
 def _build_bounded(path: str, cfg: ModelConfig) -> Angie:
-    """Angie(cfg) within an allocation budget; any failure of a damaged config is one line."""
+    """Angie(cfg), once its size on the meta device (no memory) is within the budget;
+    any failure of a damaged config is one line."""
     import os
     budget = _BUILD_BYTES + 2 * os.path.getsize(path)
     try:
-        with _BuildLimit(path, budget):
-            return Angie(cfg)
+        with torch.device("meta"):
+            probe = Angie(cfg).state_dict()
+        nbytes = sum(t.numel() * t.element_size() for t in probe.values())
+        if nbytes > budget or len(probe) > _BUILD_TENSORS:
+            raise AngieInputError(
+                f"model file '{path}' has a config that asks for more than {budget / 2**30:.1f} GB "
+                f"or {_BUILD_TENSORS} tensors ({nbytes / 2**30:.1f} GB in {len(probe)}); it is "
+                "damaged or crafted; use a model trained by this add-on")
+        return Angie(cfg)
     except AngieInputError:
         raise
     except (ValueError, TypeError, RuntimeError, ZeroDivisionError, OverflowError, IndexError,
-            KeyError, AttributeError, MemoryError) as e:
+            KeyError, AttributeError, MemoryError, NotImplementedError) as e:
         raise AngieInputError(f"model file '{path}' has a config that cannot be built "
                               f"({type(e).__name__}: {' '.join(str(e).split())[:120]}); use a "
                               "model trained by this add-on") from None
@@ -138,7 +97,7 @@ def load_model(path, stages_required=ALL_STAGES, device="cpu") -> Angie:
     Every tensor name and shape is checked against the config from the file header
     before any tensor is read (see checkpoint.load_checkpoint).
     """
-    from ..checkpoint import check_metadata, load_checkpoint, read_header
+    from ..checkpoint import check_metadata, load_checkpoint, read_header, stages_of
     meta, _ = read_header(path)
     if "config" not in meta:
         raise AngieInputError(f"model file '{path}' has no config in its metadata; "
@@ -146,7 +105,7 @@ def load_model(path, stages_required=ALL_STAGES, device="cpu") -> Angie:
     # format, version and a readable config first: a damaged config is a one-line
     # refusal, never a JSONDecodeError/TypeError from ModelConfig.from_json
     cfg, _ = check_metadata(path, meta)
-    stages = [s for s in meta.get("stages", "").split(",") if s]
+    stages = stages_of(meta)
     unknown = [s for s in stages if s not in STAGES]
     if unknown:
         raise AngieInputError(f"model file '{path}' holds unknown stages {unknown}; "

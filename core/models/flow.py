@@ -1,19 +1,7 @@
 """MRAA pixel-wise flow predictor without background motion (ANGIE drops it:
 the background motion is the identity).
 
-At resolution scale_factor * H: per region k a sparse motion
-    z -> A_k (z - mu_drv_k) + mu_src_k,  A_k = A_src_k A_drv_k^-1 * sign(A[0, 0])
-(MRAA's sign fix, removing the +-U ambiguity of the SVD affines) plus the identity
-for the background; the hourglass sees, per motion, a heatmap channel
-(Gaussian(driving) - Gaussian(source) with the covariances; 0 for the background)
-and the source warped by that motion, (K + 1) * (1 + 3) channels in all.  It outputs
-a softmax mask over the K + 1 motions, the dense flow sum_k mask_k * motion_k
-(B, h, w, 2), a sampling grid in `regions.make_grid` coordinates for
-grid_sample(align_corners=False), and an occlusion map sigmoid(.) (B, 1, h, w).
-
-Work that depends only on the source (downscaling, source affines and Gaussians) is
-done once by `prepare_source`; `forward_prepared` then runs per batch of driving
-frames.  A prepared source of batch 1 is broadcast against B driving frames.
+Details: docs/ARCHITECTURE.md, "core/models/flow.py".
 """
 from __future__ import annotations
 

@@ -1,21 +1,7 @@
 """Johnson-style generator with warped skips (MRAA's Generator without its own
 flow predictor: the flow and occlusion come from `FlowPredictor`).
 
-Encoder: 7x7 conv-BN-ReLU (block_expansion channels), `num_down_blocks` down blocks
-conv3x3-BN-ReLU-AvgPool2 doubling the channels (capped at max_features).
-Decoder: the deepest feature warped by the flow and multiplied by the occlusion map,
-`num_bottleneck_blocks` residual blocks, `num_down_blocks` up blocks
-Upsample2-conv3x3-BN-ReLU, 7x7 conv + sigmoid to RGB.
-
-Skips (cfg.generator.skips), merged the MRAA way: before each up block and before
-the last conv, the encoder feature of that size is warped by the flow (resized to
-that size) and blended with the decoder feature by the occlusion map o (resized):
-    out = o * warp(skip) + (1 - o) * out,
-and the RGB output is blended the same way with the warped source image.  Occlusion
-1 everywhere therefore makes the output the warped source.
-
-`encode(source)` runs once per job; `decode(encoded, flow, occlusion)` per batch of
-frames, where a batch-1 `encoded` is broadcast against B flows.
+Details: docs/ARCHITECTURE.md, "core/models/generator.py".
 """
 from __future__ import annotations
 

@@ -2,48 +2,7 @@
 style of Bailando that predicts the next d_mu and d_L codes from the previous codes and
 the audio onset features.
 
-Sequence of one clip of t steps (stream positions 0..t-1):
-
-    [ audio_0 .. audio_{t-1} | mu_0 .. mu_{t-1} | L_0 .. L_{t-1} ]      (B, 3t, n_embd)
-
-audio = Linear(onset_dim, n_embd) of the onset features pooled to the code rate, mu and
-L = nn.Embedding(M, n_embd) of the codes; each stream adds its own slice of one learned
-positional embedding (1, 3 * block_size, n_embd).  The attention mask is the 3 x 3
-repetition of one lower-triangular t x t matrix: every token of step i attends to the
-tokens of all three streams at steps <= i and to nothing later.  Two heads (LayerNorm +
-Linear to M): d_mu logits from positions t..2t, d_L logits from 2t..3t; the outputs of
-the audio positions are discarded.
-
-Reference condition (an addition to the paper): the regions of the reference frame
-(mu0, Lp0 of every region, (B, K, 5)), standardised per channel by buffers `ref_mean`,
-`ref_std` (set by the trainer from the training motion, saved with the weights), go
-through Linear(5K, n_embd) and are added to every audio token.  The paper trains one
-model per speaker; a model trained on several speakers otherwise has only the voice to
-tell whose gestures to make, and no way to know where the arms of the picture it
-animates are (a raised hand in the reference comes down).  Training uses each clip's
-first frame, which is what the reference is at inference (the motion starts there).
-`ref=None` stands for the mean reference (zeros after standardisation).
-
-Start token and training shift (supplement eq. 3, Bailando, plus a start token): both
-code vocabularies have one extra entry, START = M.  Input position j holds the codes of
-step j-1 (START at j = 0) and, beside them, the onset features of step j; the logits at
-position j predict the codes of step j.  A clip of T' = block_size codes is one window
-of T' positions: inputs [START, codes[:, :-1]], targets codes, audio onset.  So the
-first code of a sequence is predicted from the audio and the reference like every
-other (Bailando is given its first code; a fixed first code, such as the code of no
-motion, starts every generation from a pose-less standstill that real clips rarely
-begin with).  Clip starts in training are random frames of the videos, so START is
-followed by codes from anywhere in a gesture.
-
-Generation (`generate`): step by step with a KV cache: step j feeds the three tokens
-(audio_j, mu_{j-1}, L_{j-1}) at stream position j; they attend to the cache and to
-each other, so n codes cost n incremental steps and the result equals recomputing the
-whole sequence at every step.  Longer sequences run in overlapping windows of
-block_size codes with hop block_size // 2: each new window starts with START and
-re-feeds the last block_size - hop generated codes as its prefix (positions restart at
-0; the prefix goes through in one batched forward) and generates the next hop codes,
-so the first codes of a window are conditioned on the previous ones and there is no
-jump at the joins.  The total cost is linear in n.
+Details: docs/ARCHITECTURE.md, "core/models/gpt.py".
 """
 from __future__ import annotations
 

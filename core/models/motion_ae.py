@@ -1,31 +1,6 @@
 """The motion autoencoder whose latent space FGD and Diversity are measured in.
 
-The paper measures skeletons with an autoencoder trained on real motion; here the
-motion is the region trajectories (docs/ARCHITECTURE.md), so the autoencoder reads
-clips of them:
-
-    input     (B, T, K, 5) = mu (2) and Lp (3) per region and frame
-    relative  x - x[:, :1]: the clip's first frame is subtracted, so the features do
-              not depend on where the speaker stands (position-irrelevant, as the VQ)
-    scale     divided by a per-channel scale (a buffer set by the trainer from the
-              real training clips: the standard deviation of the relative values),
-              channels-first (B, 5K, T)
-    encoder   Conv1d(5K, h, k3) + 2 x Conv1d(k4, s2) (temporal downsampling 4) +
-              Conv1d(k3), LeakyReLU(0.2) between, global average pooling over time,
-              Linear -> latent (D)
-    decoder   Linear(D -> 2h * T/4), 2 x (Upsample x2 + Conv1d k3), Conv1d -> 5K,
-              reconstructing the relative, scaled clip of T = cfg.clip_frames frames
-
-`features(x)` -> (B, D) is the latent (the encoder output, before the decoder), which
-is what `metrics.fgd` and `metrics.diversity` use.  The encoder accepts any T (global
-pooling); the decoder always produces cfg.clip_frames frames.
-
-Sizes (hidden h, latent D) are constants of this file chosen from the config: the
-paper preset (K = 20) uses h = 256, D = 128; the tiny preset (K = 10) h = 64, D = 32.
-A config of another name picks by its number of regions.
-
-In a model file the autoencoder is the stage `fgd`; its tensors carry the prefix
-`fgd_ae.` (see `PREFIX`, `state_for_file`, `load_from_file`).
+Details: docs/ARCHITECTURE.md, "core/models/motion_ae.py".
 """
 from __future__ import annotations
 

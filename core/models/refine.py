@@ -1,31 +1,6 @@
 """Motion refinement (main paper section 3.4, supplement C and Table 1).
 
-The refiner adds the subtle rhythmic movement the quantized codes cannot carry: from the
-MFCC window of each video frame (28 MFCC frames x 12 cepstra) it predicts a per-frame
-residual of mu (2) and of the Cholesky factor Lp (3) for each of the K regions.
-
-    AudioEncoder   the supplement's Table 1, per frame: 1 x 28 x 12 -> 128
-    BiLSTM         over the frames of the sequence (the main paper)
-    Linear         2 * lstm_hidden -> K * 5, reshaped to (B, T, K, 5) = (mu 2, Lp 3)
-
-Table 1 lists ReLU only with the linear layers; we put one after every convolution as
-well (a conv stack without non-linearities would collapse into one linear map).  The
-channel counts and linear widths come from RefineConfig (paper: (64, 128, 256, 256,
-512) and (2048, 256, 128)); the flatten size is computed from them and the input size.
-The last layer starts small, so a fresh refiner adds almost nothing to the motion.
-
-Normalisation (buffers set by the trainer with `set_normalisation`, saved with the
-weights): the MFCC input is standardised per cepstrum; the output is in units of
-`res_scale` (K * 5), the per-channel standard deviation of the training residuals,
-and the L1 loss is measured in those units (the residuals are about 1e-3 grid units).
-
-Loss (an addition to the paper's L1 on the residuals): the L1 of the residuals' frame-
-to-frame differences is added (weight VELOCITY_WEIGHT).  The VQ decodes 8 frames per
-code and smears the timing of the strokes (on the version-1 synthetic footage the speed
-minima of its decoded ground-truth motion lay within a frame of an audio onset for 14 %
-of the onsets, against 40 % for the real motion); the velocity term makes the refiner
-restore that timing, which the positional L1 alone, dominated by slow offsets, hardly
-rewards.
+Details: docs/ARCHITECTURE.md, "core/models/refine.py".
 """
 from __future__ import annotations
 

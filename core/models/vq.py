@@ -1,42 +1,6 @@
 """VQ-Motion Extractor (main paper section 3.2, supplement C).
 
-Two independent streams, one for the position-irrelevant shift d_mu (2K channels) and
-one for the Cholesky-factor change d_L (3K channels); tensors are channels-first
-(B, C, T) as conv1d wants them (docs/ARCHITECTURE.md).  Each stream is
-
-    encoder   3 x Conv1d(k3, s2, p1), ReLU between      C -> hidden -> hidden -> l
-    quantizer nearest of M codebook entries of size l, straight-through gradient
-    decoder   3 x (Upsample x2, Conv1d(k3, s1, p1)), ReLU between   l -> hidden -> hidden -> C
-
-so a clip of T = 96 frames becomes T' = 12 codes per stream.
-
-Loss per stream (PAPER_FACTS, "VQ loss"), summed over the two streams:
-
-    L1(recon, target) + MSE(z_q, sg[z_e]) + beta * MSE(z_e, sg[z_q]),   beta = cfg.vq.beta
-
-The paper writes the two codebook terms with bars; we use the squared L2 (mean squared
-error) of the original VQ-VAE (van den Oord et al. 2017) for both: the squared
-distance is what the nearest-neighbour lookup minimises, so the codebook term moves each
-entry towards the mean of the encoder outputs assigned to it.  The codebook is learnt by
-this explicit term (no EMA codebook), as in the paper.
-
-Addition the paper does not mention: per-channel normalisation.  Region deltas are
-small (about 1e-3 grid units per frame in the tiny model) and differ between channels;
-fed raw, the reconstruction term is three orders below the codebook terms and the
-codebook learns nothing (the decoded motion of ground-truth codes was no better than
-standing still).  `scale_mu` (2K) and `scale_L` (3K) are buffers, the standard deviation
-of each delta channel over the training motion (`set_normalisation`, called by the
-trainer, saved with the weights): the encoder reads d / scale, the decoder's output is
-multiplied back by scale, and the reconstruction L1 is measured in the normalised units.
-
-Addition the paper does not mention: dead-code reset.  Each Quantizer counts how often
-each entry is assigned (`hits` since the last reset, and `usage`, an exponential moving
-average of per-batch counts, for monitoring); both are registered buffers, so they are
-saved with the weights.  The trainer calls `reset_dead_codes` every N steps, which
-re-initialises the entries that were assigned fewer than `threshold` times since the
-previous call to random encoder outputs of the current batch (Bailando and Jukebox do
-the same).  Without it, a codebook initialised far from the encoder outputs collapses to
-a handful of used entries.
+Details: docs/ARCHITECTURE.md, "core/models/vq.py".
 """
 from __future__ import annotations
 

@@ -707,10 +707,12 @@ def test_checkpoint_header_regressions(tmp_path, header, match):
 @pytest.mark.parametrize("change,match", [
     (lambda c: c["gpt"].update(n_head=0), "divisible by gpt.n_head"),                  # ZeroDivisionError
     (lambda c: c.update(image_size=0), "positive multiple of 4"),                       # passed, then crashed
-    (lambda c: c["region"].update(num_regions=-1), "cannot be built"),                  # RuntimeError
+    (lambda c: c["region"].update(num_regions=-1), "num_regions -1 is outside"),       # RuntimeError
     (lambda c: c["gpt"].update(n_layer="4"), "cannot be built"),                        # TypeError
     (lambda c: c.update(audio=5), "unreadable config"),                                 # TypeError
-    (lambda c: c["gpt"].update(n_layer=10 ** 7, n_embd=4, n_head=1), "tensors"),       # would build for hours
+    (lambda c: c["gpt"].update(n_layer=10 ** 7, n_embd=4, n_head=1), "n_layer 10000000 is outside"),  # hours to build
+    (lambda c: c["gpt"].update(n_layer=65, n_embd=4, n_head=1), "over 64 layers"),
+    (lambda c: c["gpt"].update(n_layer=64, n_embd=32768, n_head=1), "GB or 20000 tensors"),  # 0.8 TB, sized on meta
     (lambda c: c["audio"].update(sample_rate=10 ** 9), "outside 8000..96000 Hz"),       # 4 GB per second
     (lambda c: c["vq"].update(downsample=0), "must be a multiple"),                      # ZeroDivisionError
 ])

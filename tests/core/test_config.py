@@ -53,3 +53,25 @@ def test_bad_configs(tmp_path):
     d["gpt"]["width"] = 3
     with pytest.raises(AngieInputError, match="unknown keys"):
         ModelConfig.from_dict(d)
+
+
+def test_drift_anchor_is_part_of_the_model_config():
+    """Files written before the anchor moved into the config load with the 6 s they were
+    trained with; a set anchor survives the round trip; absurd values are refused."""
+    d = tiny().to_dict()
+    del d["refine"]["anchor_s"]
+    assert ModelConfig.from_dict(d).refine.anchor_s == 6.0
+    d["refine"]["anchor_s"] = 2.5
+    assert ModelConfig.from_json(json.dumps(d)).refine.anchor_s == 2.5
+    d["refine"]["anchor_s"] = -1
+    with pytest.raises(AngieInputError, match="anchor_s"):
+        ModelConfig.from_dict(d)
+
+
+def test_native_rate_is_the_one_constant():
+    from core.framerate import NATIVE_FPS
+    assert paper().audio.fps == tiny().audio.fps == NATIVE_FPS
+    d = tiny().to_dict()
+    d["audio"]["fps"] = 30
+    with pytest.raises(AngieInputError, match="native rate"):
+        ModelConfig.from_dict(d)

@@ -227,3 +227,21 @@ def test_an_output_that_cannot_be_written_fails_before_any_work(tmp_path, speech
         run_job(speech_wav, speaker_png, str(tmp_path / "model.safetensors"), str(blocker / "out"),
                 GenerateOptions())
     assert opened == [] and sorted(os.listdir(tmp_path)) == before
+
+
+def test_another_drift_anchor_only_without_refinement(tiny_model):
+    """The refiner's residuals belong to the pattern it was trained against: another
+    anchor with refinement is refused; without refinement it changes the motion."""
+    from core.models.angie import load_model
+    from core.motion import predict_motion
+    model = load_model(tiny_model)
+    mfcc = np.zeros((24, 28, 12), np.float32)
+    onset = np.zeros((3, model.cfg.audio.onset_dim), np.float32)
+    mu0, Lp0 = torch.zeros(model.cfg.num_regions, 2), torch.ones(model.cfg.num_regions, 3) * 0.2
+    with pytest.raises(AngieInputError, match="drift anchor"):
+        predict_motion(model, mfcc, onset, mu0, Lp0, GenerateOptions(anchor_s=0.0))
+    same = predict_motion(model, mfcc, onset, mu0, Lp0, GenerateOptions(anchor_s=6.0, refine=False))
+    own = predict_motion(model, mfcc, onset, mu0, Lp0, GenerateOptions(refine=False))
+    plain = predict_motion(model, mfcc, onset, mu0, Lp0, GenerateOptions(anchor_s=0.0, refine=False))
+    assert torch.equal(same.mu, own.mu)
+    assert not torch.equal(plain.mu, own.mu)

@@ -16,6 +16,7 @@ from test_data import prepared_synth
 from core.lab import train as T
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+HOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_hooks.py")
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +55,8 @@ def _train_cmd(stage, data, cfg, out, steps, *more):
 def _stage(stage, data, cfg_path, run, steps, batch=2, lr=None, **kw):
     from core.config import load_config
     cfg = load_config(cfg_path)
-    r = T.StageRun(stage, cfg, data, str(run), steps, batch, lr or T.default_lr(stage, cfg), 0,
-                   T.Dist("cpu"), ckpt_every=1000, log_every=1e9, **kw)
+    r = T.stage_run(stage, cfg, data, str(run), steps, batch, lr, 0,
+                    T.Dist("cpu"), ckpt_every=1000, log_every=1e9, **kw)
     return r.execute()
 
 
@@ -134,8 +135,8 @@ def test_resume_after_kill_9_equals_a_straight_run(data, run_dirs):
     r = subprocess.run(_train_cmd("motion", d, cfg, straight, 6, "--ckpt-every", "3"),
                        env=_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    p = subprocess.Popen(_train_cmd("motion", d, cfg, killed, 6, "--ckpt-every", "3"),
-                         env=_env(ANGIE_TRAIN_PAUSE_AT=3), stderr=subprocess.PIPE, text=True)
+    cmd = [sys.executable, HOOKS, "--pause-at", "3", *_train_cmd("motion", d, cfg, killed, 6, "--ckpt-every", "3")[4:]]
+    p = subprocess.Popen(cmd, env=_env(), stderr=subprocess.PIPE, text=True)
     try:
         lines = []
         t0 = time.time()
@@ -170,11 +171,11 @@ def test_ddp_two_gloo_ranks_end_identical(data, run_dirs):
     d, cfg = data
     out = run_dirs / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "core", "train", "--all", "--config", cfg, "--data", d, "--out", str(out),
+           HOOKS, "--rank-dump", "--all", "--config", cfg, "--data", d, "--out", str(out),
            "--steps-motion", "2", "--steps-vq", "3", "--steps-gpt", "2", "--steps-fgd", "2",
            "--batch", "1", "--batch-vq", "4", "--vq-reset-every", "1", "--refine-frames", "8",
            "--device", "cpu", "--log-every", "0"]
-    r = subprocess.run(cmd, env=_env(ANGIE_TRAIN_RANK_DUMP=1), capture_output=True, text=True,
+    r = subprocess.run(cmd, env=_env(), capture_output=True, text=True,
                        timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "batch 1 x 2 rank(s)" in r.stderr
@@ -207,13 +208,10 @@ def test_all_assembles_a_loadable_model(data, run_dirs):
     assert rc == 0
     m = load_model(str(out / "model.safetensors"), stages_required=list(ALL_STAGES))
     assert set(m.loaded_stages) >= set(ALL_STAGES)
-    if T.fgd_available():
-        assert os.path.exists(out / "fgd.safetensors")
-        from core.models.angie import STAGES
-        if "fgd" in STAGES:                  # the motion autoencoder travels with the model
-            assert "fgd" in m.loaded_stages
-            full = load_model(str(out / "model.safetensors"), stages_required=["fgd"])
-            assert full.fgd_ae.scale.abs().sum() > 0
+    assert os.path.exists(out / "fgd.safetensors")
+    assert "fgd" in m.loaded_stages          # the motion autoencoder travels with the model
+    full = load_model(str(out / "model.safetensors"), stages_required=["fgd"])
+    assert full.fgd_ae.scale.abs().sum() > 0
     # stages already trained are skipped on a second --all
     t0 = time.time()
     assert T.main(["--all", "--config", cfg, "--data", d, "--out", str(out), "--seed", "1",
@@ -237,7 +235,7 @@ def test_refinement_target_matches_inference_pattern():
     K, n = cfg.num_regions, cfg.clip_frames
     mu = torch.cumsum(torch.randn(2, n, K, 2, generator=g) * 0.01, 1)
     Lp = 0.2 + torch.cumsum(torch.randn(2, n, K, 3, generator=g) * 0.002, 1)
-    codes_mu, codes_L, res = T.refine_target(model.vq, mu, Lp)
+    codes_mu, codes_L, res = T.refine_target(model.vq, mu, Lp, model.cfg.refine.anchor_s)
     assert codes_mu.shape == (2, n // 8) and res.shape == (2, n, K, 5)
     onset = np.zeros((n // 8, cfg.audio.onset_dim), np.float32)
     mfcc = np.zeros((n, 28, 12), np.float32)
