@@ -1,4 +1,4 @@
-"""Command line: `python -m core {infer,synth,prepare,train,eval,bench,info,env,init-model}`.
+"""Command line: `python -m core {infer,synth,prepare,train,eval,bench,info,env,init-model,verify,stamp}`.
 
 Each subcommand lives in its module as `main(argv) -> int`; this file only dispatches
 and turns errors into one line (exit 2 for bad input, 1 for an internal error, 130
@@ -24,6 +24,8 @@ COMMANDS = {
     "info": ("core.checkpoint", "show what a model file holds"),
     "env": ("core.envinfo", "which torch, which device, where it lives"),
     "init-model": ("core.models.angie", "write a randomly initialised model (for tests)"),
+    "verify": ("core.verify", "is a frame, folder or video generated? (watermark, metadata)"),
+    "stamp": ("core.provenance", "add a job's provenance metadata to a rendered video"),
 }
 
 

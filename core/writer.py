@@ -15,6 +15,11 @@
   OpenImageIO and Blender's compositor/sequencer expect of EXR;
 * each frame is written to a hidden temp name in the same folder and `os.replace`d, so
   no half-written frame is ever visible under its final name;
+* `metadata` (a record of core/provenance.py) goes into every file: PNG iTXt chunks and
+  an XMP packet, inserted after IHDR of the temp file; EXR string header attributes;
+* `watermark` (a core/watermark.py `Embedder`) marks the colour of every frame before
+  it is encoded (frames only: the overlay writer gets none); names and numbering are
+  the same with or without it;
 * OSError (disk full, no permission, read-only disk, ...) becomes a one-line
   `AngieInputError` naming the output folder and the fix.
 
@@ -91,7 +96,7 @@ class SequenceWriter:
     accepted and the number `write_next` begins with."""
 
     def __init__(self, folder, fmt: str = "png", prefix: str = "frame_", start: int = 1,
-                 digits: int = 6):
+                 digits: int = 6, metadata: dict | None = None, watermark=None):
         fmt = str(fmt).lower().lstrip(".")
         if fmt not in FORMATS:
             raise AngieInputError(f"unknown frame format '{fmt}'; choose exr or png")
@@ -102,6 +107,12 @@ class SequenceWriter:
         self.digits = int(digits)
         self.written: list[str] = []
         self._next = self.start
+        self.metadata = metadata
+        self.watermark = watermark
+        self._png_chunks = b""
+        if metadata and fmt == "png":
+            from .provenance import png_chunks
+            self._png_chunks = png_chunks(metadata)
         try:
             os.makedirs(self.folder, exist_ok=True)
         except OSError as e:
@@ -143,6 +154,8 @@ class SequenceWriter:
     def write(self, number: int, image) -> str:
         """Write frame `number` (the number in the file name); returns its path."""
         final = self.path_for(number)
+        if self.watermark is not None:
+            image = self.watermark.apply(image)
         data = self.encode(image)
         tmp = os.path.join(self.folder, f".{os.path.basename(final)}.tmp-{os.getpid()}")
         try:
@@ -182,6 +195,10 @@ class SequenceWriter:
             # OpenImageIO stamps EXR headers with the current time unless DateTime is
             # set; empty leaves it out, so the same frame gives the same bytes
             spec.attribute("DateTime", "")
+            if self.metadata:
+                from .provenance import attributes
+                for key, text in attributes(self.metadata):
+                    spec.attribute(key, text)
         spec.channelnames = ("R", "G", "B", "A")[:c]
         spec.alpha_channel = 3 if c == 4 else -1
         out = oiio.ImageOutput.create(self.fmt)
@@ -201,6 +218,10 @@ class SequenceWriter:
                 except OSError:
                     pass
             raise OSError(code, " ".join(err.split()) or os.strerror(code))
+        if self._png_chunks:
+            # OpenImageIO writes string attributes to PNG as Latin-1 tEXt and no XMP
+            from .provenance import insert_png_chunks
+            insert_png_chunks(path, self._png_chunks)
 
 
 def _silent_remove(path: str) -> None:
