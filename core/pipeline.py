@@ -72,6 +72,7 @@ class GenerateOptions:
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
     max_seconds: float = 20 * 60.0
     precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
+    watermark: bool = True              # invisible mark in the frames' pixels (metadata is always written)
 
 
 def parse_fps(text: str) -> float:
@@ -532,13 +533,15 @@ class FrameFiles:
     folder/regions.json, written batch by batch in frame order."""
 
     def __init__(self, folder, opts: GenerateOptions, n_frames: int, width: int, height: int,
-                 num_regions: int):
+                 num_regions: int, provenance: dict | None = None):
         from .overlay import draw_regions
+        from .provenance import writer_options
         from .writer import SequenceWriter
         self._draw = draw_regions
         self.opts = opts
-        self.frames_w = SequenceWriter(os.path.join(folder, "frames"), opts.fmt)
-        self.overlay_w = SequenceWriter(os.path.join(folder, "overlay"), opts.fmt) if opts.overlay else None
+        fkw, okw = writer_options(provenance, getattr(opts, "watermark", True), folder)
+        self.frames_w = SequenceWriter(os.path.join(folder, "frames"), opts.fmt, **fkw)
+        self.overlay_w = SequenceWriter(os.path.join(folder, "overlay"), opts.fmt, **okw) if opts.overlay else None
         self.regions = RegionsFile(os.path.join(folder, "regions.json"), opts.fps, n_frames, width,
                                    height, num_regions)
         self.written = 0
@@ -616,7 +619,7 @@ class FrameWriter:
 
 def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all: torch.Tensor,
                   opts: GenerateOptions, progress=None, cancel: threading.Event | None = None,
-                  on_frames=None) -> dict:
+                  on_frames=None, provenance: dict | None = None) -> dict:
     """Render the frames of mu_all (N, K, 2), Lp_all (N, K, 3) in batches and write
     folder/frames, folder/overlay (opts.overlay) and folder/regions.json.
 
@@ -631,7 +634,7 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     H, W = renderer.source.shape[-2:]
     K = int(mu_all.shape[1])
     batch = max(1, int(opts.batch_size or default_batch(renderer.device, W)))
-    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K), max_batches=max(2, -(-8 // batch)))
+    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K, provenance), max_batches=max(2, -(-8 // batch)))
     t0 = time.monotonic()
 
     def hand_off(start, imgs, mu_b, Lp_b):
@@ -768,7 +771,9 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         del motion
         release_memory()
 
-        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel)
+        from .provenance import record_for
+        record = record_for(audio_path, image_path, model_path, opts, n_out)   # inputs are valid here
+        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, provenance=record)
         job.commit()
     S = cfg.image_size
     return {"out": os.path.abspath(out_dir), "frames": n_out, "fps": opts.fps,
@@ -821,6 +826,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay-colors", default=None, help="'r,g,b,a;...' one per region, values 0..1")
     p.add_argument("--max-seconds", type=float, default=20 * 60.0,
                    help="refuse longer audio (default 1200 s)")
+    p.add_argument("--no-watermark", dest="watermark", action="store_false",
+                   help="leave the invisible watermark out of the frames (the provenance metadata stays)")
     p.add_argument("--progress", choices=("text", "json"), default="text")
     return p
 
@@ -833,7 +840,7 @@ def main(argv: list[str]) -> int:
                            overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            overlay_colors=_parse_colors(a.overlay_colors), max_seconds=a.max_seconds,
-                           precision=a.precision)
+                           precision=a.precision, watermark=a.watermark)
     if a.batch_size is not None and a.batch_size < 1:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
     setup_worker(a.threads)
