@@ -130,7 +130,10 @@ def _cli(out, audio, image, model):
     argv = [sys.executable, "-m", "core", "infer", "--audio", audio, "--image", image, "--model", model,
             "--out", out, "--frames", "10", "--format", "exr", "--sampling", "sample", "--seed", "7",
             "--temperature", "1.5", "--device", "cpu", "--progress", "json"]
-    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the provenance metadata carries the job's time: SOURCE_DATE_EPOCH fixes it, as for
+    # reproducible builds
+    env = dict(os.environ, SOURCE_DATE_EPOCH="1700000000")
+    return subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
 def test_two_processes_give_byte_identical_files(tmp_path, speech_wav, speaker_png, tiny_model):
