@@ -217,6 +217,8 @@ def worker_options(settings, model_path: str) -> list[str]:
                      ";".join(",".join(f"{min(max(v, 0.0), 1.0):.4g}" for v in c) for c in cols)]
     else:
         opts.append("--no-overlay")
+    if not settings.watermark:
+        opts.append("--no-watermark")
     return opts
 
 

@@ -70,6 +70,8 @@ class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
             layout.label(text=why, icon="ERROR")
         if state.job.last_message:
             layout.label(text=state.job.last_message, icon="INFO")
+        if not settings.watermark:
+            layout.label(text="Watermark off (Output): frames carry metadata only", icon="ERROR")
         row = layout.row(align=True)
         sub = row.row(align=True)
         sub.enabled = bool(generated_strips(scene))
@@ -117,6 +119,10 @@ class SEQUENCER_PT_angie_output(_Base, bpy.types.Panel):
         layout.prop(s, "output_format")
         layout.prop(s, "output_dir")
         layout.prop(s, "use_strip_subfolder")
+        layout.prop(s, "watermark")
+        if not s.watermark:
+            layout.label(text="Watermark off: frames not marked as generated (metadata only)",
+                         icon="ERROR")
         strip = checks.find_sound_strip(scene)
         if strip is not None:
             abs_dir, shown, why = checks.resolve_output(scene, s, strip.name)

@@ -110,6 +110,11 @@ class ANGIE_PG_settings(bpy.types.PropertyGroup):
                                        default=(1.0, 0.8, 0.1, 1.0))
     overlay_opacity: FloatProperty(name="Opacity", default=1.0, min=0.0, max=1.0,
                                    subtype="FACTOR")
+    watermark: BoolProperty(
+        name="Watermark",
+        description="Mark the generated frames as generated with an invisible watermark in their "
+                    "pixels (the provenance metadata is written either way)",
+        default=True)
 
 
 CLASSES = (ANGIE_PG_settings,)

@@ -128,3 +128,21 @@ def test_probe_catches_mistakes():
         Probe([]).no_such_layout_call()
     with pytest.raises(AssertionError):
         Probe([]).prop(bpy.context.scene, "no_such_property")
+
+
+def test_watermark_is_on_by_default_and_the_panel_warns_when_off(fresh, media, tmp_path):
+    """Issue 18: the Watermark checkbox (default on) becomes --no-watermark for the worker
+    when off, and the panel says so in the main panel and in Output."""
+    scene = bpy.context.scene
+    assert scene.angie.watermark is True
+    checks = addon_module("addon.checks")
+    assert "--no-watermark" not in checks.worker_options(scene.angie, "")
+    log = []
+    _draw_all(log)
+    assert not [t for t in _texts(log) if "Watermark off" in t]
+    assert [a[1] for name, a, kw, e in log if name == "prop" and a[1] == "watermark"] == ["watermark"]
+    scene.angie.watermark = False
+    assert checks.worker_options(scene.angie, "")[-1] == "--no-watermark"
+    log = []
+    _draw_all(log)
+    assert len([t for t in _texts(log) if "Watermark off" in t]) == 2
