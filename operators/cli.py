@@ -2,13 +2,14 @@
 
     blender -c angie generate --audio speech.wav --image speaker.png --out /tmp/job \\
         [--model M.safetensors] [--fps 25] [--format png|exr] [--save job.blend] \\
-        [--render preview.mp4] [--worker-python /path/to/python]
+        [--render preview.mp4] [--no-watermark] [--worker-python /path/to/python]
     blender -c angie generate --blend edit.blend --strip "Dialogue" --save edit.blend
     blender -c angie env [--worker-python PY]
 
 ``generate`` makes a new scene (or opens ``--blend``), adds the audio as a sound strip,
 runs the Generate operator synchronously, and optionally saves the .blend (paths made
-relative to it) and renders the sequencer to a movie (H.264 + AAC).  Exit status 0 on
+relative to it) and renders the sequencer to a movie (H.264 + AAC), to which the worker
+Python then adds the job's provenance metadata (``python -m core stamp``: a remux).  Exit status 0 on
 success, 2 with one line on stderr for bad input or a failed job, 1 for an internal
 error.
 """
@@ -68,6 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-overlay", action="store_true")
     g.add_argument("--overlay-width", type=float, default=2.0)
     g.add_argument("--overlay-labels", action="store_true")
+    g.add_argument("--no-watermark", action="store_true",
+                   help="no invisible watermark in the frames (the provenance metadata stays)")
     g.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None,
                    help="python of an environment with the dependencies "
                    "(default: $ANGIE_WORKER_PYTHON, else the add-on preferences)")
@@ -163,6 +166,21 @@ def render_movie(scene, path: str) -> str:
     raise CliError(f"the render wrote no movie at '{path}'")
 
 
+def stamp_movie(path: str, job_dir: str) -> None:
+    """Add the job's provenance record to the rendered movie's container metadata; the
+    worker Python does it (PyAV), as Blender's own Python has no av."""
+    import subprocess
+    python, why = env.worker_python()
+    if why:
+        raise CliError(why)
+    proc = subprocess.run([python, "-s", "-m", "core", "stamp", path, "--job", job_dir],
+                          cwd=env.ADDON_DIR, env=env.worker_environ(), capture_output=True, text=True)
+    if proc.returncode != 0:
+        lines = [ln for ln in proc.stderr.splitlines() if ln.strip()] or ["stamp failed"]
+        raise CliError(f"the preview was rendered but its provenance metadata was not added: "
+                       f"{lines[-1].removeprefix('angie: error: ')}")
+
+
 def cmd_generate(a) -> int:
     if not a.audio and not a.blend:
         raise CliError("generate: give --audio (a new scene) or --blend (an existing one)")
@@ -215,6 +233,7 @@ def cmd_generate(a) -> int:
     s.overlay = not a.no_overlay
     s.overlay_width = a.overlay_width
     s.overlay_labels = a.overlay_labels
+    s.watermark = not a.no_watermark
     _set_worker_python(a.worker_python)
 
     _run_operator(sound_name)
@@ -237,6 +256,7 @@ def cmd_generate(a) -> int:
         save_blend(_abs(a.save))
     if a.render:
         render_movie(scene, _abs(a.render))
+        stamp_movie(_abs(a.render), out_dir)
     n = len(gen[-1].elements) if gen else 0
     parts = [f"angie: {n} frames in {out_dir}"]
     if a.save:
