@@ -11,6 +11,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "2")
 # idle OpenMP threads sleep instead of spinning (as the worker does, see core/cli.py): on a
 # machine busy with other work, spinning threads make torch several times slower
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# the provenance metadata of every frame carries the job's time; a fixed one keeps the
+# tests that compare the bytes of two runs meaningful (core/provenance.py reads it)
+os.environ.setdefault("SOURCE_DATE_EPOCH", "1700000000")
 
 
 def write_wav(path, signal, sr=16000):

@@ -217,6 +217,14 @@ def test_verify_says_when_metadata_and_watermark_disagree(tmp_path):
     assert not r["found"] and r["metadata"]["watermark"] == "off" and not r["warnings"]
 
 
+def test_created_is_the_time_unless_source_date_epoch(monkeypatch):
+    assert record()["created"] == "2023-11-14T22:13:20Z"          # conftest's SOURCE_DATE_EPOCH
+    monkeypatch.delenv("SOURCE_DATE_EPOCH")
+    import time
+    assert record()["created"] == time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) or \
+        record()["created"][:16] == time.strftime("%Y-%m-%dT%H:%M", time.gmtime())
+
+
 def test_job_hash_ignores_time_and_follows_inputs():
     a, b = record(), record()
     assert a["job_hash"] == b["job_hash"]
