@@ -10,7 +10,9 @@ No torch here.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import sys
 
 import numpy as np
 
@@ -25,8 +27,32 @@ def _one(msg: str) -> str:
     return " ".join(str(msg).split())[:200]
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """libpng prints its own 'libpng error: ...' line on the C stderr before OpenImageIO
+    reports the error; verify's error must be one line, so fd 2 is muted meanwhile."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def read_frame(path: str) -> np.ndarray:
     """Float32 (H, W, C) display-referred values in [0, 1] (linear EXR data encoded to sRGB)."""
+    with _quiet_stderr():
+        return _read_frame(path)
+
+
+def _read_frame(path: str) -> np.ndarray:
     import OpenImageIO as oiio
 
     from .images import linear_to_srgb

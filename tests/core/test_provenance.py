@@ -287,3 +287,14 @@ def test_read_metadata_of_a_bad_video(tmp_path):
     bad.write_bytes(os.urandom(300))
     with pytest.raises(AngieInputError, match="not a readable video"):
         provenance.read_metadata(bad)
+
+
+def test_verify_process_corrupt_png_is_one_stderr_line(tmp_path):
+    """libpng's own 'libpng error' line must not reach the terminal (a real process: the
+    C library writes to fd 2, which capsys does not see)."""
+    bad = tmp_path / "corrupt.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n" + b"GARBAGE" * 5)
+    v = subprocess.run([sys.executable, "-m", "core", "verify", str(bad)], cwd=ROOT, capture_output=True, text=True)
+    assert v.returncode == 2 and v.stdout == ""
+    lines = v.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("angie: error: ") and str(bad) in lines[0], v.stderr
