@@ -123,7 +123,9 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         del motion
         release_memory()
 
-        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel)
+        from .provenance import record_for
+        record = record_for(audio_path, image_path, model_path, opts, n_out)   # inputs are valid here
+        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, provenance=record)
         job.commit()
     S = cfg.image_size
     return {"out": os.path.abspath(out_dir), "frames": n_out, "fps": opts.fps,
@@ -177,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay-colors", default=None, help="'r,g,b,a;...' one per region, values 0..1")
     p.add_argument("--max-seconds", type=float, default=20 * 60.0,
                    help="refuse longer audio (default 1200 s)")
+    p.add_argument("--no-watermark", dest="watermark", action="store_false",
+                   help="leave the invisible watermark out of the frames (the provenance metadata stays)")
     p.add_argument("--progress", choices=("text", "json"), default="text")
     return p
 
@@ -189,7 +193,7 @@ def main(argv: list[str]) -> int:
                            overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            overlay_colors=_parse_colors(a.overlay_colors), max_seconds=a.max_seconds,
-                           precision=a.precision)
+                           precision=a.precision, watermark=a.watermark)
     if a.batch_size is not None and a.batch_size < 1:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
     setup_worker(a.threads)

@@ -22,5 +22,6 @@ class GenerateOptions:
     overlay_labels: bool = False
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
     max_seconds: float = 20 * 60.0
+    watermark: bool = True              # invisible mark in the frames' pixels (metadata is always written)
     precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
 

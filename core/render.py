@@ -214,7 +214,7 @@ def default_batch(device: torch.device, image_size: int | None = None) -> int:
 
 def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all: torch.Tensor,
                   opts: GenerateOptions, progress=None, cancel: threading.Event | None = None,
-                  on_frames=None) -> dict:
+                  on_frames=None, provenance: dict | None = None) -> dict:
     """Render the frames of mu_all (N, K, 2), Lp_all (N, K, 3) in batches and write
     folder/frames, folder/overlay (opts.overlay) and folder/regions.json.
 
@@ -229,7 +229,7 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     H, W = renderer.source.shape[-2:]
     K = int(mu_all.shape[1])
     batch = max(1, int(opts.batch_size or default_batch(renderer.device, W)))
-    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K), max_batches=max(2, -(-8 // batch)))
+    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K, provenance), max_batches=max(2, -(-8 // batch)))
     t0 = time.monotonic()
 
     def hand_off(start, imgs, mu_b, Lp_b):
