@@ -249,6 +249,12 @@ def cmd_generate(a) -> int:
             scene.render.resolution_x = w + (w % 2)      # H.264 needs even sizes
             scene.render.resolution_y = h + (h % 2)
             scene.render.resolution_percentage = 100
+            # the strips were fitted to the new scene's default size (1920 x 1080): refit
+            # them to the frames' own size, or the preview shows a 17x close-up
+            for s in compat.all_strips(scene.sequence_editor):
+                if s.get("angie_role") in ("frames", "overlay") and s.get("angie_dir") == gen[-1].get("angie_dir"):
+                    s.transform.scale_x = s.transform.scale_y = min(scene.render.resolution_x / w,
+                                                                    scene.render.resolution_y / h)
         scene.view_settings.view_transform = "Standard"   # show the frames as they are
         if gen:
             scene.frame_start = int(gen[-1].frame_final_start)

@@ -240,6 +240,19 @@ def test_make_generate_end_to_end_25fps_with_render(fresh, media, tiny_model, tm
     assert f.frame_final_duration == o.frame_final_duration == sound.frame_final_duration == n
     assert f.frame_start == sound.frame_start and (f.channel, o.channel) == (2, 3)
     assert f.directory.startswith("//")
+    assert (f.transform.scale_x, o.transform.scale_x) == (1.0, 1.0)     # fitted to the 64 x 64 render
+    # the preview shows the frames under their overlay (it showed a 17x close-up once)
+    check = ("import av, numpy as np, OpenImageIO as oiio, sys\n"
+             "v = next(av.open(sys.argv[1]).decode(video=0)).to_ndarray(format='rgb24').astype(float)\n"
+             "f = oiio.ImageBuf(sys.argv[2]).get_pixels(oiio.FLOAT)[..., :3]\n"
+             "o = oiio.ImageBuf(sys.argv[3]).get_pixels(oiio.FLOAT)\n"
+             "c = (f * (1 - o[..., 3:]) + o[..., :3] * o[..., 3:]) * 255\n"
+             "print(np.abs(v[:c.shape[0], :c.shape[1]] - c).mean())\n")
+    d = subprocess.run([WORKER_PYTHON, "-s", "-c", check, str(out / "preview.mp4"),
+                        str(out / "frames/frame_000001.png"), str(out / "overlay/frame_000001.png")],
+                       capture_output=True, text=True)
+    # H.264 4:2:0 at 64 px: about 16; the close-up was about 90
+    assert d.returncode == 0 and float(d.stdout) < 30, d.stdout + d.stderr
     assert os.path.isfile(bpy.path.abspath(os.path.join(f.directory, f.elements[-1].filename)))
     # a failure is one line and a non-zero exit
     bad = subprocess.run([sys.executable, os.path.join(ROOT, "tools", "generate.py"),
