@@ -74,38 +74,37 @@ def _check_head(path: str, data) -> dict:
     return data
 
 
-def read_header(path) -> dict:
-    """The header fields of a regions file (fps, n_frames, width, height, num_regions)
-    without parsing its frames."""
+def _load(path, parse) -> dict:
+    """parse(text file) -> dict, with every way of failing as one line."""
     path = os.fspath(path)
     try:
         with open(path, encoding="utf-8") as f:
-            head = f.read(_HEAD_BYTES)
+            data = parse(f)
     except OSError as e:
         raise _bad(path, f"cannot be read ({e.strerror or e})") from None
     except UnicodeDecodeError:
         raise _bad(path, "is not text") from None
-    i = head.find('"frames"')
-    try:
-        data = json.loads(head[:i].rstrip().rstrip(",") + "}") if i > 0 else json.loads(head)
     except ValueError:
-        raise _bad(path, "has a damaged header") from None
+        raise _bad(path, "is not complete JSON") from None
     return _check_head(path, data)
+
+
+def _parse_head(f):
+    head = f.read(_HEAD_BYTES)
+    i = head.find('"frames"')
+    return json.loads(head[:i].rstrip().rstrip(",") + "}") if i > 0 else json.loads(head)
+
+
+def read_header(path) -> dict:
+    """The header fields of a regions file (fps, n_frames, width, height, num_regions)
+    without parsing its frames."""
+    return _load(path, _parse_head)
 
 
 def read_regions(path) -> dict:
     """The whole regions file: the header fields and `frames`, a list of
     {"mu": [[x, y]] * K, "cov": [[[cxx, cxy], [cxy, cyy]]] * K} in pixels."""
-    path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as f:
-            data = json.load(f)
-    except OSError as e:
-        raise _bad(path, f"cannot be read ({e.strerror or e})") from None
-    except (ValueError, UnicodeDecodeError):
-        raise _bad(path, "is not complete JSON") from None
-    data = _check_head(path, data)
-    frames = data.get("frames")
-    if not isinstance(frames, list):
-        raise _bad(path, "has no frames")
+    data = _load(path, json.load)
+    if not isinstance(data.get("frames"), list):
+        raise _bad(os.fspath(path), "has no frames")
     return data

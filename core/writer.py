@@ -1,39 +1,6 @@
 """The one writer of image sequences, and the atomic job folder.
 
-`SequenceWriter(folder, fmt)` writes numbered frames: `write(1, img)` -> `frame_000001.png|exr`:
-
-* input: float32 numpy (H, W, 3) RGB or (H, W, 4) RGBA, display-referred sRGB-encoded
-  values in [0, 1] (the network's convention), alpha straight (not premultiplied);
-* PNG: 8-bit sRGB, round(clip(x, 0, 1) * 255); RGBA keeps straight alpha (PNG's rule);
-  zlib level PNG_LEVEL = 1 and libpng's "up" row filter only (PNG_FILTER): a 256 x 256
-  frame takes 3.4 ms and 60 KB, against 18.3 ms and 48 KB with libpng's defaults (level
-  6, adaptive filtering) and 6.3 ms and 59 KB at level 1 with adaptive filtering; the
-  writer shares the CPU with the networks;
-* EXR: half float, scene-linear (colour channels decoded with the exact sRGB transfer
-  function; alpha is coverage and is never transfer-coded), ZIP compression, channels
-  R, G, B(, A).  RGBA is written PREMULTIPLIED (colour * alpha), as the OpenEXR spec,
-  OpenImageIO and Blender's compositor/sequencer expect of EXR;
-* each frame is written to a hidden temp name in the same folder and `os.replace`d, so
-  no half-written frame is ever visible under its final name;
-* `metadata` (a record of core/provenance.py) goes into every file: PNG iTXt chunks and
-  an XMP packet, inserted after IHDR of the temp file; EXR string header attributes;
-* `watermark` (a core/watermark.py `Embedder`) marks the colour of every frame before
-  it is encoded (frames only: the overlay writer gets none); names and numbering are
-  the same with or without it;
-* OSError (disk full, no permission, read-only disk, ...) becomes a one-line
-  `AngieInputError` naming the output folder and the fix.
-
-`OutputDir(final)` is the job folder: work goes into a sibling
-`<final>.partial-<pid>-<rand>` that `commit()` swaps in (rename final -> `.old-...`,
-rename partial -> final, delete old: on POSIX the window without a final folder is
-two renames); leaving the `with` block without `commit()` (an error, a cancel) deletes
-the partial folder and leaves a previous final folder untouched.  An existing final
-folder is replaced only if it is empty or was written by OutputDir (it carries the
-marker file `.angie-output`), so picking e.g. a home folder as output can never
-delete it.  `cleanup_stale(final)` removes `.partial-*` / `.old-*` siblings left by
-killed runs whose process is gone.
-
-No torch here.
+Details: docs/ARCHITECTURE.md, "core/writer.py".
 """
 from __future__ import annotations
 
@@ -147,53 +114,68 @@ class SequenceWriter:
     def _write_file(self, path: str, array: np.ndarray) -> None:
         """Write one encoded frame to `path` with OpenImageIO.  Raises OSError on any
         failure (tests replace this method to simulate a full disk)."""
-        import OpenImageIO as oiio
-        # Python creates the file first: permission / read-only / no-inode errors arrive
-        # as real OSErrors with errno; OpenImageIO then writes into it.
-        with open(path, "wb"):
-            pass
-        h, w, c = array.shape
-        if self.fmt == "png":
-            spec = oiio.ImageSpec(w, h, c, "uint8")
-            spec.attribute("oiio:ColorSpace", "sRGB")
-            spec.attribute("png:compressionLevel", PNG_LEVEL)
-            spec.attribute("png:filter", PNG_FILTER)
-            if c == 4:
-                spec.attribute("oiio:UnassociatedAlpha", 1)   # data is straight: keep it
-        else:
-            spec = oiio.ImageSpec(w, h, c, "half")
-            spec.attribute("compression", "zip")
-            spec.attribute("oiio:ColorSpace", "lin_rec709")
-            # OpenImageIO stamps EXR headers with the current time unless DateTime is
-            # set; empty leaves it out, so the same frame gives the same bytes
-            spec.attribute("DateTime", "")
-            if self.metadata:
-                from .provenance import attributes
-                for key, text in attributes(self.metadata):
-                    spec.attribute(key, text)
-        spec.channelnames = ("R", "G", "B", "A")[:c]
-        spec.alpha_channel = 3 if c == 4 else -1
-        out = oiio.ImageOutput.create(self.fmt)
-        if out is None:
-            raise OSError(errno.EIO, f"OpenImageIO has no {self.fmt} writer: {oiio.geterror()}")
-        ok = out.open(path, spec)
-        if ok:
-            ok = out.write_image(array)
-            ok = out.close() and ok
-        if not ok:
-            err = out.geterror() or oiio.geterror() or "write failed"
-            code = errno_from_text(err)
-            if code == errno.EIO:
-                try:
-                    if shutil.disk_usage(self.folder).free < array.nbytes + (1 << 20):
-                        code = errno.ENOSPC
-                except OSError:
-                    pass
-            raise OSError(code, " ".join(err.split()) or os.strerror(code))
+        attrs = ()
+        if self.fmt == "exr" and self.metadata:
+            from .provenance import attributes
+            attrs = attributes(self.metadata)
+        write_encoded(path, array, self.fmt, attrs)
         if self._png_chunks:
             # OpenImageIO writes string attributes to PNG as Latin-1 tEXt and no XMP
             from .provenance import insert_png_chunks
             insert_png_chunks(path, self._png_chunks)
+
+
+def write_encoded(path: str, array: np.ndarray, fmt: str, attributes=()) -> None:
+    """One encoded image (uint8 for PNG, float for EXR half) to `path` with OpenImageIO,
+    with the sequence writer's settings.  Raises OSError on any failure."""
+    import OpenImageIO as oiio
+    # Python creates the file first: permission / read-only / no-inode errors arrive
+    # as real OSErrors with errno; OpenImageIO then writes into it.
+    with open(path, "wb"):
+        pass
+    h, w, c = array.shape
+    if fmt == "png":
+        spec = oiio.ImageSpec(w, h, c, "uint8")
+        spec.attribute("oiio:ColorSpace", "sRGB")
+        spec.attribute("png:compressionLevel", PNG_LEVEL)
+        spec.attribute("png:filter", PNG_FILTER)
+        if c == 4:
+            spec.attribute("oiio:UnassociatedAlpha", 1)   # data is straight: keep it
+    else:
+        spec = oiio.ImageSpec(w, h, c, "half")
+        spec.attribute("compression", "zip")
+        spec.attribute("oiio:ColorSpace", "lin_rec709")
+        # OpenImageIO stamps EXR headers with the current time unless DateTime is
+        # set; empty leaves it out, so the same frame gives the same bytes
+        spec.attribute("DateTime", "")
+    for key, text in attributes:
+        spec.attribute(key, text)
+    spec.channelnames = ("R", "G", "B", "A")[:c]
+    spec.alpha_channel = 3 if c == 4 else -1
+    out = oiio.ImageOutput.create(fmt)
+    if out is None:
+        raise OSError(errno.EIO, f"OpenImageIO has no {fmt} writer: {oiio.geterror()}")
+    ok = out.open(path, spec)
+    if ok:
+        ok = out.write_image(array)
+        ok = out.close() and ok
+    if not ok:
+        err = out.geterror() or oiio.geterror() or "write failed"
+        code = errno_from_text(err)
+        if code == errno.EIO:
+            try:
+                if shutil.disk_usage(os.path.dirname(os.path.abspath(path))).free < array.nbytes + (1 << 20):
+                    code = errno.ENOSPC
+            except OSError:
+                pass
+        raise OSError(code, " ".join(err.split()) or os.strerror(code))
+
+
+def write_png(path, img: np.ndarray) -> str:
+    """A single 8-bit RGB(A) picture (uint8 (H, W, 3|4)) as PNG, e.g. a still or a contact
+    sheet; frames of a job go through SequenceWriter."""
+    write_encoded(os.fspath(path), np.ascontiguousarray(img, np.uint8), "png")
+    return os.fspath(path)
 
 
 def _silent_remove(path: str) -> None:

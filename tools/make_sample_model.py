@@ -72,6 +72,44 @@ def drop_stale_run(work: str, runs: str, settings: dict) -> bool:
     return stale
 
 
+def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float) -> dict:
+    """Copy the trained model into SHIP_DIR/models and cut the demo speech and picture
+    from the first held-out clip; -> what was shipped."""
+    import numpy as np
+    import soundfile as sf
+    ship = os.path.abspath(ship_dir)
+    models = os.path.join(ship, "models")
+    os.makedirs(models, exist_ok=True)
+    dst = os.path.join(models, "angie-tiny.safetensors")
+    shutil.copyfile(os.path.join(runs, "model.safetensors"), dst + ".tmp")
+    os.replace(dst + ".tmp", dst)
+    mb = os.path.getsize(dst) / 1e6
+    if mb > MAX_MB:
+        raise SystemExit(f"make_sample_model: {dst} is {mb:.1f} MB, over {MAX_MB} MB")
+    from core.audio import load_audio
+    from core.checkpoint import peek, read_header, stages_of
+    stages = stages_of(read_header(dst)[0])
+    if "fgd" not in stages:
+        raise SystemExit(f"make_sample_model: {dst} has no fgd stage (stages {stages})")
+    with open(os.path.join(data, "index.json")) as f:
+        idx = json.load(f)
+    test = [v for v in idx["videos"] if v["split"] == "test"]
+    v = test[0]
+    vdir = os.path.join(data, "videos", v["id"])
+    sr = peek(dst)[0].audio.sample_rate
+    wave = load_audio(os.path.join(vdir, "audio.wav"), sr)
+    wave = wave[:int(demo_seconds * sr)]
+    sf.write(os.path.join(ship, "speech.wav"), wave, sr, subtype="PCM_16")
+    frame = np.load(os.path.join(vdir, "frames.npy"), mmap_mode="r")[0]
+    from core.writer import write_png
+    path = write_png(os.path.join(ship, "speaker.png"), frame)
+    info = {"model": os.path.relpath(dst, ROOT), "model_mb": round(mb, 2), "stages": stages,
+            "speech": os.path.join(ship, "speech.wav"), "speaker": path,
+            "held_out_clip": v["id"], "speech_seconds": round(len(wave) / sr, 2)}
+    print(f"make_sample_model: shipped {json.dumps(info)}", file=sys.stderr, flush=True)
+    return info
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--work", default=os.path.join(ROOT, "out", "sample-model"))
@@ -139,45 +177,8 @@ def main(argv=None) -> int:
         train += [f"--steps-{s}", str(getattr(a, f"steps_{s}")), f"--batch-{s}", str(BATCH[s])]
     step("train", lambda: run(train, env))
 
-    # --- ship it -----------------------------------------------------------------------
     def ship():
-        import numpy as np
-        import soundfile as sf
-        ship = os.path.abspath(a.ship_dir)
-        models = os.path.join(ship, "models")
-        os.makedirs(models, exist_ok=True)
-        dst = os.path.join(models, "angie-tiny.safetensors")
-        shutil.copyfile(os.path.join(runs, "model.safetensors"), dst + ".tmp")
-        os.replace(dst + ".tmp", dst)
-        mb = os.path.getsize(dst) / 1e6
-        if mb > MAX_MB:
-            raise SystemExit(f"make_sample_model: {dst} is {mb:.1f} MB, over {MAX_MB} MB")
-        from core.audio import load_audio
-        from core.checkpoint import peek, read_header, stages_of
-        stages = stages_of(read_header(dst)[0])
-        if "fgd" not in stages:
-            raise SystemExit(f"make_sample_model: {dst} has no fgd stage (stages {stages})")
-        with open(os.path.join(data, "index.json")) as f:
-            idx = json.load(f)
-        test = [v for v in idx["videos"] if v["split"] == "test"]
-        v = test[0]
-        vdir = os.path.join(data, "videos", v["id"])
-        sr = peek(dst)[0].audio.sample_rate
-        wave = load_audio(os.path.join(vdir, "audio.wav"), sr)
-        wave = wave[:int(a.demo_seconds * sr)]
-        sf.write(os.path.join(ship, "speech.wav"), wave, sr, subtype="PCM_16")
-        frame = np.load(os.path.join(vdir, "frames.npy"), mmap_mode="r")[0]
-        import OpenImageIO as oiio
-        path = os.path.join(ship, "speaker.png")
-        out = oiio.ImageOutput.create(path)
-        out.open(path, oiio.ImageSpec(frame.shape[1], frame.shape[0], 3, oiio.UINT8))
-        out.write_image(np.ascontiguousarray(frame))
-        out.close()
-        info = {"model": os.path.relpath(dst, ROOT), "model_mb": round(mb, 2), "stages": stages,
-                "speech": os.path.join(ship, "speech.wav"), "speaker": path,
-                "held_out_clip": v["id"], "speech_seconds": round(len(wave) / sr, 2)}
-        print(f"make_sample_model: shipped {json.dumps(info)}", file=sys.stderr, flush=True)
-        times["ship_info"] = info
+        times["ship_info"] = ship_sample(a.ship_dir, runs, data, a.demo_seconds)
     step("ship", ship)
     times["total"] = round(time.monotonic() - t_all, 1)
     times["settings"] = {"minutes_per_speaker": a.minutes, **settings, "threads": a.threads}

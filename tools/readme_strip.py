@@ -11,6 +11,9 @@ import sys
 import numpy as np
 import OpenImageIO as oiio
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from core.writer import write_png  # noqa: E402
+
 
 def read(path):
     buf = oiio.ImageBuf(path)
@@ -35,10 +38,7 @@ def main(argv=None):
     ref = read(a.reference)[..., :3]
     img = np.concatenate([np.concatenate([ref] + frames, 1), np.concatenate([ref] + comp, 1)], 0)
     img = np.repeat(np.repeat(img, a.scale, 0), a.scale, 1)
-    out = oiio.ImageOutput.create(a.out)
-    out.open(a.out, oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.UINT8))
-    out.write_image(np.ascontiguousarray((np.clip(img, 0, 1) * 255).astype(np.uint8)))
-    out.close()
+    write_png(a.out, (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8))
     print(f"wrote {a.out}: frames {', '.join(picks)}")
     return 0
 

@@ -248,6 +248,86 @@ def _motion_of(ds, model, device, what: str) -> dict:
 
 # ------------------------------------------------------------------ main evaluation
 
+def _progress_log(what: str):
+    last = [time.monotonic()]
+
+    def prog(step, steps, loss):
+        now = time.monotonic()
+        if now - last[0] > 10 or step == steps:
+            last[0] = now
+            _log(f"{what}: step {step}/{steps} loss {loss:.4g}")
+    return prog
+
+
+def _fgd_autoencoder(model, model_path, cfg, motion, train_ds, all_ds, train_new: bool, path, steps: int,
+                     seed: int, dev):
+    """The FGD motion autoencoder and where it came from: a given file, the model file,
+    or trained here (on DATA's train split, or all of DATA with train_new)."""
+    from ..models.motion_ae import load_from_file
+    ae, src = None, None
+    if not train_new:
+        if path:
+            ae = load_from_file(path, cfg)
+            if ae is None:
+                raise AngieInputError(f"'{path}' holds no motion autoencoder for config "
+                                      f"'{cfg.name}'; train one (python -m core train --stage fgd)")
+            src = f"file {path}"
+        elif "fgd" in getattr(model, "loaded_stages", ()):
+            ae = getattr(model, "fgd_ae", None)
+            ae = ae if ae is not None else load_from_file(model_path, cfg)
+            src = "model file" if ae is not None else None
+    if ae is None:
+        src_ds = all_ds if train_new else train_ds
+        motions = [motion[v["id"]] for v in src_ds.videos]
+        what = "all of DATA" if src_ds.split == "all" else "DATA's train split"
+        _log(f"training the FGD motion autoencoder on {what} ({len(src_ds.videos)} videos), "
+             f"{steps} steps")
+        ae = Mx.train_motion_ae(motions, cfg, steps=steps, seed=seed, progress=_progress_log("fgd ae"),
+                                device=dev)
+        src = f"trained on {what} ({len(src_ds.videos)} videos, {steps} steps, seed {seed})"
+    ae = ae.cpu().eval()
+    _log(f"FGD autoencoder: {src}")
+    return ae, src
+
+
+def _noquant_rows(train_ds, motion, gt, mfcc, onset, T: int, K: int, steps: int, seed: int) -> list:
+    """The w/o-quantization row: a continuous regressor trained here, from each clip's GT first frame."""
+    tr_feats, tr_mot = [], []
+    for vi, v in enumerate(train_ds.videos):
+        _, mf, on = train_ds.arrays(vi)
+        tr_feats.append(regressor_inputs(np.asarray(mf), np.asarray(on)))
+        tr_mot.append(motion[v["id"]])
+    _log(f"training the w/o-quantization regressor on {len(train_ds.videos)} {train_ds.split} "
+         f"videos, {steps} steps")
+    reg = train_regressor(tr_feats, tr_mot, T, K, steps, seed, _progress_log("w/o quantization"))
+    out = []
+    for i in range(len(mfcc)):
+        g = torch.from_numpy(gt[i, 0])
+        out.append(reg.predict(regressor_inputs(mfcc[i], onset[i]), g[:, :2], g[:, 2:]))
+    return out
+
+
+def _row_metrics(ae, real_f, all_rows: dict, beats, seed: int) -> dict:
+    """FGD, BC, Diversity and BC per motion beat of every row, in ROWS order."""
+    results = {}
+    for name in ROWS:
+        x = all_rows[name]
+        if not np.isfinite(x).all():
+            _log(f"warning: row '{name}' has non-finite motion; its metrics are n/a")
+            results[name] = {"FGD": float("nan"), "BC": float("nan"),
+                             "Diversity": float("nan"), "Diversity_std": float("nan"),
+                             "BC_motion": float("nan")}
+            continue
+        f = Mx.ae_features(ae, x)
+        fg = 0.0 if name == "GT" else Mx.frechet_distance(real_f, f)
+        bc = Mx.mean_bc(beats, list(x), NATIVE_FPS)
+        dm, dsd = Mx.diversity_of_features(f, 400, 5, seed)
+        bcm = Mx.mean_beat_precision(beats, list(x), NATIVE_FPS)
+        results[name] = {"FGD": fg, "BC": bc, "Diversity": dm, "Diversity_std": dsd,
+                         "BC_motion": bcm}
+    return results
+
+
 def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              train_fgd_ae: bool = False, fgd_ae_path: str | None = None,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
@@ -255,7 +335,6 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     from ..audio import pool_to_codes
     from .data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
-    from ..models.motion_ae import load_from_file
     from ..runtime import resolve_device
 
     if split not in ("test", "all"):
@@ -288,38 +367,8 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     gt = np.stack([motion[ds.videos[vi]["id"]][s:s + T] for vi, s in ds.clips])
 
     # --- the motion autoencoder -----------------------------------------------------
-    ae, ae_src = None, None
-    if not train_fgd_ae:
-        if fgd_ae_path:
-            ae = load_from_file(fgd_ae_path, cfg)
-            if ae is None:
-                raise AngieInputError(f"'{fgd_ae_path}' holds no motion autoencoder for config "
-                                      f"'{cfg.name}'; train one (python -m core train --stage fgd)")
-            ae_src = f"file {fgd_ae_path}"
-        elif "fgd" in getattr(model, "loaded_stages", ()):
-            ae = getattr(model, "fgd_ae", None)
-            ae = ae if ae is not None else load_from_file(model_path, cfg)
-            ae_src = "model file" if ae is not None else None
-    if ae is None:
-        src_ds = all_ds if train_fgd_ae else train_ds
-        motions = [motion[v["id"]] for v in src_ds.videos]
-        what = "all of DATA" if src_ds.split == "all" else "DATA's train split"
-        _log(f"training the FGD motion autoencoder on {what} ({len(src_ds.videos)} videos), "
-             f"{fgd_steps} steps")
-        t0 = time.monotonic()
-        last = [t0]
-
-        def ae_prog(step, steps, loss):
-            now = time.monotonic()
-            if now - last[0] > 10 or step == steps:
-                last[0] = now
-                _log(f"fgd ae: step {step}/{steps} loss {loss:.4g}")
-        ae = Mx.train_motion_ae(motions, cfg, steps=fgd_steps, seed=seed, progress=ae_prog,
-                                device=dev)
-        ae_src = (f"trained on {what} ({len(src_ds.videos)} videos, {fgd_steps} steps, "
-                  f"seed {seed})")
-    ae = ae.cpu().eval()
-    _log(f"FGD autoencoder: {ae_src}")
+    ae, ae_src = _fgd_autoencoder(model, model_path, cfg, motion, train_ds, all_ds, train_fgd_ae,
+                                  fgd_ae_path, fgd_steps, seed, dev)
 
     # --- audio of the clips -----------------------------------------------------------
     onsets = {vi: _video_audio_onsets(ds, vi, cfg) for vi in range(len(ds.videos))}
@@ -332,49 +381,16 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     # --- generated motion -------------------------------------------------------------
     perm = derangement(ds.clips, T, np.random.default_rng(seed + 7))
     rows_motion = generate_rows(model, gt, mfcc, onset_codes, perm, seed, dev)
-    rows_motion["ANGIE w/o quantization"] = []
 
     # --- w/o quantization -------------------------------------------------------------
-    tr_feats, tr_mot = [], []
-    for vi, v in enumerate(train_ds.videos):
-        _, mf, on = train_ds.arrays(vi)
-        tr_feats.append(regressor_inputs(np.asarray(mf), np.asarray(on)))
-        tr_mot.append(motion[v["id"]])
-    _log(f"training the w/o-quantization regressor on {len(train_ds.videos)} {train_ds.split} "
-         f"videos, {noquant_steps} steps")
-    last = [time.monotonic()]
-
-    def rq_prog(step, steps, loss):
-        now = time.monotonic()
-        if now - last[0] > 10 or step == steps:
-            last[0] = now
-            _log(f"w/o quantization: step {step}/{steps} loss {loss:.4g}")
-    reg = train_regressor(tr_feats, tr_mot, T, K, noquant_steps, seed, rq_prog)
-    for i in range(len(clips)):
-        g = torch.from_numpy(gt[i, 0])
-        rows_motion["ANGIE w/o quantization"].append(
-            reg.predict(regressor_inputs(mfcc[i], onset[i]), g[:, :2], g[:, 2:]))
+    rows_motion["ANGIE w/o quantization"] = _noquant_rows(train_ds, motion, gt, mfcc, onset, T, K,
+                                                          noquant_steps, seed)
 
     # --- metrics ------------------------------------------------------------------------
     _log("computing FGD, BC, Diversity")
     real_f = Mx.ae_features(ae, gt)
-    results = {}
-    all_rows = {"GT": gt, **{k: np.stack(v) for k, v in rows_motion.items()}}
-    for name in ROWS:
-        x = all_rows[name]
-        if not np.isfinite(x).all():
-            _log(f"warning: row '{name}' has non-finite motion; its metrics are n/a")
-            results[name] = {"FGD": float("nan"), "BC": float("nan"),
-                             "Diversity": float("nan"), "Diversity_std": float("nan"),
-                             "BC_motion": float("nan")}
-            continue
-        f = Mx.ae_features(ae, x)
-        fg = 0.0 if name == "GT" else Mx.frechet_distance(real_f, f)
-        bc = Mx.mean_bc(beats, list(x), NATIVE_FPS)
-        dm, dsd = Mx.diversity_of_features(f, 400, 5, seed)
-        bcm = Mx.mean_beat_precision(beats, list(x), NATIVE_FPS)
-        results[name] = {"FGD": fg, "BC": bc, "Diversity": dm, "Diversity_std": dsd,
-                         "BC_motion": bcm}
+    results = _row_metrics(ae, real_f, {"GT": gt, **{k: np.stack(v) for k, v in rows_motion.items()}},
+                           beats, seed)
     halves = None
     if len(gt) >= 4:
         halves = Mx.frechet_distance(real_f[0::2], real_f[1::2])

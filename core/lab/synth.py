@@ -16,6 +16,7 @@ import time
 import numpy as np
 
 from ..errors import AngieInputError
+from ..writer import write_png
 
 SAMPLE_RATE = 16000
 FORMAT = "angie-synth"
@@ -694,19 +695,6 @@ def render_clip(speaker_style, seed: int, seconds: float = 20.0, fps: float = 25
 def _check_size(size):
     if int(size) != size or size < 16:
         raise AngieInputError(f"--size {size} must be an integer of at least 16")
-
-
-def write_png(path: str, img: np.ndarray) -> str:
-    """An 8-bit RGB image (H, W, 3) as PNG (fast zlib level); raises on any failure."""
-    import OpenImageIO as oiio
-    out = oiio.ImageOutput.create(path)
-    if out is None:
-        raise RuntimeError(f"OpenImageIO cannot write {path}: {oiio.geterror()}")
-    spec = oiio.ImageSpec(img.shape[1], img.shape[0], 3, "uint8")
-    spec.attribute("png:compressionLevel", 1)     # 3-4x faster than 6, files ~10 % larger
-    if not out.open(path, spec) or not out.write_image(img) or not out.close():
-        raise RuntimeError(f"OpenImageIO failed writing {path}: {out.geterror()}")
-    return path
 
 
 def _write_clip(job: dict) -> dict:

@@ -15,14 +15,12 @@ from __future__ import annotations
 
 import atexit
 import importlib
-import math
 import os
 import shutil
-import struct
 import tempfile
 import tomllib
-import wave
 
+import helpers
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -92,36 +90,13 @@ def reset_blender():
 
 # --------------------------------------------------------------------------- media
 def write_wav(path: str, seconds: float = 2.5, rate: int = 16000) -> str:
-    """A real mono 16-bit wav: a voiced-like tone with syllable-rate modulation."""
-    n = int(round(seconds * rate))
-    frames = bytearray()
-    for i in range(n):
-        t = i / rate
-        env = 0.5 + 0.5 * math.sin(2 * math.pi * 3.0 * t)
-        v = env * (0.5 * math.sin(2 * math.pi * 180 * t) + 0.25 * math.sin(2 * math.pi * 360 * t))
-        frames += struct.pack("<h", int(max(-1.0, min(1.0, v)) * 20000))
-    with wave.open(path, "wb") as w:
-        w.setnchannels(1)
-        w.setsampwidth(2)
-        w.setframerate(rate)
-        w.writeframes(bytes(frames))
-    return path
+    """A real mono 16-bit wav of speech-like sound."""
+    return helpers.write_wav(path, helpers.speechlike(seconds, rate), rate)
 
 
 def write_png(path: str, size: int = 96) -> str:
     """A real RGB PNG written with OpenImageIO: a figure on a light background."""
-    import numpy as np
-    import OpenImageIO as oiio
-    img = np.full((size, size, 3), 230, np.uint8)
-    yy, xx = np.mgrid[0:size, 0:size]
-    c = size / 2
-    img[((xx - c) ** 2 + (yy - size * 0.3) ** 2) < (size * 0.12) ** 2] = (200, 150, 120)
-    img[(abs(xx - c) < size * 0.2) & (yy > size * 0.45)] = (40, 60, 140)
-    out = oiio.ImageOutput.create(path)
-    out.open(path, oiio.ImageSpec(size, size, 3, oiio.UINT8))
-    out.write_image(img)
-    out.close()
-    return path
+    return helpers.write_image(path, helpers.speaker_picture(size))
 
 
 def read_image(path: str):

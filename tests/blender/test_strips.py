@@ -3,8 +3,8 @@ here (the worker's output layout), so the placement rules are tested without it.
 import os
 
 import bpy
+import helpers
 import numpy as np
-import OpenImageIO as oiio
 import pytest
 
 from angie_bpy import SECONDS, addon_module, generated, needs_audio, new_scene
@@ -18,10 +18,7 @@ def job_folder(path, n, fmt="png", overlay=True, size=16):
         ch = 4 if sub == "overlay" else 3
         for i in range(n):
             f = os.path.join(path, sub, f"frame_{i + 1:06d}.{fmt}")
-            out = oiio.ImageOutput.create(f)
-            out.open(f, oiio.ImageSpec(size, size, ch, oiio.UINT8 if fmt == "png" else oiio.HALF))
-            out.write_image(np.full((size, size, ch), 0.5, np.float32))
-            out.close()
+            helpers.write_image(f, np.full((size, size, ch), 0.5, np.float32), "uint8" if fmt == "png" else "half")
     return path
 
 

@@ -4,82 +4,11 @@ import json
 import os
 
 import numpy as np
-import pytest
 
-from core.config import ModelConfig
+from helpers import mini_cfg, write_config
+
 from core.lab.data import (ClipDataset, clip_starts, cut_square, n_clips, prepare, split_videos,
                        square_box)
-
-# a config smaller than `tiny`: 32 px, clips of 32 frames every 16 (4 codes per clip)
-MINI = {
-    "name": "test-mini", "image_size": 32, "clip_frames": 32, "clip_stride": 16,
-    "region": {"num_regions": 4, "block_expansion": 8, "max_features": 32, "num_blocks": 3,
-               "scale_factor": 0.5},
-    "flow": {"block_expansion": 8, "max_features": 32, "num_blocks": 3, "scale_factor": 0.5},
-    "generator": {"block_expansion": 8, "max_features": 32, "num_bottleneck_blocks": 1},
-    "vq": {"codebook_size": 16, "code_dim": 16, "hidden": 16},
-    "gpt": {"n_layer": 1, "n_embd": 32, "n_head": 2, "block_size": 4, "dropout": 0.1},
-    "refine": {"conv_channels": [4, 4, 8, 8, 8], "fc_dims": [32, 16, 16], "lstm_hidden": 8},
-}
-SYNTH_SECONDS = 3.0            # 75 frames at 25 fps: 3 clips of 32 every 16
-_CACHE = {}
-
-
-def mini_cfg():
-    return ModelConfig.from_dict(MINI)
-
-
-def write_config(folder) -> str:
-    path = os.path.join(str(folder), "mini.json")
-    if not os.path.exists(path):
-        with open(path, "w") as f:
-            f.write(mini_cfg().to_json())
-    return path
-
-
-def _write_png(path, img):
-    import OpenImageIO as oiio
-    out = oiio.ImageOutput.create(path)
-    out.open(path, oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.UINT8))
-    out.write_image(np.ascontiguousarray(img))
-    out.close()
-
-
-def synth_folders(root, speakers=2, clips=2, seconds=SYNTH_SECONDS, size=32):
-    """DIR/speaker_<i>/clip_<j>/frames/*.png + audio.wav + meta.json, rendered in-process."""
-    import soundfile as sf
-
-    from core.lab import synth
-    for i in range(speakers):
-        for j in range(clips):
-            audio, frames, meta = synth.render_clip(synth.speaker_style(i), seed=100 * i + j,
-                                                    seconds=seconds, fps=25, size=size)
-            d = os.path.join(root, f"speaker_{i}", f"clip_{j}")
-            os.makedirs(os.path.join(d, "frames"))
-            for k, img in enumerate(frames):
-                _write_png(os.path.join(d, "frames", f"{k + 1:06d}.png"), img)
-            sf.write(os.path.join(d, "audio.wav"), audio, 16000, subtype="PCM_16")
-            with open(os.path.join(d, "meta.json"), "w") as f:
-                json.dump({"fps": 25.0, "n_frames": int(len(frames))}, f)
-    return root
-
-
-def prepared_synth(tmp_path_factory):
-    """(src, data, cfg_path) of a prepared mini synthetic dataset, made once per session."""
-    if "synth" not in _CACHE:
-        base = tmp_path_factory.mktemp("synthdata")
-        src = synth_folders(str(base / "src"))
-        cfg_path = write_config(base)
-        data = str(base / "data")
-        prepare(src, data, mini_cfg(), progress=False)
-        _CACHE["synth"] = (src, data, cfg_path)
-    return _CACHE["synth"]
-
-
-@pytest.fixture(scope="session")
-def synth_data(tmp_path_factory):
-    return prepared_synth(tmp_path_factory)
-
 
 def level(i):
     return 20 + (i % 20) * 10

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import speechlike, write_wav
+from helpers import speechlike, write_image, write_wav
 from core.lab import evaluate as E
 from core.lab.evaluate import ROWS
 
@@ -18,14 +18,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-def _write_png(path, img):
-    import OpenImageIO as oiio
-    out = oiio.ImageOutput.create(path)
-    out.open(path, oiio.ImageSpec(img.shape[1], img.shape[0], 3, oiio.UINT8))
-    out.write_image(img)
-    out.close()
 
 
 def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
@@ -47,7 +39,7 @@ def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
             img[..., 2] = (xx * 3) % 255
             blob = (xx - cx) ** 2 + (yy - cy) ** 2 < 64
             img[blob] = (230, 190, 150)
-            _write_png(os.path.join(d, "frames", f"{i + 1:06d}.png"), img)
+            write_image(os.path.join(d, "frames", f"{i + 1:06d}.png"), img)
         with open(os.path.join(d, "meta.json"), "w") as f:
             json.dump({"fps": fps}, f)
 

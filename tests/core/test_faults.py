@@ -21,7 +21,7 @@ import time
 
 import pytest
 
-from conftest import tree_digest
+from helpers import tree_digest
 from core.infer import run_job
 from core.options import GenerateOptions
 

@@ -6,26 +6,12 @@ import zlib
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+
+from helpers import write_image
 import torch
 
 from core.errors import AngieInputError
 from core.images import Framing, image_info, linear_to_srgb, load_reference, srgb_to_linear
-
-
-def write(path, arr, fmt, attrs=None):
-    arr = np.asarray(arr)
-    if arr.ndim == 2:
-        arr = arr[:, :, None]
-    h, w, c = arr.shape
-    spec = oiio.ImageSpec(w, h, c, fmt)
-    for k, v in (attrs or {}).items():
-        spec.attribute(k, v)
-    out = oiio.ImageOutput.create(str(path))
-    assert out is not None, oiio.geterror()
-    assert out.open(str(path), spec), out.geterror()
-    assert out.write_image(arr), out.geterror()
-    out.close()
-    return str(path)
 
 
 def png_chunk(kind, data):
@@ -63,7 +49,7 @@ def check(t, size):
 def test_png_8bit_rgb_values(tmp_path):
     a = np.zeros((64, 64, 3), np.uint8)
     a[..., 0], a[..., 1], a[..., 2] = 10, 128, 250
-    p = write(tmp_path / "rgb.png", a, "uint8")
+    p = write_image(tmp_path / "rgb.png", a, "uint8")
     t, fr = load_reference(p, 32)
     check(t, 32)
     np.testing.assert_allclose(t[0, :, 5, 5].numpy(), [10 / 255, 128 / 255, 250 / 255], atol=1e-6)
@@ -73,7 +59,7 @@ def test_png_8bit_rgb_values(tmp_path):
 
 def test_png_16bit(tmp_path):
     a = np.full((40, 40, 3), 30000, np.uint16)
-    p = write(tmp_path / "rgb16.png", a, "uint16")
+    p = write_image(tmp_path / "rgb16.png", a, "uint16")
     t, _ = load_reference(p, 40)
     check(t, 40)
     assert abs(float(t[0, 0, 3, 3]) - 30000 / 65535) < 1e-5
@@ -81,7 +67,7 @@ def test_png_16bit(tmp_path):
 
 def test_grayscale_becomes_rgb(tmp_path):
     g = (np.arange(48 * 48).reshape(48, 48) % 256).astype(np.uint8)
-    p = write(tmp_path / "gray.png", g, "uint8")
+    p = write_image(tmp_path / "gray.png", g, "uint8")
     t, _ = load_reference(p, 48)
     check(t, 48)
     assert torch.equal(t[0, 0], t[0, 1]) and torch.equal(t[0, 1], t[0, 2])
@@ -94,7 +80,7 @@ def test_rgba_composited_over_white(tmp_path):
     a[:16, :, 3] = 255              # top half opaque red
     a[16:, :, 3] = 0                # bottom half fully transparent
     a[16:, :16, 3] = 128            # bottom-left half transparent
-    p = write(tmp_path / "rgba.png", a, "uint8", {"oiio:UnassociatedAlpha": 1})
+    p = write_image(tmp_path / "rgba.png", a, "uint8", {"oiio:UnassociatedAlpha": 1})
     t, _ = load_reference(p, 32)
     check(t, 32)
     np.testing.assert_allclose(t[0, :, 2, 2].numpy(), [1, 0, 0], atol=1e-6)
@@ -121,7 +107,7 @@ def test_palette_png(tmp_path):
 
 def test_jpeg(tmp_path):
     a = np.full((64, 96, 3), 0.5, np.float32)
-    p = write(tmp_path / "ref.jpg", (a * 255).astype(np.uint8), "uint8")
+    p = write_image(tmp_path / "ref.jpg", (a * 255).astype(np.uint8), "uint8")
     t, fr = load_reference(p, 32)
     check(t, 32)
     assert abs(float(t.mean()) - 127 / 255) < 0.02
@@ -130,7 +116,7 @@ def test_jpeg(tmp_path):
 
 def test_jpeg_exif_orientation(tmp_path):
     a = np.zeros((40, 80, 3), np.uint8)             # stored landscape
-    p = write(tmp_path / "rot.jpg", a, "uint8", {"Orientation": 6})
+    p = write_image(tmp_path / "rot.jpg", a, "uint8", {"Orientation": 6})
     _, fr = load_reference(p, 32)
     assert (fr.src_w, fr.src_h) == (40, 80)         # displayed portrait
 
@@ -140,7 +126,7 @@ def test_exr_linear_to_srgb(tmp_path):
     a[:, :, 1] = 4.0                                # highlight clips to 1
     a[:, :, 2] = 0.0
     for fmt in ("half", "float"):
-        p = write(tmp_path / f"lin_{fmt}.exr", a, fmt, {"compression": "zip"})
+        p = write_image(tmp_path / f"lin_{fmt}.exr", a, fmt, {"compression": "zip"})
         t, _ = load_reference(p, 32)
         check(t, 32)
         assert abs(float(t[0, 0, 4, 4]) - 0.5) < 2e-3
@@ -151,7 +137,7 @@ def test_exr_rgba_premultiplied_over_white(tmp_path):
     a = np.zeros((32, 32, 4), np.float32)
     a[..., 3] = 0.5
     a[..., 0] = 0.5                                 # premultiplied: red 1.0 at alpha 0.5
-    p = write(tmp_path / "rgba.exr", a, "half")
+    p = write_image(tmp_path / "rgba.exr", a, "half")
     t, _ = load_reference(p, 32)
     # linear: R = 0.5 + 0.5 = 1, G = B = 0.5 -> sRGB
     np.testing.assert_allclose(t[0, :, 3, 3].numpy(),
@@ -160,7 +146,7 @@ def test_exr_rgba_premultiplied_over_white(tmp_path):
 
 def test_tiff(tmp_path):
     a = np.full((50, 50, 3), 200, np.uint8)
-    p = write(tmp_path / "ref.tif", a, "uint8")
+    p = write_image(tmp_path / "ref.tif", a, "uint8")
     t, _ = load_reference(p, 32)
     check(t, 32)
     assert abs(float(t.mean()) - 200 / 255) < 1e-5
@@ -170,13 +156,13 @@ def test_tiff(tmp_path):
 def test_framing_crops_centre_square(tmp_path):
     a = np.zeros((100, 200, 3), np.uint8)
     a[:, 50:150] = 255                              # the centre 100 x 100 is white
-    p = write(tmp_path / "wide.png", a, "uint8")
+    p = write_image(tmp_path / "wide.png", a, "uint8")
     t, fr = load_reference(p, 64)
     assert fr == Framing(src_w=200, src_h=100, crop_x=50, crop_y=0, crop_w=100, crop_h=100,
                          out_size=64)
     assert float(t.min()) > 0.9999                  # nothing of the black margins
     # portrait
-    p = write(tmp_path / "tall.png", np.zeros((90, 40, 3), np.uint8), "uint8")
+    p = write_image(tmp_path / "tall.png", np.zeros((90, 40, 3), np.uint8), "uint8")
     _, fr = load_reference(p, 32)
     assert (fr.crop_x, fr.crop_y, fr.crop_w, fr.crop_h) == (0, 25, 40, 40)
 
@@ -184,14 +170,14 @@ def test_framing_crops_centre_square(tmp_path):
 def test_downscale_is_antialiased(tmp_path):
     a = np.zeros((256, 256), np.uint8)
     a[:, ::2] = 255                                 # 1-pixel stripes
-    p = write(tmp_path / "stripes.png", a, "uint8")
+    p = write_image(tmp_path / "stripes.png", a, "uint8")
     t, _ = load_reference(p, 32)
     assert float(t.std()) < 0.02 and abs(float(t.mean()) - 0.5) < 0.02
 
 
 @pytest.mark.parametrize("side", [1, 16])
 def test_too_small_refused(tmp_path, side):
-    p = write(tmp_path / f"s{side}.png", np.zeros((side, side, 3), np.uint8), "uint8")
+    p = write_image(tmp_path / f"s{side}.png", np.zeros((side, side, 3), np.uint8), "uint8")
     with pytest.raises(AngieInputError) as e:
         load_reference(p, 64)
     msg = str(e.value)
@@ -201,7 +187,7 @@ def test_too_small_refused(tmp_path, side):
 
 def test_too_large_refused_from_header(tmp_path, monkeypatch):
     # 20000 x 40 exceeds the side limit; refused before any pixel is read
-    p = write(tmp_path / "long.png", np.zeros((40, 20000), np.uint8), "uint8")
+    p = write_image(tmp_path / "long.png", np.zeros((40, 20000), np.uint8), "uint8")
     monkeypatch.setattr(oiio.ImageInput, "read_image",
                         lambda *a, **k: pytest.fail("pixels read before the header check"))
     with pytest.raises(AngieInputError, match="16384 pixels on a side"):
@@ -211,14 +197,14 @@ def test_too_large_refused_from_header(tmp_path, monkeypatch):
 def test_megapixel_limit(monkeypatch, tmp_path):
     import core.images as im
     monkeypatch.setattr(im, "MAX_PIXELS", 1000)
-    p = write(tmp_path / "mp.png", np.zeros((40, 40), np.uint8), "uint8")
+    p = write_image(tmp_path / "mp.png", np.zeros((40, 40), np.uint8), "uint8")
     with pytest.raises(AngieInputError, match="megapixels"):
         load_reference(p, 32)
 
 
 def test_8000_square_accepted(tmp_path):
     a = np.full((8000, 8000, 1), 77, np.uint8)
-    p = write(tmp_path / "big.png", a, "uint8", {"png:compressionLevel": 1})
+    p = write_image(tmp_path / "big.png", a, "uint8", {"png:compressionLevel": 1})
     del a
     t, fr = load_reference(p, 64)
     check(t, 64)
@@ -237,7 +223,7 @@ def test_bad_files_refused(tmp_path):
     cases["corrupt"] = str(tmp_path / "corrupt.png")
     (tmp_path / "text.jpg").write_bytes(b"hello, this is not a picture" * 10)
     cases["text"] = str(tmp_path / "text.jpg")
-    good = write(tmp_path / "good.png", np.random.default_rng(0).integers(0, 255, (64, 64, 3),
+    good = write_image(tmp_path / "good.png", np.random.default_rng(0).integers(0, 255, (64, 64, 3),
                                                                           dtype=np.uint8), "uint8")
     data = open(good, "rb").read()
     (tmp_path / "trunc.png").write_bytes(data[: len(data) // 2])

@@ -12,7 +12,7 @@ import OpenEXR
 import OpenImageIO as oiio
 import pytest
 
-from conftest import tree_digest
+from helpers import tree_digest
 from core import cli, provenance, watermark as wm
 from core.errors import AngieInputError
 from core.verify import read_frame, verify

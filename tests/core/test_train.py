@@ -1,6 +1,6 @@
 """`python -m core train`: every stage learns, resume after kill -9 is exact, two gloo
 ranks stay identical, `--all` assembles a loadable model.  Real files throughout (the
-mini synthetic dataset of test_data)."""
+mini synthetic dataset of helpers.prepared_synth)."""
 import os
 import signal
 import subprocess
@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from test_data import prepared_synth
-
 from core.lab import train as T
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -20,8 +18,8 @@ HOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_hooks.py
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    _, d, cfg_path = prepared_synth(tmp_path_factory)
+def data(synth_data):
+    _, d, cfg_path = synth_data
     return d, cfg_path
 
 

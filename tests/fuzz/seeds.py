@@ -17,8 +17,11 @@ import struct
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
+for _p in (ROOT, os.path.join(ROOT, "tests")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+from helpers import write_image  # noqa: E402
 
 AUDIO_SUFFIXES = (".wav", ".flac", ".ogg", ".mp3")
 IMAGE_SUFFIXES = (".png", ".jpg", ".exr", ".tif")
@@ -64,7 +67,6 @@ def audio_seeds() -> dict:
 
 def image_seeds() -> dict:
     import numpy as np
-    import OpenImageIO as oiio
     import tempfile
     out = {}
     yy, xx = np.mgrid[0:40, 0:48]
@@ -74,10 +76,7 @@ def image_seeds() -> dict:
         arr = np.ascontiguousarray(arr if arr.ndim == 3 else arr[:, :, None])
         with tempfile.TemporaryDirectory() as d:
             p = os.path.join(d, "seed" + suffix)
-            o = oiio.ImageOutput.create(p)
-            assert o.open(p, oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], fmt)), oiio.geterror()
-            assert o.write_image(arr)
-            o.close()
+            write_image(p, arr, fmt)
             with open(p, "rb") as f:
                 return f.read()
     s = IMAGE_SUFFIXES.index
