@@ -9,7 +9,7 @@ import os
 import struct
 
 from .config import ModelConfig
-from .errors import AngieInputError
+from .errors import AngieInputError, input_file_size
 
 FORMAT = "angie"
 FORMAT_VERSION = 1
@@ -38,16 +38,10 @@ def _pickle_refusal(path: str) -> AngieInputError:
 
 def _check_file(path: str) -> int:
     """Existence, kind and pickle checks; returns the file size."""
-    if not os.path.exists(path):
-        raise AngieInputError(f"model file '{path}' does not exist; check the path or "
-                              "choose the model file again")
-    if os.path.isdir(path):
-        raise AngieInputError(f"model file '{path}' is a folder; choose a .safetensors "
-                              "model file")
+    size = input_file_size(path, "model file", "choose the model file again", "a .safetensors model file")
     if path.lower().endswith(PICKLE_SUFFIXES):
         raise _pickle_refusal(path)
     try:
-        size = os.path.getsize(path)
         with open(path, "rb") as f:
             head = f.read(8)
     except OSError as e:

@@ -5,6 +5,7 @@ The command line prints it without a traceback and exits with status 2; the
 Blender operator reports it and returns CANCELLED.  Standard library only.
 """
 import errno
+import os
 
 
 class AngieInputError(Exception):
@@ -50,3 +51,18 @@ def errno_from_text(text: str) -> int:
     if "read-only" in t:
         return errno.EROFS
     return errno.EIO
+
+
+def input_file_size(path: str, what: str, choose: str, kind: str) -> int:
+    """The size of an input file, or the one-line refusal when it is missing, a folder or
+    unreadable: `what` names it ("model file"), `choose` is the fix for a wrong path
+    ("choose the model file again"), `kind` what a folder should have been ("a picture file")."""
+    if not os.path.exists(path):
+        raise AngieInputError(f"{what} '{path}' does not exist; check the path or {choose}")
+    if os.path.isdir(path):
+        raise AngieInputError(f"{what} '{path}' is a folder; choose {kind}")
+    try:
+        return os.path.getsize(path)
+    except OSError as e:
+        raise AngieInputError(f"{what} '{path}' cannot be read ({e.strerror}); check its "
+                              "permissions") from None

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import AngieInputError, one_line
+from .errors import AngieInputError, input_file_size, one_line
 
 MIN_SIDE = 32
 MAX_SIDE = 16384
@@ -80,17 +80,7 @@ def linear_to_srgb(x):
 
 # --------------------------------------------------------------------------- header
 def _check_path(path: str) -> None:
-    if not os.path.exists(path):
-        raise AngieInputError(f"reference image '{path}' does not exist; check the path "
-                              "or pick the picture again")
-    if os.path.isdir(path):
-        raise AngieInputError(f"reference image '{path}' is a folder; choose a picture file "
-                              f"({_SUPPORTED})")
-    try:
-        size = os.path.getsize(path)
-    except OSError as e:
-        raise AngieInputError(f"reference image '{path}' cannot be read ({e.strerror}); "
-                              "check the file's permissions") from None
+    size = input_file_size(path, "reference image", "pick the picture again", f"a picture file ({_SUPPORTED})")
     if size == 0:
         raise AngieInputError(f"reference image '{path}' is an empty file (0 bytes); "
                               f"choose a valid {_SUPPORTED} picture")
