@@ -127,11 +127,13 @@ def test_overlay_callback_is_silent_in_background(fresh):
 def test_overlay_regions_cache(tmp_path):
     ov = addon_module("addon.overlay")
     p = tmp_path / "regions.json"
-    p.write_text('{"format": "angie-regions", "frames": [{"mu": [[1, 2]], "cov": [[[1, 0], [0, 1]]]}]}')
+    head = '"format": "angie-regions", "version": 1, "fps": 25, "n_frames": 1, "width": 8, "height": 8, ' \
+        '"num_regions": 1'
+    p.write_text('{' + head + ', "frames": [{"mu": [[1, 2]], "cov": [[[1, 0], [0, 1]]]}]}')
     a = ov.load_regions(str(p))
-    assert ov.load_regions(str(p)) is a
+    assert a is not None and ov.load_regions(str(p)) is a
     st = os.stat(p)
-    p.write_text('{"format": "angie-regions", "frames": []}')
+    p.write_text('{' + head + ', "frames": []}')
     os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     assert ov.load_regions(str(p))["frames"] == []
     p.write_text("not json")
