@@ -7,7 +7,6 @@ for a cancelled job).  Modules are imported lazily so `--help` is fast.
 from __future__ import annotations
 
 import importlib
-import json
 import os
 import sys
 import traceback
@@ -53,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
         # spinning, so a machine busy with other work (Blender, another job) does not make
         # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if name == "infer" and "--exit-with-parent" in rest:
+        from .lifeline import arm_early
+        arm_early()                 # before torch loads: a parent gone meanwhile is noticed
     try:
         module = _import(COMMANDS[name][0])
         return int(module.main(rest) or 0)
@@ -86,11 +88,8 @@ def _import(module: str):
 
 
 def _report(event: str, message: str, as_json: bool) -> None:
-    message = " ".join(str(message).split())  # always one line
-    if as_json:
-        print(json.dumps({"event": event, "message": message}), flush=True)
-    print(f"angie: {message}" if event != "error" else f"angie: error: {message}",
-          file=sys.stderr, flush=True)
+    from .lifeline import say
+    say(message, event, as_json)          # one line; a closed pipe is no error here
 
 
 if __name__ == "__main__":

@@ -4,13 +4,16 @@ speech + one reference image + a model file -> DIR/frames, DIR/overlay, DIR/regi
 (docs/ARCHITECTURE.md).  The audio is decoded and its features computed in a thread
 while the model and the reference load; the output folder is swapped in only when
 complete.
+With `--resume` the job works in a folder keyed by its inputs and settings that survives
+a kill, and a rerun keeps the frames already written (docs/ARCHITECTURE.md).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -18,10 +21,11 @@ import time
 import torch
 
 from . import audio as audio_mod
-from .errors import AngieInputError
+from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
+from .lifeline import Lifeline
 from .motion import audio_frames_needed, output_frames, predict_motion, resample_motion
-from .options import GenerateOptions
+from .options import MAX_SECONDS, GenerateOptions
 from .regions import ANCHOR_S
 from .render import FrameRenderer, autocast_dtype, stream_frames
 from .runtime import release_memory, resolve_device, setup_worker
@@ -78,17 +82,68 @@ def prepare_audio(audio_path, cfg, opts: GenerateOptions):
     return n_out, mfcc, onset_codes
 
 
+def resume_key(audio_path, image_path, model_path, opts: GenerateOptions, device) -> str:
+    """What a resumable job's frames depend on: the bytes of its three input files and
+    every setting but the batch size (which never changes frames on the CPU) and the
+    length limit."""
+    h = hashlib.sha256()
+    for path in (audio_path, image_path, model_path):
+        try:
+            with open(path, "rb") as f:
+                for block in iter(lambda: f.read(1 << 20), b""):
+                    h.update(block)
+        except OSError:
+            h.update(b"?")          # unreadable: the loader says so in a moment
+        h.update(b"\0")
+    settings = {k: v for k, v in dataclasses.asdict(opts).items() if k not in ("batch_size", "max_seconds")}
+    h.update(json.dumps([settings, str(device), torch.__version__], sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+def _load_motion(job, n_out_expected=None):
+    """The resumed job's motion (mu_all, Lp_all, n_out), or None."""
+    import numpy as np
+    from .writer import RESUME_STATE
+    path = os.path.join(job.path, RESUME_STATE, "motion.npz")
+    try:
+        with np.load(path) as z:
+            return torch.from_numpy(z["mu"]), torch.from_numpy(z["Lp"]), int(z["n_out"])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _save_motion(job, mu_all, Lp_all, n_out) -> None:
+    import numpy as np
+    from .writer import RESUME_STATE
+    folder = os.path.join(job.path, RESUME_STATE)
+    try:
+        os.makedirs(folder, exist_ok=True)
+        tmp = os.path.join(folder, f".motion.tmp-{os.getpid()}.npz")
+        np.savez(tmp, mu=mu_all.cpu().numpy(), Lp=Lp_all.cpu().numpy(), n_out=n_out)
+        os.replace(tmp, os.path.join(folder, "motion.npz"))
+    except OSError:
+        pass                        # only a resume would read it: recomputed then
+
+
+def _check(cancel):
+    if cancel is not None and cancel.is_set():
+        raise AngieCancelled()
+
+
 def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
-            progress=None, cancel: threading.Event | None = None) -> dict:
+            progress=None, cancel: threading.Event | None = None, resume: bool = False,
+            lifeline=None) -> dict:
     """The whole job: writes out_dir/frames, out_dir/overlay, out_dir/regions.json.
 
     out_dir is swapped in only when complete; on any failure or cancel the previous
     out_dir is untouched.  `progress(stage, done, total)` is called as work advances.
     The audio is decoded and its features computed in a thread while the model and the
-    reference load."""
+    reference load.  `resume`: work in the job's resume folder and keep the frames a
+    killed run of the same job left there.  `lifeline` (core.lifeline) learns the
+    output folder, to remove it if the process must exit without unwinding."""
     from .images import load_reference
     from .models.angie import load_model
-    from .writer import OutputDir
+    from .writer import OutputDir, adopt_frames
 
     report = progress or (lambda *a: None)
     if opts.fmt not in ("png", "exr"):
@@ -102,31 +157,49 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
 
     # the output folder first: one that cannot be written (a file in the way, no
     # permission, a foreign folder) fails before the model, the features and the GPT run
-    with OutputDir(out_dir) as job:
+    key = resume_key(audio_path, image_path, model_path, opts, device) if resume else None
+    with OutputDir(out_dir, resume_key=key) as job:
+        if lifeline is not None:
+            lifeline.job = job
         report("load", 0, 1)
+        cached = _load_motion(job) if job.resumed else None
         cfg = _peek_config(model_path)
-        audio_job = _Background(prepare_audio, audio_path, cfg, opts) if cfg is not None else None
+        audio_job = (_Background(prepare_audio, audio_path, cfg, opts)
+                     if cfg is not None and cached is None else None)
         model = load_model(model_path, device=device)
         cfg = model.cfg
-        if audio_job is None:
+        if audio_job is None and cached is None:
             audio_job = _Background(prepare_audio, audio_path, cfg, opts)
-        if audio_job.done():
+        if audio_job is not None and audio_job.done():
             audio_job.result()                      # bad audio is reported before the picture
         source, _framing = load_reference(image_path, cfg.image_size)
         source = source.to(device)
         renderer = FrameRenderer(model, source, opts.precision)
+        _check(cancel)
 
-        report("features", 0, 1)
-        n_out, mfcc, onset_codes = audio_job.result()
-        report("motion", 0, 1)
-        motion = predict_motion(model, mfcc, onset_codes, renderer.mu0, renderer.Lp0, opts)
-        del mfcc, onset_codes
-        mu_all, Lp_all = resample_motion(motion, n_out, opts.fps)
-        del motion
-        release_memory()
+        if cached is None:
+            report("features", 0, 1)
+            n_out, mfcc, onset_codes = audio_job.result()
+            _check(cancel)
+            report("motion", 0, 1)
+            motion = predict_motion(model, mfcc, onset_codes, renderer.mu0, renderer.Lp0, opts)
+            del mfcc, onset_codes
+            mu_all, Lp_all = resample_motion(motion, n_out, opts.fps)
+            del motion
+            release_memory()
+            if resume:
+                _save_motion(job, mu_all, Lp_all, n_out)
+        else:
+            mu_all, Lp_all, n_out = cached
+        _check(cancel)
+        first = adopt_frames(job.path, n_out, opts.fmt, opts.overlay) if job.resumed else 0
+        if first:
+            report("resume", first, n_out)
 
-        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel)
-        job.commit()
+        stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, first=first)
+        with job._swap:                             # a cancel after the last frame still wins
+            _check(cancel)
+            job.commit()
     S = cfg.image_size
     return {"out": os.path.abspath(out_dir), "frames": n_out, "fps": opts.fps,
             "width": S, "height": S, "seconds": stats["seconds"],
@@ -176,9 +249,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overlay-width", type=float, default=2.0)
     p.add_argument("--overlay-labels", action="store_true")
     p.add_argument("--overlay-colors", default=None, help="'r,g,b,a;...' one per region, values 0..1")
-    p.add_argument("--max-seconds", type=float, default=20 * 60.0,
-                   help="refuse longer audio (default 1200 s)")
+    p.add_argument("--max-seconds", type=float, default=MAX_SECONDS,
+                   help=f"refuse longer audio (default {MAX_SECONDS:g} s)")
     p.add_argument("--progress", choices=("text", "json"), default="text")
+    p.add_argument("--resume", action="store_true",
+                   help="work in a folder next to --out that survives a kill; running the same "
+                        "job again with --resume keeps the frames already written")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop (as a cancel) when the process that started this one dies "
+                        "(the add-on sets it)")
     return p
 
 
@@ -193,19 +272,28 @@ def main(argv: list[str]) -> int:
                            precision=a.precision)
     if a.batch_size is not None and a.batch_size < 1:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
-    setup_worker(a.threads)
-    cancel = threading.Event()
-
-    def on_signal(signum, frame):
-        cancel.set()
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-
     as_json = a.progress == "json"
+    cancel = threading.Event()
+    line = Lifeline(cancel, watch_parent=a.exit_with_parent, as_json=as_json)
+    setup_worker(a.threads)
     last = [0.0]
 
     def progress(stage, done, total, elapsed=None):
+        try:
+            _progress(stage, done, total, elapsed)
+        except (OSError, ValueError):          # a closed pipe: nobody reads the progress
+            line.closed_pipe()
+            raise AngieCancelled() from None
+
+    def _progress(stage, done, total, elapsed=None):
         now = time.monotonic()
+        if stage == "resume":
+            if as_json:
+                print(json.dumps({"event": "stage", "name": "resume", "kept": done, "total": total}),
+                      flush=True)
+            else:
+                print(f"infer: resume: {done} of {total} frames kept", file=sys.stderr, flush=True)
+            return
         if as_json:
             if stage == "frames":
                 eta = (elapsed / done * (total - done)) if elapsed and done else None
@@ -223,9 +311,17 @@ def main(argv: list[str]) -> int:
             else:
                 print(f"infer: {stage}", file=sys.stderr, flush=True)
 
-    result = run_job(a.audio, a.image, a.model, a.out, opts, progress, cancel)
-    if as_json:
-        print(json.dumps({"event": "done", **result}), flush=True)
-    print(f"infer: wrote {result['frames']} frames to {result['out']} in {result['seconds']:.1f} s",
-          file=sys.stderr)
+    try:
+        _check(cancel)
+        result = run_job(a.audio, a.image, a.model, a.out, opts, progress, cancel, resume=a.resume,
+                         lifeline=line)
+    finally:
+        line.finished.set()
+    try:
+        if as_json:
+            print(json.dumps({"event": "done", **result}), flush=True)
+        print(f"infer: wrote {result['frames']} frames to {result['out']} in {result['seconds']:.1f} s",
+              file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        line.closed_pipe()                      # the result is in place; nobody to tell
     return 0

@@ -5,6 +5,10 @@ from dataclasses import dataclass
 
 from .regions import ANCHOR_S
 
+#: the longest audio a job takes (2 hours): features and motion are computed in bounded
+#: blocks and the frames are streamed, so memory does not grow with the length (README)
+MAX_SECONDS = 2 * 3600.0
+
 
 @dataclass
 class GenerateOptions:
@@ -23,6 +27,6 @@ class GenerateOptions:
     overlay_width: float = 2.0
     overlay_labels: bool = False
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
-    max_seconds: float = 20 * 60.0
+    max_seconds: float = MAX_SECONDS
     precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
 

@@ -214,14 +214,15 @@ def default_batch(device: torch.device, image_size: int | None = None) -> int:
 
 def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all: torch.Tensor,
                   opts: GenerateOptions, progress=None, cancel: threading.Event | None = None,
-                  on_frames=None) -> dict:
+                  on_frames=None, first: int = 0) -> dict:
     """Render the frames of mu_all (N, K, 2), Lp_all (N, K, 3) in batches and write
     folder/frames, folder/overlay (opts.overlay) and folder/regions.json.
 
     The networks run in this thread and hand each batch to the writer thread (on a GPU
     one batch ahead: the next batch is queued before the previous one is copied back);
-    `on_frames(start, frames (B, 3, H, W))` sees every batch as rendered.  Returns
-    dict(frames, seconds, write_busy_s)."""
+    `on_frames(start, frames (B, 3, H, W))` sees every batch as rendered.  `first`: the
+    frames before it are on disk already (a resumed job): only their regions are
+    written.  Returns dict(frames, seconds, write_busy_s)."""
     from .regions import L_to_cov
 
     report = progress or (lambda *a: None)
@@ -239,8 +240,12 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
 
     lookahead = renderer.device.type != "cpu"     # on the CPU rendering is synchronous anyway
     try:
+        for start in range(0, first, 1024):
+            mu_px, cov_px = regions_to_pixels(mu_all[start:first][:1024].float(),
+                                              L_to_cov(Lp_all[start:first][:1024]).float(), W, H)
+            writer.put(start, None, mu_px.cpu().numpy(), cov_px.cpu().numpy())
         pending = None
-        for start in range(0, n_out, batch):
+        for start in range(first, n_out, batch):
             if cancel is not None and cancel.is_set():
                 raise AngieCancelled()
             mu_b, Lp_b = mu_all[start:start + batch], Lp_all[start:start + batch]

@@ -284,6 +284,103 @@ def _replaceable(path: str) -> bool:
         return False
 
 
+class OutputLock:
+    """`<final>.lock`: at most one job writes an output folder.
+
+    POSIX: `fcntl.flock` on the file, which the kernel releases when the holder dies
+    (kill -9 included), so a lock left by a dead process is simply taken over; the file
+    holds the holder's pid for the refusal message.  Without flock (Windows): the file
+    is created exclusively and one naming a dead process is taken over."""
+
+    def __init__(self, final: str):
+        self.final = final
+        self.path = final + ".lock"
+        self.fd: int | None = None
+
+    def _refuse(self, pid: str) -> AngieInputError:
+        who = f"process {pid}" if pid else "another process"
+        return AngieInputError(f"output folder '{self.final}' is in use by another ANGIE job "
+                               f"({who}); wait for it to finish or cancel it, or choose another "
+                               "output folder")
+
+    def _holder(self, fd: int) -> str:
+        for _ in range(20):                    # the holder writes its pid right after locking
+            os.lseek(fd, 0, os.SEEK_SET)
+            text = os.read(fd, 64).decode("ascii", "replace").strip()
+            if text:
+                return text.split()[0]
+            time.sleep(0.01)
+        return ""
+
+    def acquire(self) -> None:
+        try:
+            import fcntl
+        except ImportError:
+            fcntl = None
+        try:
+            if fcntl is None:
+                self._acquire_exclusive()
+            else:
+                self._acquire_flock(fcntl)
+        except OSError as e:
+            raise AngieInputError(_os_error_message(e, "the lock file", os.path.dirname(self.path))) from None
+
+    def _acquire_flock(self, fcntl) -> None:
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                if e.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK):
+                    os.close(fd)               # no flock on this file system: go unlocked
+                    return
+                pid = self._holder(fd)
+                os.close(fd)
+                raise self._refuse(pid) from None
+            # the previous holder unlinks the file before unlocking: the file we locked
+            # may no longer be the one at the path
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:
+                os.close(fd)
+                continue
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            self.fd = fd
+            return
+
+    def _acquire_exclusive(self) -> None:
+        for _ in range(3):
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                try:
+                    with open(self.path, encoding="ascii", errors="replace") as f:
+                        pid = f.read().strip()
+                except OSError:
+                    pid = ""
+                if pid.isdigit() and _pid_alive(int(pid)):
+                    raise self._refuse(pid) from None
+                _silent_remove(self.path)      # left by a dead process: take it over
+                continue
+            os.write(fd, f"{os.getpid()}\n".encode())
+            self.fd = fd
+            return
+        raise self._refuse("")
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        _silent_remove(self.path)              # before unlocking (see _acquire_flock)
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
+        self.fd = None
+
+
 class OutputDir:
     """Atomic job folder.
 
@@ -294,13 +391,23 @@ class OutputDir:
 
     `path` is the partial folder while working and the final folder after commit().
     `force=True` allows replacing an existing non-empty folder that OutputDir did not
-    write (default: refused in __enter__, before any work is done)."""
+    write (default: refused in __enter__, before any work is done).  The folder's
+    `OutputLock` is held from __enter__ to __exit__.  With `resume_key` the partial
+    folder is `<final>.partial-resume-<key>`: kept on failure, adopted when it exists
+    (`resumed`), and other keys' resume folders are removed (one resumable job per
+    output folder)."""
 
-    def __init__(self, final_dir, force: bool = False):
+    def __init__(self, final_dir, force: bool = False, resume_key: str | None = None):
         self.final = os.path.abspath(os.fspath(final_dir)).rstrip(os.sep) or os.sep
         self.force = bool(force)
+        self.resume_key = resume_key
+        self.resumed = False
         self.partial: str | None = None
         self.committed = False
+        self.lock = OutputLock(self.final)
+        # commit, abort and abandon (another thread, right before the process exits)
+        # never interleave: a forced exit never sees a half-swapped folder
+        self._swap = threading.RLock()
 
     @property
     def path(self) -> str:
@@ -330,8 +437,27 @@ class OutputDir:
             raise AngieInputError(f"cannot create output folder in '{parent}': it is not a "
                                   "folder; choose another output folder")
         self._check_final()
-        cleanup_stale(self.final)
-        partial = f"{self.final}.partial-{os.getpid()}-{secrets.token_hex(4)}"
+        self.lock.acquire()
+        try:
+            cleanup_stale(self.final)
+            self.partial = self._make_partial(parent)
+        except BaseException:
+            self.lock.release()
+            raise
+        self.committed = False
+        return self
+
+    def _make_partial(self, parent: str) -> str:
+        if self.resume_key is not None:
+            partial = f"{self.final}.partial-resume-{self.resume_key}"
+            for other in resume_folders(self.final):
+                if other != partial:
+                    shutil.rmtree(other, ignore_errors=True)
+            if os.path.isdir(partial) and os.path.isfile(os.path.join(partial, MARKER)):
+                self.resumed = True
+                return partial
+        else:
+            partial = f"{self.final}.partial-{os.getpid()}-{secrets.token_hex(4)}"
         try:
             os.mkdir(partial)
             with open(os.path.join(partial, MARKER), "w", encoding="utf-8") as f:
@@ -339,17 +465,20 @@ class OutputDir:
         except OSError as e:
             shutil.rmtree(partial, ignore_errors=True)
             raise AngieInputError(_os_error_message(e, "the output folder", parent)) from None
-        self.partial = partial
-        self.committed = False
-        return self
+        return partial
 
     def commit(self) -> str:
         """Swap the partial folder in as the final folder; returns the final path."""
+        with self._swap:
+            return self._commit()
+
+    def _commit(self) -> str:
         if self.committed:
             return self.final
         if self.partial is None:
             raise RuntimeError("commit() outside the with block")
         self._check_final()
+        shutil.rmtree(os.path.join(self.partial, RESUME_STATE), ignore_errors=True)
         parent = os.path.dirname(self.final)
         old = None
         try:
@@ -372,13 +501,63 @@ class OutputDir:
         return self.final
 
     def abort(self) -> None:
-        if self.partial is not None and not self.committed:
-            shutil.rmtree(self.partial, ignore_errors=True)
-            self.partial = None
+        """Remove the partial folder (a resumable one is kept for the next run)."""
+        with self._swap:
+            if self.partial is not None and not self.committed:
+                if self.resume_key is None:
+                    _remove_tree(self.partial)
+                self.partial = None
+
+    def abandon(self) -> bool:
+        """From any thread, right before the process exits without unwinding (a cancel
+        or a dead parent that the main thread did not honour in time): `abort()` and
+        release the lock, unless the result was already swapped in.  Returns whether
+        it was (the job is complete)."""
+        with self._swap:
+            if not self.committed:
+                self.abort()
+            self.lock.release()
+            return self.committed
 
     def __exit__(self, exc_type, exc, tb) -> bool:
-        self.abort()
+        try:
+            self.abort()
+        finally:
+            self.lock.release()
         return False
+
+
+#: the folder inside a resumable partial folder with what a resumed run reads back
+#: (removed before the swap, so a finished result never carries it)
+RESUME_STATE = ".resume"
+
+
+def resume_folders(final_dir) -> list[str]:
+    """The `<final>.partial-resume-*` folders next to final_dir."""
+    final_dir = os.path.abspath(os.fspath(final_dir)).rstrip(os.sep) or os.sep
+    parent, base = os.path.split(final_dir)
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return []
+    head = base + ".partial-resume-"
+    return sorted(os.path.join(parent, n) for n in names if n.startswith(head))
+
+
+def _remove_tree(path: str) -> None:
+    """Rename out of the way first (a writer thread still running can then no longer add
+    files under the old name), then delete; what cannot be deleted now carries a dead
+    pid's `.old-` name that cleanup_stale removes next time."""
+    parent, base = os.path.split(path)
+    trash = os.path.join(parent, base.split(".partial-")[0] + f".old-{os.getpid()}-{secrets.token_hex(4)}")
+    try:
+        os.rename(path, trash)
+    except OSError:
+        trash = path
+    for _ in range(3):
+        shutil.rmtree(trash, ignore_errors=True)
+        if not os.path.lexists(trash):
+            return
 
 
 # --------------------------------------------------------------------------- a job's files
@@ -439,8 +618,13 @@ class FrameFiles:
 
     def write_batch(self, start: int, imgs: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
         """imgs (B, H, W, 3) float32 in [0, 1] are frames start+1 .. start+B; mu_px
-        (B, K, 2) and cov_px (B, K, 2, 2) their regions in pixels."""
+        (B, K, 2) and cov_px (B, K, 2, 2) their regions in pixels.  imgs None: only the
+        regions (frames a resumed job kept)."""
         o = self.opts
+        if imgs is None:                      # resumed: the frames are on disk already
+            for j in range(mu_px.shape[0]):
+                self.regions.add(mu_px[j], cov_px[j])
+            return
         h, w = imgs.shape[1:3]
         for j in range(imgs.shape[0]):
             self.regions.add(mu_px[j], cov_px[j])
@@ -456,6 +640,33 @@ class FrameFiles:
 
     def discard(self) -> None:
         self.regions.discard()
+
+
+def adopt_frames(folder, n_frames: int, fmt: str, overlay: bool) -> int:
+    """A resumed job's folder: the number N of leading frames 1..N that are complete
+    (frames/ and, with overlay, overlay/; each file was written under a temp name and
+    renamed, so a final name means a complete file).  Temp files and frames after N
+    are removed; regions.json is rewritten by the run."""
+    subs = ["frames"] + (["overlay"] if overlay else [])
+    have = []
+    for sub in subs:
+        d = os.path.join(folder, sub)
+        names = set(os.listdir(d)) if os.path.isdir(d) else set()
+        for name in names:
+            if name.startswith("."):
+                _silent_remove(os.path.join(d, name))
+        have.append(names)
+    n = 0
+    while n < n_frames and all(f"frame_{n + 1:06d}.{fmt}" in names for names in have):
+        n += 1
+    for sub, names in zip(subs, have):
+        for name in names:
+            stem = name[len("frame_"):].split(".")[0]
+            if name.startswith("frame_") and stem.isdigit() and (int(stem) > n or not name.endswith("." + fmt)):
+                _silent_remove(os.path.join(folder, sub, name))
+    if not overlay:
+        shutil.rmtree(os.path.join(folder, "overlay"), ignore_errors=True)
+    return n
 
 
 class FrameWriter:

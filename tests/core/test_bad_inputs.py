@@ -173,11 +173,11 @@ def _no_decoder_wav(path):
 
 
 def _hour_wav(path):
-    """One hour of 8 kHz 8-bit audio (29 MB), written in blocks."""
+    """2 h 30 min of 1 kHz 8-bit audio (9 MB), written in blocks: over the 2-hour limit."""
     import soundfile as sf
-    with sf.SoundFile(str(path), "w", 8000, 1, subtype="PCM_U8") as f:
-        block = np.zeros(8000 * 60, np.float32)
-        for _ in range(60):
+    with sf.SoundFile(str(path), "w", 1000, 1, subtype="PCM_U8") as f:
+        block = np.zeros(1000 * 60, np.float32)
+        for _ in range(150):
             f.write(block)
     return str(path)
 
@@ -278,8 +278,8 @@ CASES = [
     Case("audio-ogg", "audio", "OGG Vorbis", W(lambda: _sig(1.0)), ".ogg"),
     Case("audio-m4a-7.1", "audio", "7.1 surround AAC in M4A (decoded by PyAV)",
          lambda b, p: _surround_m4a(p), ".m4a"),
-    Case("audio-hour", "audio", "an hour long (8 kHz 8-bit WAV, 29 MB)",
-         lambda b, p: _hour_wav(p), ".wav", match="is 3600.0 s long, more than the limit of 1200.0 s",
+    Case("audio-hour", "audio", "2 h 30 min long, over the 2-hour limit (1 kHz 8-bit WAV, 9 MB)",
+         lambda b, p: _hour_wav(p), ".wav", match="is 9000.0 s long, more than the limit of 7200.0 s",
          cli=True),
     Case("audio-missing", "audio", "a file that does not exist", lambda b, p: p, ".wav",
          match="does not exist", cli=True),
@@ -584,8 +584,8 @@ def test_hour_long_audio_is_refused_before_decoding(base, monkeypatch):
     tracemalloc.start()
     t0 = time.monotonic()
     try:
-        with pytest.raises(AngieInputError, match="3600.0 s long"):
-            audio_mod.load_audio(path, SR, max_seconds=1200)
+        with pytest.raises(AngieInputError, match="9000.0 s long"):
+            audio_mod.load_audio(path, SR, max_seconds=7200)
         elapsed = time.monotonic() - t0
         _, peak = tracemalloc.get_traced_memory()
     finally:
