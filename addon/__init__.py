@@ -13,6 +13,7 @@ _MODULES = (preferences, properties, panel, overlay)
 @persistent
 def _on_load_post(*_args):
     """A new file: forget cached regions; a job of the previous file is gone."""
+    state.file_loaded()
     overlay.clear_cache()
     if not state.job.running:
         state.job.last_message = ""

@@ -58,5 +58,15 @@ def format_eta(seconds) -> str:
     return f"{h} h {m:02d} min"
 
 
+#: bumped by the add-on's load_post handler: a job started before another file was
+#: opened (or the file reverted) never puts its result into the new file's scenes
+file_generation = 0
+
+
+def file_loaded() -> None:
+    global file_generation
+    file_generation += 1
+
+
 job = JobState()          # the generation job (one at a time)
 install = JobState()      # the dependency install

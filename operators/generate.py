@@ -8,7 +8,11 @@ main thread after the worker's 'done', and never while a render runs (deferred u
 it ends).  In background mode (``blender -b``, ``blender -c angie``, the bpy module)
 it runs synchronously and prints progress lines.  On any failure or cancel nothing is
 added to the scene and earlier generated strips stay as they were: the worker writes
-into a sibling folder that replaces the output folder only when complete.
+into a sibling folder that replaces the output folder only when complete.  The
+worker runs with ``--exit-with-parent``: it stops if Blender dies.  A job whose scene
+was deleted, whose sound strip was removed, or that was started before another file
+was opened (or the file reverted) keeps its result on disk and reports where, but adds
+nothing to any scene.
 """
 from __future__ import annotations
 
@@ -53,10 +57,15 @@ class JobRun:
         ed = scene.sequence_editor
         sound = compat.get_strip(ed, inputs.strip_name)
         self.sound_id = str(sound.get("angie_id", "")) if sound is not None else ""
+        # which file and which scene the result belongs to: a scene of the same name in
+        # another file, or a new scene after a deletion, is not this one
+        self.file_generation = state.file_generation
+        self.scene_uid = getattr(scene, "session_uid", None)
         self.argv = [inputs.python, "-s", "-m", "core", "infer",
                      "--audio", audio, "--image", image, "--model", inputs.model,
                      "--out", inputs.out_dir, "--fps", inputs.fps, "--frames", str(inputs.frames),
-                     "--format", inputs.fmt, *inputs.options, "--progress", "json"]
+                     "--format", inputs.fmt, *inputs.options, "--progress", "json",
+                     "--exit-with-parent"]
         try:
             os.makedirs(os.path.dirname(inputs.out_dir) or ".", exist_ok=True)
         except OSError as e:
@@ -95,8 +104,12 @@ class JobRun:
 def finish(run: JobRun) -> tuple[bool, str]:
     """Insert the finished job's strips (main thread, not during a render)."""
     inp = run.inputs
+    if state.file_generation != run.file_generation:
+        return False, (f"Another file was opened (or the file reverted) while generating, so "
+                       f"nothing was added; the frames are in {inp.out_dir}")
     scene = bpy.data.scenes.get(inp.scene_name)
-    if scene is None or scene.sequence_editor is None:
+    if (scene is None or scene.sequence_editor is None
+            or getattr(scene, "session_uid", None) != run.scene_uid):
         return False, f"The scene '{inp.scene_name}' is gone; the frames are in {inp.out_dir}"
     sound = strips_mod.find_sound(scene.sequence_editor, inp.strip_name, run.sound_id)
     if sound is None:
