@@ -254,8 +254,9 @@ def load_audio(path, sr: int = 16000, max_seconds: Optional[float] = None) -> np
         raise _bad(path, "has an invalid sample rate", _FIX_FORMAT)
     if max_seconds is not None and wave.size / rate > max_seconds:
         raise too_long(wave.size / rate)
+    # in place: the decoded wave is ours, and a second copy of an hour is 230 MB
     wave = np.nan_to_num(np.ascontiguousarray(wave, np.float32), nan=0.0, posinf=0.0,
-                         neginf=0.0)
+                         neginf=0.0, copy=False)
     # float files may hold any finite value; 1e38 would overflow the resampler to inf/NaN
     np.clip(wave, -_MAX_AMPLITUDE, _MAX_AMPLITUDE, out=wave)
     if rate != sr:
@@ -396,8 +397,9 @@ def _tempogram(env: np.ndarray, cfg: AudioConfig) -> np.ndarray:
     half = win // 2
     padded = np.pad(env, (half, half), mode="linear_ramp", end_values=(0, 0))
     out = np.empty((win, n), np.float32)
-    for a in range(0, n, _BLOCK_FRAMES * 4):
-        b = min(n, a + _BLOCK_FRAMES * 4)
+    # columns are independent; a block's FFT temporaries are about 80 KB per column
+    for a in range(0, n, _BLOCK_FRAMES):
+        b = min(n, a + _BLOCK_FRAMES)
         out[:, a:b] = librosa.feature.tempogram(
             onset_envelope=padded[a:b - 1 + win], sr=cfg.sample_rate,
             hop_length=cfg.onset_hop, win_length=win, center=False)
@@ -414,6 +416,40 @@ def _local_tempo(env: np.ndarray, tg: np.ndarray, cfg: AudioConfig) -> np.ndarra
         out[a:b] = np.asarray(librosa.feature.tempo(
             onset_envelope=env, sr=cfg.sample_rate, hop_length=cfg.onset_hop,
             tg=tg[:, a:b], aggregate=None, max_tempo=_TEMPO_MAX_BPM), np.float64).reshape(-1)
+    return out
+
+
+#: the constant-Q chromagram is computed on blocks of this many seconds with
+#: _CHROMA_MARGIN_S of audio on each side (whole-file CQT temporaries grow by about 30 MB
+#: per minute of audio); audio up to _CHROMA_BLOCK_S + 2 margins is one block, the exact
+#: whole-file result
+_CHROMA_BLOCK_S = 120.0
+_CHROMA_MARGIN_S = 4.0
+
+
+def _chroma(w: np.ndarray, cfg: AudioConfig) -> np.ndarray:
+    """librosa.feature.chroma_cqt(y=w, hop_length=hop, tuning=0), (n_chroma, frames),
+    in blocks whose margins cover the longest constant-Q filter (about 1.6 s at the
+    lowest bin) and the early downsampling's filters, so the kept frames agree with the
+    whole-file computation within float error (tests/core/test_audio.py)."""
+    import librosa
+    sr, hop = cfg.sample_rate, cfg.onset_hop
+
+    def cqt(y):
+        c = librosa.feature.chroma_cqt(y=y, sr=sr, hop_length=hop, tuning=0.0, n_chroma=cfg.n_chroma)
+        return np.nan_to_num(np.asarray(c, np.float32))
+    block = int(_CHROMA_BLOCK_S * sr) // hop            # in frames; blocks start on a frame
+    margin = int(math.ceil(_CHROMA_MARGIN_S * sr / hop))
+    n = 1 + len(w) // hop
+    if n <= block + 2 * margin:
+        return cqt(w)
+    out = np.empty((cfg.n_chroma, n), np.float32)
+    for a in range(0, n, block):
+        b = min(n, a + block)
+        lo = max(0, a - margin)
+        hi = min(len(w), (b + margin) * hop)
+        c = cqt(w[lo * hop:hi])
+        out[:, a:b] = _fit(c[:, a - lo:], b - a)
     return out
 
 
@@ -476,9 +512,7 @@ def onset_analysis(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> dict:
         warnings.simplefilter("ignore")
         env = _fit(_onset_envelope(w, cfg), L)
 
-        chroma = librosa.feature.chroma_cqt(y=w, sr=sr, hop_length=hop, tuning=0.0,
-                                            n_chroma=cfg.n_chroma)
-        chroma = _fit(np.nan_to_num(np.asarray(chroma, np.float32)), L)
+        chroma = _fit(_chroma(w, cfg), L)
 
         if env.any():
             tg = _tempogram(env, cfg)
@@ -525,7 +559,9 @@ def onset_analysis(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> dict:
                 onset_times=np.asarray(onsets, np.float64).reshape(-1), rate=rate)
 
 
-def _onset_matrix(an: dict, n_frames: int, fps: float, cfg: AudioConfig) -> np.ndarray:
+def _onset_columns(an: dict, n_frames: int, fps: float):
+    """Per video frame: the nearest onset frame, the beat flag and the onset strength
+    (vectors of n_frames)."""
     L = an["envelope"].shape[0]
     n = int(n_frames)
     idx = _nearest(np.arange(n, dtype=np.float64) / fps, an["rate"], L)
@@ -541,6 +577,10 @@ def _onset_matrix(an: dict, n_frames: int, fps: float, cfg: AudioConfig) -> np.n
     owner = _nearest(np.arange(L, dtype=np.float64) / an["rate"], fps, n)
     keep = np.arange(L) / an["rate"] * fps < n - 0.5
     np.maximum.at(strength, owner[keep], an["strength"][keep])
+    return idx, beat, strength
+
+
+def _onset_rows(an: dict, idx, beat, strength, cfg: AudioConfig) -> np.ndarray:
     out = np.concatenate([
         an["chroma"].T[idx],
         an["tempogram"].T[idx],
@@ -550,6 +590,29 @@ def _onset_matrix(an: dict, n_frames: int, fps: float, cfg: AudioConfig) -> np.n
     ], axis=1).astype(np.float32)
     assert out.shape[1] == cfg.onset_dim, (out.shape, cfg.onset_dim)
     return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def _onset_matrix(an: dict, n_frames: int, fps: float, cfg: AudioConfig) -> np.ndarray:
+    return _onset_rows(an, *_onset_columns(an, n_frames, fps), cfg)
+
+
+#: video frames per block when the onset feature is pooled to codes block by block
+_CODE_BLOCK_FRAMES = 8192
+
+
+def onset_codes(wave: np.ndarray, n_frames: int, fps, cfg: AudioConfig, frames_per_code: int,
+                _analysis: Optional[dict] = None) -> np.ndarray:
+    """pool_to_codes(onset_features(wave, n_frames, fps, cfg), frames_per_code), the same
+    numbers, without the whole (n_frames, onset_dim) matrix (153 MB for an hour): rows
+    are built and pooled in blocks of whole codes."""
+    fps = _check_frames(n_frames, fps)
+    an = onset_analysis(wave, cfg) if _analysis is None else _analysis
+    idx, beat, strength = _onset_columns(an, n_frames, fps)
+    k = int(frames_per_code)
+    step = max(k, _CODE_BLOCK_FRAMES // k * k)
+    parts = [pool_to_codes(_onset_rows(an, idx[a:a + step], beat[a:a + step], strength[a:a + step], cfg), k)
+             for a in range(0, int(n_frames), step)]
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
 
 
 def onset_features(wave: np.ndarray, n_frames: int, fps=25,
@@ -614,15 +677,22 @@ def features_for(wave: np.ndarray, n_native: int, cfg):
     """MFCC windows (n_native, 28, 12) and per-frame onset features (n_native, D) of the
     first n_native frames at the native rate, the wave zero-padded to cover them (the
     same at inference and in data preparation)."""
+    feats = extract(pad_to_cover(wave, n_native, cfg), n_native, NATIVE_FPS, cfg.audio)
+    return feats.mfcc, feats.onset
+
+
+def pad_to_cover(wave: np.ndarray, n_native: int, cfg) -> np.ndarray:
+    """The wave zero-padded to cover n_native frames at the native rate (itself when it
+    does); a caller that rebinds its name to the result frees the unpadded copy."""
     need = int(math.ceil(n_native / NATIVE_FPS * cfg.audio.sample_rate)) + cfg.audio.onset_hop
     if wave.shape[0] < need:
         wave = np.concatenate([wave, np.zeros(need - wave.shape[0], np.float32)])
-    feats = extract(wave, n_native, NATIVE_FPS, cfg.audio)
-    return feats.mfcc, feats.onset
+    return wave
 
 
 def motion_inputs(wave: np.ndarray, n_native: int, cfg):
     """What the motion predictor reads: MFCC windows (n_native, 28, 12) and the onset
     features pooled to the code rate (n_codes, D)."""
-    mfcc, onset = features_for(wave, n_native, cfg)
-    return mfcc, pool_to_codes(onset, cfg.vq.downsample)
+    wave = pad_to_cover(wave, n_native, cfg)
+    mfcc = mfcc_windows(wave, n_native, NATIVE_FPS, cfg.audio)
+    return mfcc, onset_codes(wave, n_native, NATIVE_FPS, cfg.audio, cfg.vq.downsample)

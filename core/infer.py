@@ -76,7 +76,9 @@ def prepare_audio(audio_path, cfg, opts: GenerateOptions):
     if n_out / opts.fps > opts.max_seconds:
         raise AngieInputError(f"{n_out} frames at {opts.fps:g} fps is longer than the limit of "
                               f"{opts.max_seconds:g} s; split the audio")
-    mfcc, onset_codes = audio_mod.motion_inputs(wave, audio_frames_needed(n_out, opts.fps), cfg)
+    n_native = audio_frames_needed(n_out, opts.fps)
+    wave = audio_mod.pad_to_cover(wave, n_native, cfg)      # rebound: the unpadded copy is freed
+    mfcc, onset_codes = audio_mod.motion_inputs(wave, n_native, cfg)
     del wave
     release_memory()
     return n_out, mfcc, onset_codes

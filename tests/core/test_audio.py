@@ -300,3 +300,37 @@ def test_truncated_wav(tmp_path):
             continue
         expect = (cut - 44) // 2
         assert y.dtype == np.float32 and abs(len(y) - expect) <= 2, (name, len(y), expect)
+
+
+def test_blocked_chroma_agrees_with_the_whole_file(monkeypatch):
+    """Issue 19: the chromagram of long audio is computed in blocks with margins.  Short
+    audio is one block (exactly librosa's result); in blocks (10 s here, to keep the test
+    short) every frame agrees with the whole-file chromagram within float error."""
+    import librosa
+
+    from conftest import speechlike
+    audio_mod, cfg = A, CFG
+    w = speechlike(40.0)
+
+    def whole(y):
+        return np.nan_to_num(librosa.feature.chroma_cqt(y=y, sr=16000, hop_length=cfg.onset_hop, tuning=0.0,
+                                                        n_chroma=cfg.n_chroma).astype(np.float32))
+    short = w[:16000 * 5]
+    assert np.array_equal(audio_mod._chroma(short, cfg), whole(short))
+    monkeypatch.setattr(audio_mod, "_CHROMA_BLOCK_S", 10.0)
+    got, ref = audio_mod._chroma(w, cfg), whole(w)
+    assert got.shape == ref.shape
+    assert np.abs(got - ref).max() < 1e-4
+
+
+def test_onset_codes_in_blocks_equal_pooling_the_whole_matrix(monkeypatch):
+    """Issue 19: motion_inputs pools the onset feature block by block; the codes are the
+    same numbers as pool_to_codes of the whole matrix (one block and several)."""
+    from conftest import speechlike
+    w = speechlike(6.0)
+    n = 151                                   # not a multiple of the code length
+    ref = A.pool_to_codes(A.onset_features(w, n, FPS, CFG), 8)
+    an = A.onset_analysis(w, CFG)
+    assert np.array_equal(A.onset_codes(w, n, FPS, CFG, 8, _analysis=an), ref)
+    monkeypatch.setattr(A, "_CODE_BLOCK_FRAMES", 20)      # blocks of 16 frames: 2 codes
+    assert np.array_equal(A.onset_codes(w, n, FPS, CFG, 8, _analysis=an), ref)
