@@ -311,15 +311,22 @@ def _power_blocks(wave: np.ndarray, n_fft: int, hop: int, win_length: int):
     import scipy.fft
     import scipy.signal
     pad = n_fft // 2
-    y = np.pad(wave.astype(np.float32, copy=False), (pad, pad))
-    n_frames = 1 + (len(y) - n_fft) // hop
+    w = wave.astype(np.float32, copy=False)
+    n_frames = 1 + (len(w) + 2 * pad - n_fft) // hop
     win = scipy.signal.get_window("hann", win_length, fftbins=True).astype(np.float32)
     lp = (n_fft - win_length) // 2
     window = np.zeros(n_fft, np.float32)
     window[lp:lp + win_length] = win
-    frames = np.lib.stride_tricks.sliding_window_view(y, n_fft)[::hop]   # a view
     for a in range(0, n_frames, _BLOCK_FRAMES):
-        blk = frames[a:a + _BLOCK_FRAMES] * window
+        # the block's samples of the zero-padded wave, without padding the whole wave (a
+        # copy of an hour is 230 MB): zeros only where the block reaches past an end
+        b = min(n_frames, a + _BLOCK_FRAMES)
+        lo, hi = a * hop - pad, (b - 1) * hop - pad + n_fft
+        seg = w[max(lo, 0):min(hi, len(w))]
+        if lo < 0 or hi > len(w):
+            seg = np.concatenate([np.zeros(max(0, -lo), np.float32), seg,
+                                  np.zeros(max(0, hi - len(w)), np.float32)])
+        blk = np.lib.stride_tricks.sliding_window_view(seg, n_fft)[::hop] * window
         spec = scipy.fft.rfft(blk, axis=1)                 # complex64 for float32
         yield a, (spec.real ** 2 + spec.imag ** 2).astype(np.float32).T
 
