@@ -534,7 +534,7 @@ def test_loaders_name_their_input(base, no_unpickling):
     from core.checkpoint import load_checkpoint
     from core.images import load_reference
     from core.models.angie import load_model
-    loaders = {"audio": lambda p: load_audio(p, max_seconds=1200), "image": lambda p: load_reference(p, 64),
+    loaders = {"audio": lambda p: load_audio(p, max_seconds=7200), "image": lambda p: load_reference(p, 64),
                "model": load_model}
     for case in CASES:
         if case.ok or case.kind == "out":

@@ -82,7 +82,10 @@ def test_kill_9_keeps_previous_result_and_next_run_cleans_up(previous, tmp_path,
     assert proc.returncode == -signal.SIGKILL
     assert tree_digest(out) == keep, "kill -9 touched the previous result"
     left = sorted(os.listdir(tmp_path))
-    stale = [n for n in left if n != "out"]
+    # the killed run's lock file stays (flock released by the kernel; it names the dead
+    # pid and the next run takes it over, test_lifeline.py)
+    assert "out.lock" in left
+    stale = [n for n in left if n not in ("out", "out.lock")]
     # nothing that looks like a finished result: only the killed run's partial folder
     assert len(stale) == 1 and stale[0].startswith(f"out.partial-{proc.pid}-"), left
     partial = tmp_path / stale[0]
