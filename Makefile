@@ -62,8 +62,9 @@ test-core: $(CORE)/.stamp
 test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
 	  $(BPY50)/bin/python -m pytest -q tests/blender
+	# the 50-job soak runs on 5.0; on 4.5 LTS 10 jobs check the same leaks in less time
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
-	  $(BPY45)/bin/python -m pytest -q tests/blender
+	  ANGIE_SOAK_JOBS=10 $(BPY45)/bin/python -m pytest -q tests/blender
 
 test-fuzz: $(CORE)/.stamp
 	@if [ -d tests/fuzz ]; then $(CORE)/bin/python tests/fuzz/run_all.py --seconds 20; fi

@@ -3,6 +3,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: the longest audio a job takes (2 hours): the frames are streamed and the rendering's
+#: memory is flat in the length; the features' is not yet (README, "Long audio")
+MAX_SECONDS = 2 * 3600.0
+
 
 @dataclass
 class GenerateOptions:
@@ -21,7 +25,7 @@ class GenerateOptions:
     overlay_width: float = 2.0
     overlay_labels: bool = False
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
-    max_seconds: float = 20 * 60.0
+    max_seconds: float = MAX_SECONDS
     watermark: bool = True              # invisible mark in the frames' pixels (metadata is always written)
     precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
 
