@@ -155,12 +155,5 @@ class SEQUENCER_PT_angie_overlay(_Base, bpy.types.Panel):
 CLASSES = (SEQUENCER_PT_angie, SEQUENCER_PT_angie_model, SEQUENCER_PT_angie_output,
            SEQUENCER_PT_angie_overlay)
 
-
-def register():
-    for c in CLASSES:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+# registers in order, unregisters in reverse
+register, unregister = bpy.utils.register_classes_factory(CLASSES)

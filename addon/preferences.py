@@ -77,12 +77,5 @@ class ANGIE_AP_preferences(bpy.types.AddonPreferences):
 
 CLASSES = (ANGIE_AP_preferences,)
 
-
-def register():
-    for c in CLASSES:
-        bpy.utils.register_class(c)
-
-
-def unregister():
-    for c in reversed(CLASSES):
-        bpy.utils.unregister_class(c)
+# registers in order, unregisters in reverse
+register, unregister = bpy.utils.register_classes_factory(CLASSES)
