@@ -16,6 +16,8 @@ from .errors import AngieCancelled, AngieInputError, one_line
 
 COMMANDS = {
     "infer": ("core.infer", "generate a gesture video from speech and one image"),
+    "motion": ("core.motion_cli", "speech or a driving video to motion files (no frames)"),
+    "render": ("core.render_cli", "frames from a motion file (no audio)"),
     "synth": ("core.lab.synth", "render the synthetic speaker benchmark"),
     "prepare": ("core.lab.data", "prepare a dataset of talking-speaker videos"),
     "train": ("core.lab.train", "train a stage (motion, vq, gpt) or --all"),
@@ -50,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"angie: unknown command '{name}'\n\n{usage()}", file=sys.stderr)
         return 2
     as_json = _json_mode(rest)
-    if name in ("infer", "bench"):
+    if name in ("infer", "bench", "motion", "render"):
         # before torch (and its OpenMP) is loaded: idle OpenMP threads sleep instead of
         # spinning, so a machine busy with other work (Blender, another job) does not make
         # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)

@@ -122,9 +122,10 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         mu_all, Lp_all = resample_motion(motion, n_out, opts.fps)
         del motion
         release_memory()
+        from .direct import record_for_job, shape_motion    # gesture controls (untouched at the defaults)
+        mu_all, Lp_all = shape_motion(mu_all, Lp_all, renderer.mu0, renderer.Lp0, opts.energy, opts.freeze)
 
-        from .provenance import record_for
-        record = record_for(audio_path, image_path, model_path, opts, n_out)   # inputs are valid here
+        record = record_for_job(audio_path, image_path, model_path, opts, n_out)   # inputs are valid here
         stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, provenance=record)
         job.commit()
     S = cfg.image_size
@@ -182,10 +183,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-watermark", dest="watermark", action="store_false",
                    help="leave the invisible watermark out of the frames (the provenance metadata stays)")
     p.add_argument("--progress", choices=("text", "json"), default="text")
+    p.add_argument("--energy", type=float, default=1.0,
+                   help="gesture energy: 0 still, 1 as predicted, up to 2")
+    p.add_argument("--freeze", default="", help="regions that keep the reference pose, e.g. 3,7")
     return p
 
 
 def main(argv: list[str]) -> int:
+    if "--driving" in argv:         # a video drives the motion instead of speech (core/direct.py)
+        from .direct import infer_driving_main
+        return infer_driving_main(argv)
+    from .direct import check_energy, parse_freeze
     a = build_parser().parse_args(argv)
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=a.frames, seed=a.seed, sampling=a.sampling,
                            temperature=a.temperature, top_k=a.top_k, device=a.device,
@@ -193,7 +201,8 @@ def main(argv: list[str]) -> int:
                            overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            overlay_colors=_parse_colors(a.overlay_colors), max_seconds=a.max_seconds,
-                           precision=a.precision, watermark=a.watermark)
+                           precision=a.precision, watermark=a.watermark,
+                           energy=check_energy(a.energy), freeze=parse_freeze(a.freeze))
     if a.batch_size is not None and a.batch_size < 1:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
     setup_worker(a.threads)

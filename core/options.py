@@ -23,5 +23,7 @@ class GenerateOptions:
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
     max_seconds: float = 20 * 60.0
     watermark: bool = True              # invisible mark in the frames' pixels (metadata is always written)
+    energy: float = 1.0                 # gesture energy: the deltas about the reference pose scaled (0..2)
+    freeze: tuple = ()                  # regions held at the reference pose
     precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
 

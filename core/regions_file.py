@@ -19,13 +19,14 @@ class RegionsFile:
     """regions.json, written frame by frame (memory does not grow with the audio).
     An OSError (disk full, ...) becomes the writer's one-line AngieInputError."""
 
-    def __init__(self, path, fps, n_frames, width, height, num_regions):
+    def __init__(self, path, fps, n_frames, width, height, num_regions, extra: dict | None = None):
         self.path = os.fspath(path)
         self.f = self._io(open, self.path, "w", encoding="utf-8")
         head = {"format": FORMAT, "version": VERSION, "fps": fps, "n_frames": n_frames,
                 "width": width, "height": height, "num_regions": num_regions,
                 "coordinates": "pixels; origin top-left corner; x right, y down; "
                                "pixel (c, r) covers [c, c+1) x [r, r+1)"}
+        head.update(extra or {})    # a motion file's provenance and exact-value note (core/motion_file.py)
         self._io(self.f.write, json.dumps(head)[:-1] + ', "frames": [\n')
         self.n = 0
 
@@ -35,10 +36,13 @@ class RegionsFile:
         except OSError as e:
             raise AngieInputError(os_error_message(e, "regions.json", os.path.dirname(self.path))) from None
 
-    def add(self, mu_px, cov_px) -> None:
-        """One frame: mu_px (K, 2) and cov_px (K, 2, 2) numpy arrays in pixels."""
+    def add(self, mu_px, cov_px, exact: str | None = None) -> None:
+        """One frame: mu_px (K, 2) and cov_px (K, 2, 2) numpy arrays in pixels; `exact`
+        the frame's lossless network values (motion_file.encode_exact), if any."""
         import numpy as np      # here, not at import time: Blender reads these files
         rec = {"mu": np.round(mu_px, 4).tolist(), "cov": np.round(cov_px, 4).tolist()}
+        if exact is not None:
+            rec["z"] = exact
         self._io(self.f.write, ("" if self.n == 0 else ",\n") + json.dumps(rec))
         self.n += 1
 

@@ -1,0 +1,2 @@
+"""`python -m core render`: core/direct.py."""
+from .direct import render_main as main  # noqa: F401
