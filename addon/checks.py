@@ -201,6 +201,10 @@ def worker_options(settings, model_path: str) -> list[str]:
         opts.append("--no-overlay")
     if not settings.watermark:
         opts.append("--no-watermark")
+    if abs(settings.energy - 1.0) > 1e-6:
+        opts += ["--energy", f"{settings.energy:.4g}"]
+    if settings.freeze.strip():
+        opts += ["--freeze", settings.freeze.strip()]
     return opts
 
 

@@ -224,3 +224,25 @@ def is_render_running() -> bool:
         except (ValueError, TypeError):
             pass
     return False
+
+
+# --------------------------------------------------------------------------- animation
+def fcurves_of(id_data):
+    """The F-curves of an ID's assigned action, or None.  4.4 put them in a channelbag
+    of the action's slot (``action.fcurves`` is gone in 5.0)."""
+    adt = getattr(id_data, "animation_data", None)
+    act = adt.action if adt is not None else None
+    if act is None:
+        return None
+    if VERSION >= (4, 4, 0):
+        from bpy_extras import anim_utils
+        slot = getattr(adt, "action_slot", None)
+        bag = anim_utils.action_get_channelbag_for_slot(act, slot) if slot is not None else None
+        return bag.fcurves if bag is not None else None
+    return act.fcurves
+
+
+def invalidate_strip_cache(strip) -> None:
+    """Make the sequencer read a strip's files again (they were replaced on disk)."""
+    if hasattr(strip, "invalidate_cache"):
+        strip.invalidate_cache("RAW")

@@ -136,9 +136,33 @@ def regions_file(strip) -> str:
 
 def strip_lines(strip, frame: int, fit_scale: float = 1.0) -> list[list[tuple]]:
     """View-space polylines (one per region) of ``strip`` at ``frame``."""
+    return [pts for _, pts in strip_regions(strip, frame)]
+
+
+def _curve_frame(strip, idx: int):
+    """The frame's regions from the strip's region curves (the edited motion), or None
+    when the strip has none (operators/motion.py keys them)."""
+    size = strip.get("angie_size")
+    if not strip.get("angie_regions") or size is None:
+        return None
+    from ..core.motion_file import props_to_frame
+    from ..operators.motion import frame_props
+    props = frame_props(strip.id_data, strip, idx)
+    return None if props is None else (props_to_frame(props), int(size[0]), int(size[1]))
+
+
+def strip_regions(strip, frame: int) -> list[tuple[int, list[tuple]]]:
+    """(region index, view-space polyline) of ``strip`` at ``frame``: from its region
+    curves when it has them, else from the job's regions.json."""
     idx = frame_index(strip, frame)
     if idx is None:
         return []
+    cf = _curve_frame(strip, idx)
+    if cf is not None:
+        rec, w, h = cf
+        xf = strip_transform(strip)
+        return [(k, image_to_view(pts, w, h, xf)) for k, (mu, cov) in enumerate(zip(rec["mu"], rec["cov"]))
+                if (pts := ellipse_points(mu, cov))]
     data = load_regions(regions_file(strip))
     if not data:
         return []
@@ -151,11 +175,16 @@ def strip_lines(strip, frame: int, fit_scale: float = 1.0) -> list[list[tuple]]:
     rec = frames[idx]
     xf = strip_transform(strip)
     lines = []
-    for mu, cov in zip(rec.get("mu", []), rec.get("cov", [])):
+    for k, (mu, cov) in enumerate(zip(rec.get("mu", []), rec.get("cov", []))):
         pts = ellipse_points(mu, cov)
         if pts:
-            lines.append(image_to_view(pts, w, h, xf))
+            lines.append((k, image_to_view(pts, w, h, xf)))
     return lines
+
+
+def region_set(text: str) -> set:
+    """'2,5' -> {2, 5}; anything that is no number is ignored (a list being typed)."""
+    return {int(v) for v in str(text).replace(" ", "").split(",") if v.isdigit()}
 
 
 # --------------------------------------------------------------------------- drawing
@@ -204,24 +233,29 @@ def _draw(context):
     width = settings.overlay_width
     gpu.state.blend_set("ALPHA")
     try:
+        hidden = region_set(settings.hidden_regions)
         for strip in strips:
-            lines = strip_lines(strip, frame)
-            cols = palette(len(lines))
-            for i, pts in enumerate(lines):
+            lines = strip_regions(strip, frame)
+            cols = palette(max([k for k, _ in lines], default=0) + 1)
+            for i, pts in lines:
+                if i in hidden:
+                    continue
                 if settings.overlay_color_mode == "SINGLE":
                     col = tuple(settings.overlay_color)
                 else:
                     col = cols[i]
                 col = (col[0], col[1], col[2], col[3] * settings.overlay_opacity)
+                if i == settings.active_region:      # the selected region stands out
+                    col = (1.0, 1.0, 1.0, 1.0)
+                _shader.bind()
+                _shader.uniform_float("lineWidth", width * (2.5 if i == settings.active_region else 1.0))
                 seg = []
                 for j in range(len(pts)):
                     x0, y0 = pts[j]
                     x1, y1 = pts[(j + 1) % len(pts)]
                     seg += [(x0, y0, 0.0), (x1, y1, 0.0)]
                 batch = batch_for_shader(_shader, "LINES", {"pos": seg})
-                _shader.bind()
                 _shader.uniform_float("viewportSize", (region.width, region.height))
-                _shader.uniform_float("lineWidth", width)
                 _shader.uniform_float("color", col)
                 batch.draw(_shader)
     finally:

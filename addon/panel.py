@@ -152,8 +152,40 @@ class SEQUENCER_PT_angie_overlay(_Base, bpy.types.Panel):
         col.prop(s, "overlay_opacity")
 
 
+class SEQUENCER_PT_angie_motion(_Base, bpy.types.Panel):
+    bl_label = "Motion"
+    bl_parent_id = "SEQUENCER_PT_angie"
+
+    def draw(self, context):
+        layout = self.layout
+        scene, s = _settings(context)
+        col = layout.column()
+        col.use_property_split = True
+        col.use_property_decorate = False
+        col.prop(s, "energy")
+        col.prop(s, "freeze")
+        col.prop(s, "hidden_regions")
+        col.prop(s, "active_region")
+        keyed = [g for g in generated_strips(scene, role="frames") if g.get("angie_regions")]
+        if keyed:
+            # the selected region's keyed values at the current frame (edit them in the
+            # Graph Editor, channels "ANGIE region N" under the strip)
+            k = s.active_region
+            strip = compat.active_strip(context)
+            strip = strip if strip in keyed else keyed[0]
+            if 0 <= k < int(strip.get("angie_regions", 0)):
+                box = layout.box()
+                box.label(text=f"Region {k} of '{strip.name}'")
+                for p in ("x", "y", "sx", "sy", "rot"):
+                    box.prop(strip, f'["angie_r{k}_{p}"]', text=p)
+        layout.prop(s, "render_all")
+        row = layout.row(align=True)
+        row.operator("angie.render_motion", icon="RENDER_ANIMATION")
+        row.operator("angie.reset_motion", icon="LOOP_BACK")
+
+
 CLASSES = (SEQUENCER_PT_angie, SEQUENCER_PT_angie_model, SEQUENCER_PT_angie_output,
-           SEQUENCER_PT_angie_overlay)
+           SEQUENCER_PT_angie_overlay, SEQUENCER_PT_angie_motion)
 
 
 def register():

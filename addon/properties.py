@@ -115,6 +115,21 @@ class ANGIE_PG_settings(bpy.types.PropertyGroup):
         description="Mark the generated frames as generated with an invisible watermark in their "
                     "pixels (the provenance metadata is written either way)",
         default=True)
+    # directing the motion (operators/motion.py)
+    energy: FloatProperty(name="Gesture Energy",
+                          description="0 still, 1 as predicted, 2 twice the gestures (the change "
+                                      "from the reference pose scaled)",
+                          default=1.0, min=0.0, max=2.0, subtype="FACTOR")
+    freeze: StringProperty(name="Frozen Regions",
+                           description="Regions that keep the reference pose, e.g. 3,7", default="")
+    active_region: IntProperty(name="Region", description="The region shown highlighted in the preview",
+                               default=-1, min=-1, max=63, update=_redraw)
+    hidden_regions: StringProperty(name="Hidden Regions",
+                                   description="Regions the live overlay leaves out, e.g. 0,4",
+                                   default="", update=_redraw)
+    render_all: BoolProperty(name="Render All Frames",
+                             description="Render every frame again, not only those whose motion changed",
+                             default=False)
 
 
 CLASSES = (ANGIE_PG_settings,)

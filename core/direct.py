@@ -266,23 +266,24 @@ def parse_range(text, n: int):
     return a, b
 
 
-def _kept_frames(keep_from, frames_new: list, opts) -> set:
-    """Frame numbers whose motion (rounded as regions.json stores it) equals that of the
-    job in `keep_from` and whose files are there: those are copied, not rendered."""
+def _kept_frames(keep_from, frames_in: list, opts) -> dict:
+    """{frame number: that job's regions.json frame} for the frames whose motion, as the
+    motion file gives it, is the one the job in `keep_from` rendered (and whose files are
+    there): those are copied, not rendered."""
     if not keep_from:
-        return set()
+        return {}
     try:
         old = read_regions(os.path.join(keep_from, "regions.json"))["frames"]
     except AngieInputError:
-        return set()
-    keep = set()
-    for i, fr in enumerate(frames_new):
-        if i < len(old) and old[i].get("mu") == fr["mu"] and old[i].get("cov") == fr["cov"]:
+        return {}
+    keep = {}
+    for i, fr in enumerate(frames_in):
+        if i < len(old) and old[i].get("mu") == fr.get("mu") and old[i].get("cov") == fr.get("cov"):
             names = [os.path.join(keep_from, "frames", f"frame_{i + 1:06d}.{opts.fmt}")]
             if opts.overlay:
                 names.append(os.path.join(keep_from, "overlay", f"frame_{i + 1:06d}.{opts.fmt}"))
             if all(os.path.isfile(p) for p in names):
-                keep.add(i + 1)
+                keep[i + 1] = old[i]
     return keep
 
 
@@ -339,11 +340,13 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
             # regions.json of every frame, as stream_frames rounds it
             mu_px, cov_px = regions_to_pixels(mu.float(), L_to_cov(Lp).float(), S, S)
             mu_px, cov_px = mu_px.cpu().numpy(), cov_px.cpu().numpy()
-            new_frames = [{"mu": np.round(mu_px[t], 4).tolist(), "cov": np.round(cov_px[t], 4).tolist()}
-                          for t in range(N)]
             wanted = set(range(rng[0], rng[1] + 1)) if rng else set(range(1, N + 1))
-            kept = _kept_frames(keep_from, new_frames, opts) & wanted
+            old = _kept_frames(keep_from, data["frames"], opts)
+            kept = set(old) & wanted
             todo = sorted(wanted - kept)
+            for n in kept:      # a kept frame's regions as that job wrote them (float32 values)
+                mu_px[n - 1] = np.asarray(old[n]["mu"], np.float32)
+                cov_px[n - 1] = np.asarray(old[n]["cov"], np.float32)
             subs = ["frames"] + (["overlay"] if opts.overlay else [])
             for s in subs:
                 os.makedirs(os.path.join(job.path, s), exist_ok=True)
@@ -484,6 +487,7 @@ def render_parser():
     p.add_argument("--no-overlay", dest="overlay", action="store_false")
     p.add_argument("--overlay-width", type=float, default=2.0)
     p.add_argument("--overlay-labels", action="store_true")
+    p.add_argument("--overlay-colors", default=None, help="'r,g,b,a;...' one per region, values 0..1")
     p.add_argument("--no-watermark", dest="watermark", action="store_false")
     return p
 
@@ -500,13 +504,15 @@ def _motion_fmt(path) -> str:
 
 
 def render_main(argv) -> int:
+    from .infer import _parse_colors
     from .runtime import setup_worker
     a = render_parser().parse_args(argv)
     if a.batch_size is not None and a.batch_size < 1:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
     opts = GenerateOptions(device=a.device, batch_size=a.batch_size, fmt=a.fmt or _motion_fmt(a.motion),
                            overlay=a.overlay, overlay_width=a.overlay_width,
-                           overlay_labels=a.overlay_labels, watermark=a.watermark)
+                           overlay_labels=a.overlay_labels, watermark=a.watermark,
+                           overlay_colors=_parse_colors(a.overlay_colors))
     setup_worker(a.threads)
     cancel = _cancel_on_signals()
     as_json = a.progress == "json"

@@ -49,13 +49,14 @@ def px_to_grid(mu, cov, width: int, height: int):
     sx, sy = width / 2.0, height / 2.0
     gx, gy = mu[0] / sx - 1.0, mu[1] / sy - 1.0
     cxx, cxy, cyy = cov[0][0] / (sx * sx), cov[0][1] / (sx * sy), cov[1][1] / (sy * sy)
-    if not cxx > 0:
+    # regions.json rounds to 1e-4 px^2 and Blender keys are float32: a flat ellipse may
+    # read back a hair from singular; within that it is floored as regions.cov_to_L does
+    cpx = (cov[0][0], cov[0][1], cov[1][1])
+    if cpx[0] < 0 or cpx[2] < 0 or cpx[0] * cpx[2] - cpx[1] ** 2 < -1e-3 * (cpx[0] + cpx[2] + 1e-4):
         return None
-    l1 = math.sqrt(cxx)
+    l1 = math.sqrt(max(cxx, 1e-10))
     l2 = cxy / l1
-    d = cyy - l2 * l2
-    if not d > 0:
-        return None
+    d = max(cyy - l2 * l2, 1e-10)
     return (gx, gy), (l1, l2, math.sqrt(d))
 
 
@@ -112,6 +113,15 @@ def same_props(a, b, tol: float = TOLERANCE) -> bool:
     return all(abs(x - y) <= tol * max(1.0, abs(y)) for pa, pb in zip(a, b) for x, y in zip(pa, pb))
 
 
+def same_frame(a: dict, b: dict, tol: float = TOLERANCE) -> bool:
+    """Two regions.json frames show the same motion (within Blender's float32 keys)."""
+    def flat(fr):
+        return [float(v) for m in fr["mu"] for v in m] + \
+            [float(v) for c in fr["cov"] for row in c for v in row]
+    fa, fb = flat(a), flat(b)
+    return len(fa) == len(fb) and all(abs(x - y) <= tol * max(1.0, abs(y)) for x, y in zip(fa, fb))
+
+
 # --- a motion file's frames, checked -------------------------------------------------
 def frame_values(path, data: dict, num_regions: int) -> list:
     """Every frame's K * 5 grid values (mu, Lp): "z" where it is present and whole,
@@ -142,7 +152,9 @@ def frame_values(path, data: dict, num_regions: int) -> list:
             if not all(math.isfinite(v) for v in (*m, *c[0], *c[1])):
                 raise AngieInputError(f"{where} region {k} has a value that is not a number; "
                                       "fix the keys of that frame (or Reset motion)")
-            if not (0.0 <= m[0] <= W and 0.0 <= m[1] <= H):
+            # the predicted motion itself may step past the border (drift); a whole frame
+            # beyond it is an edit gone wrong
+            if not (-W <= m[0] <= 2 * W and -H <= m[1] <= 2 * H):
                 raise AngieInputError(f"{where} region {k} centre ({m[0]:.1f}, {m[1]:.1f}) is outside "
                                       f"the {W} x {H} frame; move it back inside")
         exact = decode_exact(fr.get("z"), K)
@@ -153,7 +165,7 @@ def frame_values(path, data: dict, num_regions: int) -> list:
         for k, (m, c) in enumerate(pairs):
             g = px_to_grid(m, c, W, H)
             if g is None or abs(c[0][1] - c[1][0]) > 1e-6 * max(1.0, abs(c[0][1])) or \
-                    max(c[0][0], c[1][1]) > 4.0 * max(W, H) ** 2:
+                    max(c[0][0], c[1][1]) > 100.0 * max(W, H) ** 2:   # sigma 10 frames
                 raise AngieInputError(f"{where} region {k} shape is no ellipse inside the frame "
                                       "(scale zero, negative or far too large); fix its scale keys")
             vals_mu += g[0]

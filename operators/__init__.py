@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import bpy
 
-from . import cli, generate, install, worker
+from . import cli, generate, install, motion, worker
 
-CLASSES = generate.CLASSES + install.CLASSES
+CLASSES = generate.CLASSES + install.CLASSES + motion.CLASSES
 
 
 def register():

@@ -22,6 +22,7 @@ import bpy
 from bpy.props import BoolProperty, StringProperty
 
 from ..addon import checks, compat, env, state
+from ..core.errors import AngieInputError
 from ..addon.properties import TAG_DIR, TAG_JOB, generated_strips
 from . import strips as strips_mod
 from .worker import Worker, one_line, write_log
@@ -108,6 +109,11 @@ def finish(run: JobRun) -> tuple[bool, str]:
     except strips_mod.PlacementError as e:
         return False, str(e)
     n = len(frames.elements)
+    from .motion import import_motion       # the regions become the strip's animation
+    try:
+        import_motion(scene, frames, os.path.join(inp.out_dir, "regions.json"))
+    except AngieInputError as e:
+        return True, f"Generated {n} frames for '{sound.name}' in {inp.out_dir} (no region curves: {e})"
     return True, f"Generated {n} frames for '{sound.name}' in {inp.out_dir}"
 
 
@@ -172,7 +178,7 @@ class ANGIE_OT_generate(bpy.types.Operator):
         if result is None:
             return {"CANCELLED"}
         if result.status == "done":
-            ok, msg = finish(run)
+            ok, msg = run.finish() if hasattr(run, "finish") else finish(run)
             state.job.last_message = msg
             if ok:
                 self.report({"INFO"}, msg)
