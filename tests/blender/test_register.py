@@ -9,7 +9,8 @@ from angie_bpy import PKG, addon_module, ensure_enabled, reset_blender
 CLASS_NAMES = ("ANGIE_OT_generate", "ANGIE_OT_remove_generated", "ANGIE_OT_toggle_overlay",
                "ANGIE_OT_open_output_folder", "ANGIE_OT_install_dependencies",
                "ANGIE_OT_check_dependencies", "SEQUENCER_PT_angie", "SEQUENCER_PT_angie_model",
-               "SEQUENCER_PT_angie_output", "SEQUENCER_PT_angie_overlay", "ANGIE_PG_settings")
+               "SEQUENCER_PT_angie_output", "SEQUENCER_PT_angie_overlay", "ANGIE_PG_settings",
+               "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion")
 
 
 def _registered_classes():
