@@ -23,7 +23,7 @@ from .framerate import parse_fps
 from .motion import audio_frames_needed, output_frames, predict_motion, resample_motion
 from .options import GenerateOptions
 from .regions import ANCHOR_S
-from .render import FrameRenderer, autocast_dtype, stream_frames
+from .render import FrameRenderer, resolve_precision, stream_frames
 from .runtime import release_memory, resolve_device, setup_worker
 
 
@@ -96,7 +96,7 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
     if opts.sampling not in ("top1", "sample"):
         raise AngieInputError(f"sampling '{opts.sampling}' is not top1 or sample")
     device = resolve_device(opts.device)
-    autocast_dtype(device, opts.precision)          # an unknown precision fails before any work
+    resolve_precision(device, opts.precision)       # an unknown precision fails before any work
     torch.manual_seed(opts.seed)
     t_start = time.monotonic()
 
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None,
                    help="frames per network batch (default: by device; never changes the frames on the CPU)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                   help="auto: fp32 on the CPU, bf16 (or fp16) autocast on a GPU")
+                   help="auto: bf16 on a GPU and on a CPU with bf16 hardware (AMX-BF16 or AVX512-BF16), else fp32")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: every core)")
     p.add_argument("--no-refine", dest="refine", action="store_false", help="skip the motion refinement")
     p.add_argument("--anchor-s", type=float, default=ANCHOR_S,

@@ -24,5 +24,5 @@ class GenerateOptions:
     overlay_labels: bool = False
     overlay_colors: list | None = None  # K (r, g, b, a) tuples in [0, 1]
     max_seconds: float = 20 * 60.0
-    precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
+    precision: str = "auto"             # "auto" (render.resolve_precision: by the hardware), "fp32", "bf16", "fp16"
 

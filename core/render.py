@@ -2,16 +2,17 @@
 
 `FrameRenderer` computes everything that depends only on the reference once (its
 regions, the flow predictor's source inputs, the generator's encoder features) and
-runs the per-frame part in the blocks' inference forms (models.hourglass).
+runs the per-frame part in inference copies of the networks (models.hourglass) in the
+precision the hardware runs best (`resolve_precision`).  Determinism: the same seed and
+settings (batch size, threads, precision) give the same bytes on the same machine;
+another batch size may move a pixel by one 8-bit level.
 `stream_frames` renders in batches and hands them to the one writer thread
 (writer.FrameWriter), so the networks never wait for the disk and memory stays bounded.
 """
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
-import weakref
 
 import torch
 
@@ -21,111 +22,52 @@ from .regions import regions_to_pixels
 from .writer import FrameFiles, FrameWriter
 
 
-class BatchInvariance:
-    """Makes a batch of frames come out bit for bit as rendering them one by one would.
-
-    torch runs a 3 x 3 convolution of one sample with a small input (at most 20480
-    values: the deep, small feature maps of the hourglasses and tiny's bottleneck) with
-    its native im2col + GEMM kernel, and a batch with oneDNN, which sums in another
-    order: batched frames would differ from frame-by-frame frames in the last bits (up
-    to 2e-5 after the generator).  Inside `active()` every Conv2d of the given networks
-    checks once per input shape, bit for bit against its first sample alone, which way
-    of running the batch agrees: oneDNN as usual (most layers, most of the FLOPs), else
-    the native kernel on the whole batch (it loops over the samples, with the threads
-    over the batch), else sample by sample.  The check costs one sample's convolution per
-    layer and shape, once per process (the verdicts are kept per module).  Used on the
-    CPU only (GPU kernels make no such promise anyway)."""
-
-    _verdicts: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-    BATCHED, NATIVE, PER_SAMPLE = "batched", "native", "per-sample"
-
-    def __init__(self, *modules):
-        self.convs = [m for mod in modules for m in mod.modules() if isinstance(m, torch.nn.Conv2d)]
-
-    @contextlib.contextmanager
-    def active(self):
-        patched = []
-        try:
-            for conv in self.convs:
-                if "forward" not in conv.__dict__:
-                    conv.forward = self._forward_for(conv)   # an instance attribute shadows the method
-                    patched.append(conv)
-            yield self
-        finally:
-            for conv in patched:
-                conv.__dict__.pop("forward", None)
-
-    @staticmethod
-    def _native(fn, *args):
-        set_flag = getattr(torch._C, "_set_mkldnn_enabled", None)
-        if set_flag is None:                 # no switch: the per-sample verdict is taken instead
-            raise RuntimeError("no oneDNN switch")
-        was = torch._C._get_mkldnn_enabled()
-        set_flag(False)
-        try:
-            return fn(*args)
-        finally:
-            set_flag(was)
-
-    @classmethod
-    def _forward_for(cls, conv):
-        base = type(conv).forward
-        seen = cls._verdicts.setdefault(conv, {})
-
-        def per_sample(x, first=None):
-            outs = [base(conv, x[:1]) if first is None else first]
-            return torch.cat(outs + [base(conv, x[i:i + 1]) for i in range(1, x.shape[0])])
-
-        def forward(x):
-            if x.shape[0] == 1 or x.dim() != 4:
-                return base(conv, x)
-            key = (tuple(x.shape), x.dtype, x.device.type, x.is_contiguous(), torch.get_num_threads())
-            verdict = seen.get(key)
-            if verdict == cls.BATCHED:
-                return base(conv, x)
-            if verdict == cls.NATIVE:
-                return cls._native(base, conv, x)
-            if verdict == cls.PER_SAMPLE:
-                return per_sample(x)
-            first = base(conv, x[:1])
-            out = base(conv, x)
-            if torch.equal(out[:1], first):
-                seen[key] = cls.BATCHED
-                return out
-            try:
-                out = cls._native(base, conv, x)
-                if torch.equal(out[:1], first):
-                    seen[key] = cls.NATIVE
-                    return out
-            except RuntimeError:
-                pass
-            seen[key] = cls.PER_SAMPLE
-            return per_sample(x, first)
-        return forward
-
-    def verdicts(self) -> dict:
-        """How many (layer, input shape) pairs run which way (for the benchmark)."""
-        out = {self.BATCHED: 0, self.NATIVE: 0, self.PER_SAMPLE: 0}
-        for c in self.convs:
-            for v in self._verdicts.get(c, {}).values():
-                out[v] += 1
-        return out
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
-def autocast_dtype(device: torch.device, precision: str = "auto"):
-    """None for fp32, else the autocast dtype: "auto" is fp32 on the CPU (nothing else
-    gives the same frames there) and bf16 (fp16 where bf16 is not supported) on a GPU."""
-    if precision in ("fp32", None):
-        return None
-    if precision == "bf16":
-        return torch.bfloat16
-    if precision == "fp16":
-        return torch.float16
+def cpu_has_bf16() -> bool:
+    """Whether this CPU has bf16 arithmetic that oneDNN uses (AMX tiles or AVX512-BF16):
+    there bf16 convolutions run several times faster than fp32 ones; elsewhere torch
+    emulates bf16 (correct, but slower than fp32)."""
+    cpu = getattr(torch, "cpu", None)
+    checks = [getattr(cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    try:
+        return (torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+                and any(bool(c()) for c in checks if c is not None))
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_precision(device: torch.device, precision: str | None = "auto") -> str:
+    """"auto" -> the precision this device runs best: bf16 on a GPU that supports it
+    (else fp16), bf16 on a CPU with bf16 hardware (`cpu_has_bf16`), else fp32.  Other
+    names are checked and returned as they are."""
+    precision = precision or "auto"
+    if precision not in PRECISIONS:
+        raise AngieInputError(f"precision '{precision}' is not one of {', '.join(PRECISIONS)}")
     if precision != "auto":
-        raise AngieInputError(f"precision '{precision}' is not one of auto, fp32, bf16, fp16")
+        return precision
     if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return None
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp16"
+    return "bf16" if device.type == "cpu" and cpu_has_bf16() else "fp32"
+
+
+def precision_dtype(precision: str) -> torch.dtype | None:
+    """The convolutions' dtype of a resolved precision (None: fp32)."""
+    return _DTYPES[precision]
+
+
+def _check_kernels(device: torch.device, dtype) -> None:
+    """One small convolution in dtype: a CPU whose kernels lack it fails here, in one line."""
+    try:
+        with torch.inference_mode():
+            torch.nn.functional.conv2d(torch.zeros(1, 4, 8, 8, device=device, dtype=dtype),
+                                       torch.zeros(4, 4, 3, 3, device=device, dtype=dtype), padding=1)
+    except RuntimeError:
+        name = {torch.float16: "fp16", torch.bfloat16: "bf16"}[dtype]
+        raise AngieInputError(f"precision '{name}' has no convolution kernels on this {device.type}; "
+                              "choose auto or fp32") from None
 
 
 class FrameRenderer:
@@ -133,65 +75,52 @@ class FrameRenderer:
 
     Everything that depends only on the reference (its regions, the flow predictor's
     source inputs: downscaled image, affines and Gaussians; the generator's encoder
-    features and skips) is computed once here; `render` runs only the per-frame part.
-    Everything it runs, it runs in the blocks' inference forms (folded BatchNorm, phase
-    up blocks: models.hourglass.inference_forms)."""
+    features and skips) is computed once here, in fp32 with the modules themselves;
+    `render` runs only the per-frame part, with inference copies of the flow predictor
+    and the generator (models.hourglass.inference_copy: folded BatchNorm, phase up
+    blocks) whose convolutions run in the resolved precision: bf16/fp16 weights
+    converted once and channels-last activations (on a GPU channels-last also in fp32),
+    while the geometry (sparse motions, grid_sample, the mask softmax, flow, occlusion,
+    the final RGB blend) stays fp32."""
 
     @torch.inference_mode()
     def __init__(self, model, source: torch.Tensor, precision: str = "auto"):
-        from .models.hourglass import inference_forms
-        from .regions import L_to_cov
+        from .models.hourglass import inference_copy
         self.model = model
         self.source = source
         self.device = source.device
-        self.amp_dtype = autocast_dtype(self.device, precision)
-        with inference_forms():
-            self.src_regions = model.region_predictor(source)
-            self.mu0 = self.src_regions["mu"][0]
-            self.Lp0 = self.src_regions["Lp"][0]
-            self.flow_prep = model.flow.prepare_source(source, self.src_regions)
-            self.encoded = model.generator.encode(source)
+        self.precision = resolve_precision(self.device, precision)
+        self.dtype = precision_dtype(self.precision)
+        if self.dtype is not None:
+            _check_kernels(self.device, self.dtype)
+        self.src_regions = model.region_predictor(source)
+        self.mu0 = self.src_regions["mu"][0]
+        self.Lp0 = self.src_regions["Lp"][0]
+        self.flow_prep = model.flow.prepare_source(source, self.src_regions)
+        self.encoded = model.generator.encode(source)
         if self.device.type == "cpu":
             # the generator only warps these (grid_sample), and torch's CPU grid_sample
             # gathers a channels-last input's taps from contiguous memory: the same values,
             # its usual contiguous output, in about 3/4 of the time (2 frames at 256 px:
             # 64 ch 44 -> 34 ms, 256 ch at 64 px 17 -> 10 ms)
             self.encoded = [f.contiguous(memory_format=torch.channels_last) for f in self.encoded]
+        # fp32 on a CPU stays contiguous: there the decoder's blends with the warped skips
+        # and the layout copies cost what channels-last convolutions gain
+        cl = self.device.type == "cuda"
+        self.flow = inference_copy(model.flow, self.dtype, channels_last=cl)
+        self.generator = inference_copy(model.generator, self.dtype, channels_last=cl)
+        from .regions import L_to_cov
         self._L_to_cov = L_to_cov
-        self.invariance = (BatchInvariance(model.flow, model.generator)
-                           if self.device.type == "cpu" and self.amp_dtype is None else None)
-
-    def _context(self):
-        from .models.hourglass import inference_forms
-        stack = contextlib.ExitStack()
-        stack.enter_context(inference_forms())
-        if self.invariance is not None:
-            stack.enter_context(self.invariance.active())
-        if self.amp_dtype is not None:
-            stack.enter_context(torch.autocast(self.device.type, dtype=self.amp_dtype))
-        return stack
 
     @torch.inference_mode()
     def predict_flow(self, mu: torch.Tensor, Lp: torch.Tensor) -> dict:
-        """mu (B, K, 2), Lp (B, K, 3) -> the flow predictor's dict (flow, mask, occlusion)."""
-        flow = self.model.flow
-        driving = {"mu": mu, "cov": self._L_to_cov(Lp)}
-        with self._context():
-            if self.invariance is None or mu.shape[0] == 1:
-                return flow.forward_prepared(self.flow_prep, driving)
-            # the per-region affines go through vectorised sin/cos/atan2/sqrt, whose last
-            # bits depend on where a value falls in the vector: computed frame by frame
-            cov = driving["cov"]
-            motions = torch.cat([flow.sparse_motions(self.flow_prep, {"mu": mu[i:i + 1], "cov": cov[i:i + 1]})
-                                 for i in range(mu.shape[0])])
-            return flow.forward_motions(self.flow_prep, driving, motions)
+        """mu (B, K, 2), Lp (B, K, 3) -> the flow predictor's dict (flow, mask, occlusion), fp32."""
+        return self.flow.forward_prepared(self.flow_prep, {"mu": mu, "cov": self._L_to_cov(Lp)})
 
     @torch.inference_mode()
     def generate(self, flow_out: dict) -> torch.Tensor:
         """The flow predictor's dict -> frames (B, 3, H, W) float32 in [0, 1]."""
-        with self._context():
-            out = self.model.generator.decode(self.encoded, flow_out["flow"], flow_out["occlusion"])
-        return out.float()
+        return self.generator.decode(self.encoded, flow_out["flow"], flow_out["occlusion"]).float()
 
     @torch.inference_mode()
     def render(self, mu: torch.Tensor, Lp: torch.Tensor) -> torch.Tensor:
@@ -200,12 +129,16 @@ class FrameRenderer:
 
 
 def default_batch(device: torch.device, image_size: int | None = None) -> int:
-    """Frames per network batch.  GPU: 16.  CPU (measured on 2 cores, CPU time per
-    frame): at 64 x 64 a batch of 8 costs 20% less than frame by frame and more gains
-    nothing; at 256 x 256 the networks are arithmetic-bound and batches of 1, 2 and 4
-    cost the same within 1.5%, so 2 keeps memory low."""
+    """Frames per network batch.  GPU: sized to its memory (about 1 GiB per 256 x 256
+    frame in flight is ample in bf16; 8..64; untested: no GPU was available).  CPU
+    (measured on 2 cores, CPU time per frame): at 64 x 64 a batch of 8 costs 20% less
+    than frame by frame and more gains nothing; at 256 x 256 the networks are
+    arithmetic-bound and batches of 1, 2 and 4 cost the same within 1.5%, so 2 keeps
+    memory low."""
     if device.type == "cuda":
-        return 16
+        total = torch.cuda.get_device_properties(device).total_memory
+        per_frame = (1 << 30) * ((image_size or 256) / 256) ** 2
+        return int(min(64, max(8, total // 2 // per_frame)))
     if image_size is not None and image_size > 128:
         return 2
     return 8

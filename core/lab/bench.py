@@ -181,34 +181,31 @@ def count_flops(fn) -> float:
 
 
 # --------------------------------------------------------------------------- naive
-def naive_frames(model, source, mu_all, Lp_all, folder, opts, on_frame=None, amp_dtype=None) -> float:
+def naive_frames(renderer, mu_all, Lp_all, folder, opts, on_frame=None) -> float:
     """The naive loop: every frame alone, the reference's regions, flow inputs and
-    encoding recomputed for it, the frame written before the next is rendered (in the
-    real path's precision: fp32 on the CPU).  Returns the wall time."""
-    import contextlib
-
+    encoding recomputed for it, the frame written before the next is rendered (the same
+    networks and precision as the renderer's).  Returns the wall time."""
     import torch
-    from ..models.hourglass import inference_forms
-    from ..regions import regions_to_pixels
+    from ..regions import L_to_cov, regions_to_pixels
     from ..writer import FrameFiles
-    from ..regions import L_to_cov
+    model, source = renderer.model, renderer.source
     n, K = mu_all.shape[:2]
     H, W = source.shape[-2:]
     files = FrameFiles(folder, opts, n, W, H, K)
     device = source.device
     _sync(device)
     t0 = time.perf_counter()
-    amp = (torch.autocast(device.type, dtype=amp_dtype) if amp_dtype is not None
-           else contextlib.nullcontext())
-    with torch.no_grad(), amp, inference_forms():      # the blocks' forms the renderer runs
+    with torch.inference_mode():
         for i in range(n):
             mu, Lp = mu_all[i:i + 1], Lp_all[i:i + 1]
             src_regions = model.region_predictor(source)
             prep = model.flow.prepare_source(source, src_regions)
             encoded = model.generator.encode(source)
+            if device.type == "cpu":
+                encoded = [f.contiguous(memory_format=torch.channels_last) for f in encoded]
             cov = L_to_cov(Lp)
-            out = model.flow.forward_prepared(prep, {"mu": mu, "cov": cov})
-            img = model.generator.decode(encoded, out["flow"], out["occlusion"]).float()
+            out = renderer.flow.forward_prepared(prep, {"mu": mu, "cov": cov})
+            img = renderer.generator.decode(encoded, out["flow"], out["occlusion"]).float()
             if on_frame is not None:
                 on_frame(i, img)
             mu_px, cov_px = regions_to_pixels(mu.float(), cov.float(), W, H)
@@ -468,8 +465,8 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         real_s.append(time.perf_counter() - t)
         d = os.path.join(work, f"naive{rep}")
         os.makedirs(d)
-        naive_s.append(naive_frames(model, source, mu_all, Lp_all, d, opts,
-                                    on_frame=keep("naive") if rep == 0 else None, amp_dtype=renderer.amp_dtype))
+        naive_s.append(naive_frames(renderer, mu_all, Lp_all, d, opts,
+                                    on_frame=keep("naive") if rep == 0 else None))
         if time.perf_counter() - t_pairs > pair_budget:
             break
     real = torch.cat([captured["real"][k] for k in sorted(captured["real"])])
@@ -568,7 +565,6 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         "naive_s": naive_s,
         "naive_max_abs_diff": max_diff,
         "naive_png_equal": png_equal,
-        "conv_batch_verdicts": renderer.invariance.verdicts() if renderer.invariance else {},
         "reference_s": t_ref,
         "stages_ms": stages_ms,
         "audio_features_s_120s": t_feat120,

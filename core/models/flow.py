@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from .. import regions as R
-from .hourglass import AntiAliasInterpolation2d, Hourglass
+from .hourglass import AntiAliasInterpolation2d, Hourglass, InferConv
 
 
 def _expand(t: torch.Tensor, b: int) -> torch.Tensor:
@@ -46,6 +46,14 @@ class FlowPredictor(nn.Module):
                                    num_blocks=fc.num_blocks, max_features=fc.max_features)
         self.mask = nn.Conv2d(self.hourglass.out_filters, self.num_regions + 1, kernel_size=7, padding=3)
         self.occlusion = nn.Conv2d(self.hourglass.out_filters, 1, kernel_size=7, padding=3)
+        self.heads = None               # inference copies: both heads in one (inference_convs)
+
+    def inference_convs(self, act) -> None:
+        """For hourglass.inference_copy: the mask and occlusion heads read the same
+        features with the same 7 x 7 window, so one convolution to K + 2 channels (a
+        convolution to 1 channel runs at a tenth of the usual rate on a CPU)."""
+        self.heads = InferConv(torch.cat([self.mask.weight, self.occlusion.weight]),
+                               torch.cat([self.mask.bias, self.occlusion.bias]), self.mask.padding, act)
 
     def prepare_source(self, source_image: torch.Tensor, source_regions: dict) -> dict:
         """Everything that depends only on the source: dict(image (B, 3, h, w), mu,
@@ -89,15 +97,13 @@ class FlowPredictor(nn.Module):
         deformed = deformed.view(b, k + 1, c, h, w)
         x = torch.cat([heat.unsqueeze(2), deformed], dim=2).view(b, (k + 1) * (c + 1), h, w)
         feat = self.hourglass(x)
-        if torch.is_grad_enabled():        # training: the two heads as they are
-            mask_logits, occ_logits = self.mask(feat), self.occlusion(feat)
-        else:
-            # inference: the mask and occlusion heads read the same features with the same
-            # 7 x 7 window, so one convolution to K + 2 channels (a convolution to 1
-            # channel runs at a tenth of the usual rate on a CPU); equal up to rounding
-            heads = F.conv2d(feat, torch.cat([self.mask.weight, self.occlusion.weight]),
-                             torch.cat([self.mask.bias, self.occlusion.bias]), padding=self.mask.padding)
+        if self.heads is not None:         # an inference copy: feat comes as parts
+            heads = self.heads(feat)
             mask_logits, occ_logits = heads[:, :k + 1], heads[:, k + 1:]
+        else:
+            mask_logits, occ_logits = self.mask(feat), self.occlusion(feat)
+        # the mask, flow and occlusion are geometry: fp32 whatever the convolutions ran in
+        mask_logits, occ_logits = mask_logits.float(), occ_logits.float()
         mask = F.softmax(mask_logits, dim=1)
         flow = torch.einsum("bkhw,bkhwi->bhwi", mask, motions)
         occlusion = torch.sigmoid(occ_logits)

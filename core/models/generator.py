@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from .. import regions as R
-from .hourglass import DownBlock2d, ResBlock2d, SameBlock2d, UpBlock2d, narrow_conv2d
+from .hourglass import DownBlock2d, ResBlock2d, SameBlock2d, UpBlock2d, infer_conv, narrow_conv2d
 
 
 class Generator(nn.Module):
@@ -42,6 +42,12 @@ class Generator(nn.Module):
         self.up_blocks = nn.ModuleList(
             UpBlock2d(min(mf, be * 2 ** (nd - i)), min(mf, be * 2 ** (nd - i - 1))) for i in range(nd))
         self.final = nn.Conv2d(be, num_channels, kernel_size=7, padding=3)
+        self.final_infer = None         # inference copies (inference_convs)
+
+    def inference_convs(self, act) -> None:
+        """For hourglass.inference_copy: the final convolution in the copy's dtype (in
+        fp32 on a CPU in narrow_conv2d's column form)."""
+        self.final_infer = infer_conv(self.final, act, narrow=True)
 
     def encode(self, source: torch.Tensor) -> list:
         """source (B, 3, H, W) -> [source, f0 (H), f1 (H/2), ..., f_n (H / 2**n)];
@@ -88,6 +94,11 @@ class Generator(nn.Module):
                 return warped
             if previous is None:
                 return warped * o
+            if previous.dtype != warped.dtype:
+                # an inference copy in bf16/fp16: the warp is fp32 (geometry), the blend
+                # runs in the decoder's dtype and layout, which the next block takes
+                warped = warped.to(previous.dtype, memory_format=torch.channels_last)
+                o = o.to(previous.dtype)
             if reuse:                         # inference: the same blend, in place
                 return previous.lerp_(warped, o)
             return warped * o + previous * (1.0 - o)
@@ -101,7 +112,8 @@ class Generator(nn.Module):
             out = block(out)
         if self.skips:
             out = apply(encoded[-(n + 1)], out)
-        out = torch.sigmoid(narrow_conv2d(out, self.final))
+        logits = narrow_conv2d(out, self.final) if self.final_infer is None else self.final_infer(out)
+        out = torch.sigmoid(logits.float())          # the RGB blend is fp32 whatever came before
         if self.skips:
             out = apply(encoded[0], out)
         return out

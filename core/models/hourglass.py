@@ -11,90 +11,37 @@ concatenation is with the input itself).  Input sides must be multiples of
 `narrow_conv2d` runs a k x k convolution with few output channels (the generator's
 final 7 x 7 convolution to 3 channels) in a form oneDNN runs fast on a CPU.
 
-Inference forms (`inference_forms()`, entered by the frame renderer): inside it, CPU
-inference (no autograd, BatchNorm in eval mode) computes the same functions with less
-work:
-* BatchNorm right after a convolution is folded into that convolution's weights and
-  bias (conv-BN-ReLU blocks, and the BN between the two convolutions of a ResBlock);
-* an up block, nearest x2 upsampling then a 3 x 3 convolution, runs (on inputs of at
-  least PHASE_MIN_PIXELS pixels) as one 3 x 3 convolution on the small input to
-  4 x C_out channels followed by pixel_shuffle: each of the 4 output pixels of a 2 x 2
-  cell sums 2 x 2 of the small input's pixels with sums of the kernel's taps (the third
-  row and column of each phase kernel are 0), the same multiply-adds as before on a
-  quarter of the pixels, and the upsampled copy of the input is never made.
-The folded and phase weights are computed once and kept on the block until a weight or
-statistic changes (tensor version) or moves.  Inputs of at most ONEDNN_MIN_VALUES
-values per sample keep the plain modules, so the renderer's batch-invariance check
-(pipeline.BatchInvariance) still covers every layer torch may run differently batched.
-The results equal the plain forms up to float rounding (tests bound the difference);
-training, evaluation and motion extraction never enter the context, so they keep their
-exact numbers (make sample-model still retrains to the same bits).
+Inference copies (`inference_copy(module, dtype)`, made once by the frame renderer):
+the same networks with every BatchNorm that follows a convolution folded into it
+(torch's fuse_conv_bn_eval; conv-BN-ReLU blocks, and the BN between the two
+convolutions of a ResBlock), up blocks (nearest x2 then 3 x 3 convolution) that also
+hold the phase form, one 3 x 3 convolution on the small input to 4 x C_out channels
+followed by pixel_shuffle (the same multiply-adds on a quarter of the pixels, no
+upsampled copy; used on inputs of at least PHASE_MIN_PIXELS pixels), and optionally the
+weights in bf16/fp16, channels-last: each block then takes its input in that dtype and
+layout (a no-op for the output of the block before), so a whole hourglass runs in it
+with casts only where fp32 tensors come in.  Training, evaluation and motion
+extraction use the modules themselves and keep their exact numbers.
 """
 from __future__ import annotations
 
-import contextlib
+import copy
 import math
-import threading
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from ..regions import ALIGN_CORNERS
 
 #: narrow_conv2d's column form is used up to this many columns x output channels
 NARROW_MAX = 64
-#: torch runs a one-sample convolution of at most this many input values with its native
-#: kernel and a batch with oneDNN (see pipeline.BatchInvariance); smaller inputs keep the
-#: plain modules inside inference_forms()
-ONEDNN_MIN_VALUES = 20480
 #: up blocks take the phase form on inputs of at least this many pixels: its weights are
 #: 4x larger (the zero taps), which costs more than it saves on small, deep maps (paper
 #: flow hourglass, 2 frames: 2048 -> 512 at 4 -> 8 px 33 ms plain, 65 ms phase; 256 -> 128
 #: at 64 -> 128 px 245 ms plain, 227 ms phase)
 PHASE_MIN_PIXELS = 64 * 64
-
-_FORMS = threading.local()
-
-
-@contextlib.contextmanager
-def inference_forms(on: bool = True):
-    """Within: CPU inference runs the blocks' inference forms (module docstring)."""
-    was = getattr(_FORMS, "on", False)
-    _FORMS.on = bool(on)
-    try:
-        yield
-    finally:
-        _FORMS.on = was
-
-
-def _use_forms(x: torch.Tensor, *norms: nn.BatchNorm2d) -> bool:
-    return (getattr(_FORMS, "on", False) and not torch.is_grad_enabled()
-            and x.device.type == "cpu" and x.dim() == 4 and x[0].numel() > ONEDNN_MIN_VALUES
-            and all(not n.training and n.track_running_stats and n.running_var is not None
-                    for n in norms))
-
-
-def _cached(block: nn.Module, name: str, tensors, make):
-    """make() -> tensors, kept on `block` until one of `tensors` changes or moves."""
-    key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors if t is not None)
-    hit = block.__dict__.get(name)
-    if hit is not None and hit[0] == key:
-        return hit[1]
-    with torch.no_grad():
-        val = make()
-    block.__dict__[name] = (key, val)
-    return val
-
-
-def fold_bn(conv: nn.Conv2d, bn: nn.BatchNorm2d) -> tuple[torch.Tensor, torch.Tensor]:
-    """(weight, bias) of conv followed by eval-mode bn as one convolution."""
-    inv = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
-    w = conv.weight * inv.view(-1, 1, 1, 1)
-    b = bn.bias - bn.running_mean * inv
-    if conv.bias is not None:
-        b = b + conv.bias * inv
-    return w, b
 
 
 def phase_weights(w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -134,21 +81,17 @@ def narrow_conv2d(x: torch.Tensor, conv: nn.Conv2d) -> torch.Tensor:
     p = k // 2
     w = conv.weight.permute(3, 0, 1, 2).reshape(k * co, conv.in_channels, k, 1)
     y = F.conv2d(x, w, None, padding=(p, p))                  # (B, k * co, H, W + 2p)
+    # in bf16/fp16 the k partial sums are added in fp32 (they are few channels, and the
+    # output goes to a sigmoid and the final blend, which are fp32 anyway)
+    y = y.float().contiguous()
     B, _, H, Wp = y.shape
     W = Wp - 2 * p
     y = y.view(B, k, co, H, Wp)
-    out = y[:, 0, :, :, 0:W].clone() if conv.bias is None else y[:, 0, :, :, 0:W] + conv.bias.view(1, co, 1, 1)
+    out = (y[:, 0, :, :, 0:W].clone() if conv.bias is None
+           else y[:, 0, :, :, 0:W] + conv.bias.float().view(1, co, 1, 1))
     for j in range(1, k):
         out.add_(y[:, j, :, :, j:j + W])
     return out
-
-
-def _folded(block: nn.Module, conv: nn.Conv2d, bn: nn.BatchNorm2d, phase: bool = False):
-    """fold_bn(conv, bn) (phase=True: its phase_weights), kept on `block` (`_cached`)."""
-    tensors = (conv.weight, conv.bias, bn.weight, bn.bias, bn.running_mean, bn.running_var)
-    if phase:
-        return _cached(block, "_phase", tensors, lambda: phase_weights(*fold_bn(conv, bn)))
-    return _cached(block, "_folded", tensors, lambda: fold_bn(conv, bn))
 
 
 class DownBlock2d(nn.Module):
@@ -160,13 +103,8 @@ class DownBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
-        if _use_forms(x, self.norm):
-            w, b = _folded(self, self.conv, self.norm)
-            y = F.conv2d(x, w, b, padding=self.conv.padding)
-        else:
-            y = self.norm(self.conv(x))
         # the ReLU works in place on the fresh BatchNorm output (same values, one pass less)
-        return F.avg_pool2d(F.relu(y, inplace=True), kernel_size=2)
+        return F.avg_pool2d(F.relu(self.norm(self.conv(x)), inplace=True), kernel_size=2)
 
 
 class UpBlock2d(nn.Module):
@@ -178,14 +116,7 @@ class UpBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
-        if x.shape[-2] * x.shape[-1] >= PHASE_MIN_PIXELS and _use_forms(x, self.norm):
-            # phase form: no upsampled copy (module docstring)
-            w, b = _folded(self, self.conv, self.norm, phase=True)
-            return F.pixel_shuffle(F.relu(F.conv2d(x, w, b, padding=1), inplace=True), 2)
         x = F.interpolate(x, scale_factor=2, mode="nearest")
-        if _use_forms(x, self.norm):
-            w, b = _folded(self, self.conv, self.norm)
-            return F.relu(F.conv2d(x, w, b, padding=1), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
 
@@ -198,9 +129,6 @@ class SameBlock2d(nn.Module):
         self.norm = nn.BatchNorm2d(out_features, affine=True)
 
     def forward(self, x):
-        if _use_forms(x, self.norm):
-            w, b = _folded(self, self.conv, self.norm)
-            return F.relu(F.conv2d(x, w, b, padding=self.conv.padding), inplace=True)
         return F.relu(self.norm(self.conv(x)), inplace=True)
 
 
@@ -215,10 +143,6 @@ class ResBlock2d(nn.Module):
         self.conv2 = nn.Conv2d(features, features, kernel_size=3, padding=1)
 
     def forward(self, x):
-        if _use_forms(x, self.norm1, self.norm2):     # norm2 folded into conv1
-            w, b = _folded(self, self.conv1, self.norm2)
-            out = F.relu(F.conv2d(F.relu(self.norm1(x), inplace=True), w, b, padding=1), inplace=True)
-            return x + self.conv2(out)
         out = self.conv1(F.relu(self.norm1(x), inplace=True))
         out = self.conv2(F.relu(self.norm2(out), inplace=True))
         return x + out
@@ -307,3 +231,189 @@ class AntiAliasInterpolation2d(nn.Module):
         out = F.pad(x, (self.pad,) * 4, mode="replicate")
         out = F.conv2d(out, self.weight.to(x.dtype), groups=self.channels)
         return F.interpolate(out, size=(h, w), mode="bilinear", align_corners=ALIGN_CORNERS)
+
+
+# --------------------------------------------------------------------------- inference copies
+_CONV_OP = None
+_FUSED_OK: dict = {}
+
+
+def _fused_ok(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether oneDNN's fused convolutions (torch.ops.mkldnn._convolution_pointwise, what
+    torch.compile uses on CPUs) run here in dtype; checked once per device and dtype."""
+    global _CONV_OP
+    key = (device.type, dtype)
+    if key not in _FUSED_OK:
+        ok = False
+        if device.type == "cpu" and torch.backends.mkldnn.is_available():
+            try:
+                _CONV_OP = torch.ops.mkldnn._convolution_pointwise
+                x = torch.ones(1, 4, 6, 6, dtype=dtype)
+                w = torch.ones(4, 4, 3, 3, dtype=dtype)
+                y = _CONV_OP(x, w, None, [1, 1], [1, 1], [1, 1], 1, "relu", [], None)
+                y = _CONV_OP.binary(x, y, w, None, [1, 1], [1, 1], [1, 1], 1, "add", 1.0, None, [], None)
+                ok = bool(y[0, 0, 2, 2] == 36 + 36)
+            except (AttributeError, RuntimeError):
+                ok = False
+        _FUSED_OK[key] = ok
+    return _FUSED_OK[key]
+
+
+class InferConv(nn.Module):
+    """A stride-1 convolution of an inference copy: weights folded and converted once to
+    the copy's dtype and layout (`act`), its input cast to them (a no-op for the output
+    of a layer before).  On a CPU with oneDNN the ReLU and a residual sum run inside the
+    convolution (one pass over the output instead of three).  The input may be a list of
+    parts whose channels concatenate: conv(cat(a, b)) = conv(a, W_a) + conv(b, W_b), the
+    second summed onto the first inside oneDNN, so the concatenation (a slow strided copy
+    in channels-last memory: 24 ms for 2 x 148 channels at 64 px) is never made."""
+
+    def __init__(self, weight: torch.Tensor, bias: torch.Tensor | None, padding, act, relu=False,
+                 narrow: nn.Conv2d | None = None):
+        super().__init__()
+        dtype, self.fmt = act
+        self.register_buffer("weight", weight.detach().to(dtype).contiguous(memory_format=self.fmt))
+        self.register_buffer("bias", None if bias is None else bias.detach().to(dtype).clone())
+        self.padding = list(padding)
+        self.relu = relu
+        self.narrow = narrow                  # fp32 on a CPU: narrow_conv2d's column form
+        self._splits: dict = {}
+
+    def _weights(self, channels: tuple) -> tuple:
+        if len(channels) == 1:
+            return (self.weight,)
+        hit = self._splits.get(channels)
+        if hit is None or hit[0].device != self.weight.device:
+            hit = tuple(w.contiguous(memory_format=self.fmt) for w in torch.split(self.weight, list(channels), 1))
+            self._splits[channels] = hit
+        return hit
+
+    def forward(self, x, residual: torch.Tensor | None = None) -> torch.Tensor:
+        parts = [p.to(dtype=self.weight.dtype, memory_format=self.fmt)
+                 for p in (x if isinstance(x, (list, tuple)) else [x])]
+        if self.narrow is not None and len(parts) == 1 and residual is None and not self.relu:
+            return narrow_conv2d(parts[0], self.narrow)
+        ws = self._weights(tuple(p.shape[1] for p in parts))
+        if _fused_ok(parts[0].device, parts[0].dtype):
+            y, one = residual, [1, 1]
+            for i, (p, w) in enumerate(zip(parts, ws)):
+                unary = "relu" if self.relu and i == len(parts) - 1 else None
+                b = self.bias if i == 0 else None
+                if y is None:
+                    y = _CONV_OP(p, w, b, self.padding, one, one, 1, unary or "none", [], None)
+                else:
+                    y = _CONV_OP.binary(p, y, w, b, self.padding, one, one, 1, "add", 1.0, unary, [], None)
+            return y
+        y = F.conv2d(parts[0], ws[0], self.bias, padding=self.padding)
+        for p, w in zip(parts[1:], ws[1:]):
+            y = y + F.conv2d(p, w, None, padding=self.padding)
+        if residual is not None:
+            y = y + residual
+        return F.relu(y, inplace=True) if self.relu else y
+
+
+class _InferDown(nn.Module):
+    def __init__(self, conv):
+        super().__init__()
+        self.conv = conv
+
+    def forward(self, x):
+        return F.avg_pool2d(self.conv(x), kernel_size=2)
+
+
+class _InferSame(_InferDown):
+    def forward(self, x):
+        return self.conv(x)
+
+
+class _InferUp(nn.Module):
+    """nearest x2 + conv, or on inputs of at least PHASE_MIN_PIXELS pixels the phase form
+    (module docstring); takes parts (InferConv)."""
+
+    def __init__(self, conv, phase):
+        super().__init__()
+        self.conv, self.phase = conv, phase
+
+    def forward(self, x):
+        parts = x if isinstance(x, (list, tuple)) else [x]
+        if parts[0].shape[-2] * parts[0].shape[-1] >= PHASE_MIN_PIXELS:
+            return F.pixel_shuffle(self.phase(parts), 2)
+        return self.conv([F.interpolate(p, scale_factor=2, mode="nearest") for p in parts])
+
+
+class _InferRes(nn.Module):
+    def __init__(self, norm1, conv1, conv2, act):
+        super().__init__()
+        self.norm1 = copy.deepcopy(norm1).eval().to(act[0])
+        self.conv1, self.conv2 = conv1, conv2
+
+    def forward(self, x):
+        x = x.to(dtype=self.conv1.weight.dtype, memory_format=self.conv1.fmt)
+        return self.conv2(self.conv1(F.relu(self.norm1(x), inplace=True)), residual=x)
+
+
+class _InferDecoder(nn.Module):
+    """The decoder returning its last concatenation as parts [up output, input]."""
+
+    def __init__(self, up_blocks):
+        super().__init__()
+        self.up_blocks = up_blocks
+
+    def forward(self, feats):
+        feats = list(feats)
+        out = feats.pop()
+        for block in self.up_blocks:
+            out = [block(out), feats.pop()]
+        return out
+
+
+def _folded(conv: nn.Conv2d, bn: nn.BatchNorm2d | None = None):
+    if bn is None:
+        return conv.weight.detach(), None if conv.bias is None else conv.bias.detach()
+    f = fuse_conv_bn_eval(copy.deepcopy(conv).eval(), copy.deepcopy(bn).eval())
+    return f.weight.detach(), f.bias.detach()
+
+
+def infer_conv(conv: nn.Conv2d, act, bn: nn.BatchNorm2d | None = None, relu: bool = False,
+               narrow: bool = False) -> InferConv:
+    """conv (followed by eval-mode bn, folded) as an InferConv in `act` = (dtype, layout)."""
+    w, b = _folded(conv, bn)
+    keep = None
+    if narrow and act == (torch.float32, torch.contiguous_format):
+        keep = copy.deepcopy(conv).requires_grad_(False)
+    return InferConv(w, b, conv.padding, act, relu=relu, narrow=keep)
+
+
+def _convert(m: nn.Module, act) -> nn.Module:
+    if isinstance(m, DownBlock2d):
+        return _InferDown(infer_conv(m.conv, act, m.norm, relu=True))
+    if isinstance(m, SameBlock2d):
+        return _InferSame(infer_conv(m.conv, act, m.norm, relu=True))
+    if isinstance(m, UpBlock2d):
+        w, b = _folded(m.conv, m.norm)
+        pw, pb = phase_weights(w, b)
+        return _InferUp(InferConv(w, b, (1, 1), act, relu=True), InferConv(pw, pb, (1, 1), act, relu=True))
+    if isinstance(m, ResBlock2d):
+        return _InferRes(m.norm1, infer_conv(m.conv1, act, m.norm2, relu=True), infer_conv(m.conv2, act), act)
+    if isinstance(m, Decoder):
+        return _InferDecoder(nn.ModuleList(_convert(b, act) for b in m.up_blocks))
+    for name, child in list(m.named_children()):
+        setattr(m, name, _convert(child, act))
+    return m
+
+
+def inference_copy(module: nn.Module, dtype: torch.dtype | None = None,
+                   channels_last: bool = False) -> nn.Module:
+    """An eval-mode copy of `module` for inference (module docstring): its blocks (conv-BN
+    pairs folded with fuse_conv_bn_eval, up blocks with their phase form, hourglass
+    decoders handing on parts instead of concatenations) and the networks' own
+    convolutions marked by `inference_convs` become InferConvs in `dtype` (None: fp32)
+    and channels-last memory (always with dtype, else when asked).  The original is
+    left untouched."""
+    fmt = torch.channels_last if (channels_last or dtype is not None) else torch.contiguous_format
+    act = (dtype or torch.float32, fmt)
+    out = copy.deepcopy(module).eval().requires_grad_(False)
+    hook = getattr(out, "inference_convs", None)
+    if hook is not None:
+        hook(act)                               # the network's heads and final layers
+    return _convert(out, act)

@@ -1,5 +1,7 @@
 """Image models (tiny preset, random inputs): region predictor, flow predictor,
 generator; and a size check of the paper preset built on the meta device."""
+import math
+
 import pytest
 import torch
 
@@ -218,56 +220,50 @@ def _randomise_bn(module, seed):
     return module.eval()
 
 
-@pytest.mark.parametrize("kind", ["up", "down", "same", "res"])
-def test_inference_forms_equal_the_plain_blocks(kind):
-    """Inside inference_forms() a block folds its BatchNorm (and an up block runs as a
-    phase convolution + pixel_shuffle): the same function up to float rounding, taken
-    only for inputs above ONEDNN_MIN_VALUES; outside the context, with autograd on or
-    for small inputs the plain modules run, bit for bit."""
+def _psnr(a, b) -> float:
+    mse = float(((a.float() - b.float()) ** 2).mean())
+    return float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
+
+
+@pytest.mark.parametrize("dtype", [None, torch.bfloat16])
+@pytest.mark.parametrize("kind", ["up", "up-small", "down", "same", "res"])
+def test_inference_copy_equals_the_plain_blocks(kind, dtype):
+    """inference_copy folds each block's BatchNorm (and gives an up block its phase form
+    on large inputs): the same function up to rounding, fp32 within 1e-4, bf16 within its
+    8-bit mantissa; the original block is left as it was (weights, dtype, results)."""
     from core.models import hourglass as H
     torch.manual_seed(3)
-    block = {"up": lambda: H.UpBlock2d(24, 16), "down": lambda: H.DownBlock2d(24, 16),
+    block = {"up": lambda: H.UpBlock2d(24, 16), "up-small": lambda: H.UpBlock2d(24, 16),
+             "down": lambda: H.DownBlock2d(24, 16),
              "same": lambda: H.SameBlock2d(24, 16, kernel_size=7),
              "res": lambda: H.ResBlock2d(24)}[kind]()
     _randomise_bn(block, 4)
-    x = torch.randn(2, 24, 64, 72)                      # 110592 values per sample
-    assert x[0].numel() > H.ONEDNN_MIN_VALUES and 64 * 72 >= H.PHASE_MIN_PIXELS
+    x = torch.randn(2, 24, 64, 72) if kind != "up-small" else torch.randn(2, 24, 8, 8)
+    assert (64 * 72 >= H.PHASE_MIN_PIXELS) and (8 * 8 < H.PHASE_MIN_PIXELS)
+    before = {k: v.clone() for k, v in block.state_dict().items()}
     with torch.inference_mode():
         ref = block(x)
-        with H.inference_forms():
-            y = block(x)
-            assert torch.equal(y[1:], block(x[1:]))      # batch-invariant, as the renderer needs
-            small = x[:, :, :8, :8]             # 1536 values (6144 upsampled): the plain modules
-            assert torch.equal(block(small), _plain(block, small))
-        assert y.shape == ref.shape
-        assert not torch.equal(y, ref)                   # it did take the other form
-        torch.testing.assert_close(y, ref, rtol=1e-4, atol=1e-4)
-        assert torch.equal(block(x), ref)                # outside the context: plain again
-    with H.inference_forms():
-        xg = x.clone().requires_grad_(True)              # autograd on: the modules themselves
-        assert torch.equal(block(xg), ref)
-        block.train()                                    # batch statistics: no folding
-        with torch.no_grad():
-            assert torch.equal(block(x), _plain(block, x))
-        block.eval()
-        # a changed weight is seen (the folded weights are recomputed)
-        with torch.no_grad():
-            conv = block.conv1 if kind == "res" else block.conv
-            conv.weight.mul_(0.5)
-            ref2 = _plain(block, x)
-            torch.testing.assert_close(block(x), ref2, rtol=1e-4, atol=1e-4)
-            assert not torch.allclose(ref2, ref, atol=1e-3)
+        fast = H.inference_copy(block, dtype)
+        y = fast(x)
+        assert y.shape == ref.shape and not torch.equal(y.float(), ref)    # it did take the other form
+        if dtype is None:
+            assert y.dtype == torch.float32
+            torch.testing.assert_close(y, ref, rtol=1e-4, atol=1e-4)
+        else:
+            assert y.dtype == dtype and y.is_contiguous(memory_format=torch.channels_last)
+            scale = float(ref.abs().max())
+            assert float((y.float() - ref).abs().max()) < 0.02 * scale
+        assert torch.equal(block(x), ref)                # the original: plain, fp32, unchanged
+    assert all(torch.equal(before[k], v) for k, v in block.state_dict().items())
+    assert all(p.dtype == torch.float32 and p.requires_grad for p in block.parameters())
+    block.train()
+    ((block(x.requires_grad_(True)) ** 2).mean()).backward()         # the original still trains
+    assert all(p.grad is not None for p in block.parameters())
 
 
-def _plain(block, x):
-    from core.models import hourglass as H
-    with H.inference_forms(False):
-        return block(x)
-
-
-def test_inference_forms_leave_the_generator_s_frames_within_rounding():
-    """The generator's decoder and the flow predictor with and without the forms: the
-    frames agree to 1e-4 (pixel values in [0, 1])."""
+def test_inference_copy_of_the_networks_frames_within_rounding_in_each_precision():
+    """Flow predictor + generator decoder, inference copies against the plain modules:
+    fp32 frames within 1e-4, bf16 (convolutions only; geometry fp32) at least 45 dB."""
     from core.models import hourglass as H
     torch.manual_seed(5)
     fp, gen = _randomise_bn(FlowPredictor(CFG), 6), _randomise_bn(Generator(CFG), 7)
@@ -277,12 +273,14 @@ def test_inference_forms_leave_the_generator_s_frames_within_rounding():
         reg = rp(src)
         drv = {"mu": reg["mu"].repeat(2, 1, 1) + 0.05 * torch.randn(2, reg["mu"].shape[1], 2),
                "cov": reg["cov"].repeat(2, 1, 1, 1)}
+        enc = gen.encode(src)
 
-        def frames():
-            out = fp(src.expand(2, -1, -1, -1), drv, reg)
-            return gen.decode(gen.encode(src), out["flow"], out["occlusion"])
-        ref = frames()
-        with H.inference_forms():
-            y = frames()
+        def frames(f, g):
+            out = f.forward_prepared(fp.prepare_source(src, reg), drv)
+            return g.decode(enc, out["flow"], out["occlusion"])
+        ref = frames(fp, gen)
+        y = frames(H.inference_copy(fp), H.inference_copy(gen))
+        yb = frames(H.inference_copy(fp, torch.bfloat16), H.inference_copy(gen, torch.bfloat16))
     assert not torch.equal(y, ref)
     torch.testing.assert_close(y, ref, rtol=0, atol=1e-4)
+    assert yb.dtype == torch.float32 and 45 <= _psnr(yb, ref) < 200

@@ -60,16 +60,30 @@ def test_end_to_end_writes_frames_overlay_regions(job):
     assert not [n for n in os.listdir(os.path.dirname(out)) if ".partial" in n]
 
 
-def test_same_seed_gives_identical_frames_whatever_the_batch(job, tmp_path, speech_wav, speaker_png,
-                                                              tiny_model):
+def _pngs(folder):
+    return [oiio.ImageInput.open(os.path.join(folder, n)).read_image("uint8").astype(int)
+            for n in sorted(os.listdir(folder))]
+
+
+def test_same_seed_and_settings_give_identical_bytes_another_batch_within_one_level(
+        job, tmp_path, speech_wav, speaker_png, tiny_model):
+    """The contract: the same seed and settings give the same bytes on the same machine.
+    The batch size is a setting: another one may move a pixel by one 8-bit level (the
+    convolutions sum in another order), never more, and leaves the regions as they were."""
     out, _ = job
-    again = str(tmp_path / "again")
-    # another batch size (3, with a last batch of 1): the frames must not change by one bit
-    run_job(speech_wav, speaker_png, tiny_model, again, GenerateOptions(fps=25, seed=3, batch_size=3))
-    assert _digest(os.path.join(out, "frames")) == _digest(os.path.join(again, "frames"))
-    assert _digest(os.path.join(out, "overlay")) == _digest(os.path.join(again, "overlay"))
-    with open(os.path.join(out, "regions.json"), "rb") as a, open(os.path.join(again, "regions.json"), "rb") as b:
-        assert a.read() == b.read()
+    same = str(tmp_path / "same")
+    run_job(speech_wav, speaker_png, tiny_model, same, GenerateOptions(fps=25, seed=3))
+    for sub in ("frames", "overlay"):
+        assert _digest(os.path.join(out, sub)) == _digest(os.path.join(same, sub))
+    other = str(tmp_path / "other")
+    run_job(speech_wav, speaker_png, tiny_model, other, GenerateOptions(fps=25, seed=3, batch_size=3))
+    for a, b in zip(_pngs(os.path.join(out, "frames")), _pngs(os.path.join(other, "frames"))):
+        assert np.abs(a - b).max() <= 1
+    for name in ("regions.json",):
+        with open(os.path.join(out, name), "rb") as a, open(os.path.join(same, name), "rb") as b, \
+                open(os.path.join(other, name), "rb") as c:
+            ra, rb, rc = a.read(), b.read(), c.read()
+        assert ra == rb == rc
 
 
 @pytest.mark.parametrize("fps,expected", [(24, 53), (25, 55), (30, 66), (60, 132), (30000 / 1001, 66)])
@@ -92,36 +106,37 @@ def test_forced_frame_count_fractional_fps_exr(tmp_path, speech_wav, speaker_png
     assert reg["n_frames"] == 70 and len(reg["frames"]) == 70 and reg["fps"] == pytest.approx(29.97002997)
 
 
-def test_batched_rendering_equals_frame_by_frame(tiny_model):
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_batched_rendering_matches_frame_by_frame_and_the_plain_modules(tiny_model, precision):
     from core.models.angie import load_model
-    from core.models.hourglass import inference_forms
     from core.regions import L_to_cov
     model = load_model(tiny_model)
     torch.manual_seed(1)
     source = torch.rand(1, 3, 64, 64)
-    r = FrameRenderer(model, source)
+    r = FrameRenderer(model, source, precision)
+    assert r.precision == precision
     mu = r.mu0[None] + 0.05 * torch.randn(5, 10, 2)
     Lp = r.Lp0[None] + 0.01 * torch.randn(5, 10, 3)
     batched = r.render(mu, Lp)
-
-    def naive_frames(forms):                 # the naive way: everything again for each frame
-        naive = []
-        with torch.no_grad(), inference_forms(forms):
-            for i in range(5):
-                reg = model.region_predictor(source)
-                prep = model.flow.prepare_source(source, reg)
-                out = model.flow.forward_prepared(prep, {"mu": mu[i:i + 1], "cov": L_to_cov(Lp[i:i + 1])})
-                naive.append(model.generator.decode(model.generator.encode(source), out["flow"],
-                                                    out["occlusion"]))
-        return torch.cat(naive)
-    # in the same block forms (folded BatchNorm, phase up blocks) bit for bit; against the
-    # plain modules within float rounding
-    assert torch.equal(batched, naive_frames(True))
-    plain = naive_frames(False)
-    assert not torch.equal(batched, plain)
-    torch.testing.assert_close(batched, plain, rtol=0, atol=1e-4)
-    assert sum(r.invariance.verdicts().values()) > 0
-    assert "forward" not in model.generator.final.__dict__        # the networks are left as they were
+    assert batched.dtype == torch.float32 and torch.equal(batched, r.render(mu, Lp))   # deterministic
+    one_by_one = torch.cat([r.render(mu[i:i + 1], Lp[i:i + 1]) for i in range(5)])
+    with torch.no_grad():                    # the naive way: the modules themselves, frame by frame
+        plain = []
+        for i in range(5):
+            reg = model.region_predictor(source)
+            prep = model.flow.prepare_source(source, reg)
+            out = model.flow.forward_prepared(prep, {"mu": mu[i:i + 1], "cov": L_to_cov(Lp[i:i + 1])})
+            plain.append(model.generator.decode(model.generator.encode(source), out["flow"], out["occlusion"]))
+        plain = torch.cat(plain)
+    if precision == "fp32":
+        torch.testing.assert_close(batched, one_by_one, rtol=0, atol=1e-5)
+        torch.testing.assert_close(batched, plain, rtol=0, atol=1e-4)
+    else:                                    # bf16 convolutions, fp32 geometry
+        mse = float(((batched - plain) ** 2).mean())
+        assert 10 * np.log10(1 / mse) >= 45
+        assert float((batched - one_by_one).abs().max()) < 0.05
+    assert torch.equal(r.mu0, model.region_predictor(source)["mu"][0])     # regions: fp32 modules
+    assert all(p.dtype == torch.float32 for p in model.parameters())       # the model is left as it was
 
 
 def test_refine_in_chunks_matches_whole(tiny_model):
