@@ -31,7 +31,7 @@ class RegionPredictor(nn.Module):
         """image (B, 3, H, W) -> dict(heatmap (B, K, h, w) summing to 1 over pixels,
         mu (B, K, 2), cov (B, K, 2, 2), Lp (B, K, 3), affine (B, K, 2, 2))."""
         x = self.down(image)
-        logits = self.regions(self.predictor(x))
+        logits = self.regions(self.predictor(x)).float()     # the region maths in fp32 (bf16 training)
         b, k, h, w = logits.shape
         heatmap = F.softmax(logits.view(b, k, h * w) / self.temperature, dim=-1).view(b, k, h, w)
         mu, cov = R.heatmap_to_gaussian(heatmap)
