@@ -604,6 +604,25 @@ def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
     return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
 
 
+#: the stages whose networks are convolutions (bf16 autocast where the hardware has it)
+CONV_STAGES = ("motion", "vq")
+
+
+def train_autocast(stage: str, device: torch.device, precision: str = "auto"):
+    """The forward and loss of a training step: bf16 autocast for the convolutional
+    stages where `precision` resolves to bf16 (render.resolve_precision: "auto" is bf16 on
+    a CPU with AMX-BF16/AVX512-BF16 and on a GPU); the weights, gradients and the Adam
+    state stay fp32 (autocast casts per op), as do the region maths, flow and losses."""
+    import contextlib
+    from ..render import resolve_precision
+    p = resolve_precision(device, precision)
+    if p == "fp16" and device.type != "cuda":
+        raise AngieInputError("training precision 'fp16' needs a GPU; choose auto, fp32 or bf16")
+    if stage not in CONV_STAGES or p == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
+
+
 class StageRun:
     """One stage: options, model, optimizer, resume, the step loop, the files."""
 
@@ -611,7 +630,9 @@ class StageRun:
                  lr: float, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
                  init_from: str | None = None, log_every: float = 10.0,
                  refine_batch: int | None = None, refine_frames: int | None = None,
-                 vq_reset_every: int = VQ_RESET_EVERY, vq_traj_weight: float = 0.0):
+                 vq_reset_every: int = VQ_RESET_EVERY, vq_traj_weight: float = 0.0,
+                 precision: str = "auto"):
+        self.precision = precision
         self.stage, self.cfg, self.data, self.run = stage, cfg, data, run
         self.steps, self.batch, self.lr, self.seed = int(steps), int(batch), float(lr), int(seed)
         self.dist, self.ckpt_every, self.vgg19 = dist, int(ckpt_every), vgg19
@@ -883,7 +904,8 @@ class StageRun:
             n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
             _log(f"train {self.stage}: steps {start + 1}..{self.steps}, batch {self.batch} x "
                  f"{self.dist.world} rank(s), lr {self.lr:g}, {n / 1e6:.2f} M parameters, "
-                 f"device {self.dist.device}, {len(self.ds)} training clips")
+                 f"device {self.dist.device}, {len(self.ds)} training clips, precision "
+                 f"{self._precision_name()}")
         t0 = time.monotonic()
         last_log = t0
         history, parts_history = [], []
@@ -895,7 +917,8 @@ class StageRun:
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * lr_factor(self.stage, step, self.steps)
             batch = self.make_batch(step, rng, gen)
-            loss, parts = self.net(*batch)
+            with train_autocast(self.stage, self.dist.device, self.precision):
+                loss, parts = self.net(*batch)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             if pause_at is not None and step == pause_at:
@@ -928,6 +951,13 @@ class StageRun:
                      f"{ips:.2f} it/s ETA {_fmt_time(eta)}{extra}")
         return {"steps": self.steps, "resumed_at": start, "history": history,
                 "parts": parts_history, "seconds": time.monotonic() - t0}
+
+    def _precision_name(self) -> str:
+        from ..render import resolve_precision
+        if self.stage not in CONV_STAGES:
+            return "fp32"
+        p = resolve_precision(self.dist.device, self.precision)
+        return p if p == "fp32" else f"{p} autocast, fp32 weights"
 
     # --- fgd --------------------------------------------------------------------------------
     def _run_fgd(self) -> dict:
@@ -1047,6 +1077,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vq-traj-weight", type=float, default=0.0,
                    help="vq stage: weight of an extra L1 on the cumulative sums (trajectories) "
                         "of the decoded deltas (default 0: the paper's loss only)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="motion and vq stages: auto = bf16 autocast on a CPU with AMX-BF16/AVX512-BF16 "
+                        "or a GPU, else fp32 (weights stay fp32)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     return p
@@ -1071,7 +1104,8 @@ def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist) -> dict:
     r = StageRun(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
                  vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
                  refine_batch=a.refine_batch, refine_frames=a.refine_frames,
-                 vq_reset_every=a.vq_reset_every, vq_traj_weight=a.vq_traj_weight)
+                 vq_reset_every=a.vq_reset_every, vq_traj_weight=a.vq_traj_weight,
+                 precision=a.precision)
     return r.execute()
 
 

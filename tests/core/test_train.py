@@ -260,3 +260,40 @@ def test_trajectory_l1_measures_drift_of_decoded_deltas():
     e = d.clone()
     e[..., 0] = 5.0
     assert T.trajectory_l1(e, d) == 0
+
+
+def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_loss(monkeypatch):
+    """train_autocast: bf16 for motion and vq where the precision resolves to bf16, fp32
+    for the GPT and for `fp32`; a motion step under it gives fp32 gradients and a loss
+    within 2 % of the fp32 one (same weights, same batch)."""
+    import contextlib
+    from core import render
+    from core.config import tiny
+    from core.models.angie import Angie
+    cpu = torch.device("cpu")
+    assert isinstance(T.train_autocast("gpt", cpu, "bf16"), contextlib.nullcontext)
+    assert isinstance(T.train_autocast("motion", cpu, "fp32"), contextlib.nullcontext)
+    monkeypatch.setattr(render, "cpu_has_bf16", lambda: False)
+    assert isinstance(T.train_autocast("motion", cpu, "auto"), contextlib.nullcontext)
+    monkeypatch.setattr(render, "cpu_has_bf16", lambda: True)
+    assert isinstance(T.train_autocast("motion", cpu, "auto"), torch.autocast)
+    with pytest.raises(T.AngieInputError, match="fp16"):
+        T.train_autocast("motion", cpu, "fp16")
+    torch.manual_seed(0)
+    stage = T.MotionStage(Angie(tiny())).train()
+    g = torch.Generator().manual_seed(1)
+    src, drv = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    losses = {}
+    for p in ("fp32", "bf16"):
+        tps = T.RandomTPS(2, cpu, torch.Generator().manual_seed(2), **T.TPS)
+        stage.zero_grad(set_to_none=True)
+        torch.manual_seed(3)
+        with T.train_autocast("motion", cpu, p):
+            loss, parts = stage(src, drv, tps)
+        loss.backward()
+        losses[p] = float(loss.detach())
+        assert loss.dtype == torch.float32
+        assert all(q.dtype == torch.float32 and (q.grad is None or q.grad.dtype == torch.float32)
+                   for q in stage.parameters())
+        assert stage.generator.final.weight.grad is not None
+    assert abs(losses["bf16"] - losses["fp32"]) <= 0.02 * losses["fp32"]
