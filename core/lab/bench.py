@@ -2,8 +2,9 @@
 the same weights.
 
     python -m core bench [--config tiny|paper|FILE.json] [--model FILE] [--frames N]
-                         [--device auto|cpu|cuda] [--batch-size B] [--threads T]
-                         [--rss-fps F] [--json OUT]
+                         [--device auto|cpu|cuda] [--precision auto|fp32|bf16|fp16]
+                         [--batch-size B] [--threads T] [--rss-fps F] [--json OUT]
+    python -m core bench --train [--config tiny,paper] [--image-size S] [--reps N] [--json OUT]
 
 Random weights of the preset (seed 0) unless --model is given.  Inputs are synthetic: the
 speech of `synth`'s first speaker (10 s and 120 s) and that speaker's picture as the
@@ -23,22 +24,28 @@ a CPU.  What is measured (JSON keys):
   decoder) counted with torch.utils.flop_counter; `gflop_per_job` the once-per-job
   networks for the 10 s speech (reference regions and encoding, GPT, VQ decoder,
   refinement; the LSTM is not counted).
+* `precision`: the renderer's (`--precision`, default auto: render.resolve_precision, bf16
+  on a CPU with AMX-BF16/AVX512-BF16 and on GPUs, else fp32); `cpu_bf16_hardware`.
+* `peak_gflops_fp32`, `peak_gflops_bf16`: the machine's peaks measured in this run, the
+  best of a large matmul and a large 3x3 convolution (contiguous or channels-last) in
+  that dtype with all threads (`peak_runs`: every kernel, before and after the timed runs).
 * `utilisation`: the networks' achieved GFLOP/s in the real frame loop (networks with
-  writing overlapped, `render.stream_frames`) / the machine's peak measured in this
-  run, the better of a large fp32 matmul and a large 3x3 convolution (contiguous or
-  channels-last) with all threads.  On a machine shared with other work the peak a
-  moment ago says little about this moment, so the loop is run once more with the
-  best peak kernel run after every batch: each batch's GFLOP/s is divided by the peak
-  measured right after it, and `utilisation` is the median (`utilisation_batches`).
-  `utilisation_vs_best_peak` = gflop_per_frame x `fps_frames` / `peak_gflops` (the best
-  median rate seen in the run, before and after the timed runs) is the stricter
-  number; on an idle machine the two agree.
+  writing overlapped, `render.stream_frames`) / the peak of the precision used.  On a
+  machine shared with other work the peak a moment ago says little about this moment,
+  so the loop is run once more with that precision's best peak kernel run after every
+  batch: each batch's GFLOP/s is divided by the peak measured right after it, and
+  `utilisation` is the median (`utilisation_batches`).  `utilisation_vs_best_peak` =
+  gflop_per_frame x `fps_frames` / `peak_gflops` (that kernel's best rate in the run) is
+  the stricter number; on an idle machine the two agree.
+* `speedup_vs_fp32`: the frame loop (no writing) in fp32 / in the precision used, on the
+  same frames, interleaved (median of 3 pairs); `psnr_vs_fp32_db` of its frames against
+  fp32's (null when the precision is fp32).
 * `speedup_vs_naive`: the wall time of a naive frame loop (frame by frame; the reference's
   regions, flow inputs and encoding recomputed for every frame; no batching, no
   overlap: each frame written before the next is rendered) / that of the real frame
-  loop, on the same N frames of the same motion and weights (median of up to 3 pairs);
-  `naive_max_abs_diff` between their frames and `naive_png_equal` (the PNG files are
-  byte-equal) check that both give the same frames.
+  loop, on the same N frames of the same motion and networks (median of up to 3 pairs);
+  `naive_max_abs_diff` between their frames and `naive_png_max_level_diff` (8-bit levels
+  between the PNG files: batches may sum in another order, 0 or 1).
 * `peak_rss_mb_10s`, `peak_rss_mb_120s`: peak resident memory of a whole job, the worker
   command line `python -m core infer` in a child process (its own high-water mark,
   VmHWM of /proc/self/status; ru_maxrss where there is no /proc), on 10 s and
@@ -51,6 +58,11 @@ a CPU.  What is measured (JSON keys):
 * `gpt_s_10s`, `gpt_s_120s`: GPT generation time (greedy, KV cache, sliding windows) for
   the codes of 10 s and 120 s of speech with the chosen preset (medians).
 * `device`, `config`, and the settings (threads, batch, torch version).
+
+`--train` (`train_bench`): `train_steps_per_s[preset@size][stage][precision]` for the
+motion and vq stages in fp32 and bf16 (train.train_autocast; fixed synthetic batches of
+TRAIN_BENCH_BATCH, steps interleaved), `train_speedup_bf16`, `train_gflop_per_step` and
+`train_utilisation` against the peak of each precision measured in the same run.
 """
 from __future__ import annotations
 
@@ -72,7 +84,8 @@ from ..framerate import NATIVE_FPS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 KEYS = ("fps_end_to_end", "realtime_factor", "gflop_per_frame", "utilisation", "speedup_vs_naive",
-        "peak_rss_mb_10s", "peak_rss_mb_120s", "gpt_s_10s", "gpt_s_120s", "device", "config")
+        "speedup_vs_fp32", "peak_gflops_fp32", "peak_gflops_bf16",
+        "peak_rss_mb_10s", "peak_rss_mb_120s", "gpt_s_10s", "gpt_s_120s", "device", "config", "precision")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -137,23 +150,26 @@ def _write_png(path, img):
 
 # --------------------------------------------------------------------------- peak
 def peak_kernels(device) -> dict:
-    """name -> (fn, flops): a large fp32 matmul and a large 3x3 convolution, contiguous
-    and channels-last."""
+    """name -> (fn, flops): per precision (fp32, bf16; fp16 too on a GPU) a large matmul and
+    a large 3x3 convolution, contiguous and channels-last ("bf16_conv3x3_channels_last")."""
     import torch
     import torch.nn.functional as F
     gpu = device.type == "cuda"
     n = 8192 if gpu else 2048
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
     shape = (32, 256, 64, 64) if gpu else (2, 256, 64, 64)
-    x = torch.randn(*shape, device=device)
-    w = torch.randn(256, 256, 3, 3, device=device)
     conv_flops = 2.0 * shape[0] * 256 * 256 * 9 * shape[2] * shape[3]
-    xc = x.contiguous(memory_format=torch.channels_last)
-    wc = w.contiguous(memory_format=torch.channels_last)
-    return {"matmul": (lambda: a @ b, 2.0 * n ** 3),
-            "conv3x3": (lambda: F.conv2d(x, w, padding=1), conv_flops),
-            "conv3x3_channels_last": (lambda: F.conv2d(xc, wc, padding=1), conv_flops)}
+    out = {}
+    for name, dtype in [("fp32", torch.float32), ("bf16", torch.bfloat16)] + ([("fp16", torch.float16)] if gpu else []):
+        a = torch.randn(n, n, device=device).to(dtype)
+        b = torch.randn(n, n, device=device).to(dtype)
+        x = torch.randn(*shape, device=device).to(dtype)
+        w = torch.randn(256, 256, 3, 3, device=device).to(dtype)
+        xc = x.contiguous(memory_format=torch.channels_last)
+        wc = w.contiguous(memory_format=torch.channels_last)
+        out[f"{name}_matmul"] = (lambda a=a, b=b: a @ b, 2.0 * n ** 3)
+        out[f"{name}_conv3x3"] = (lambda x=x, w=w: F.conv2d(x, w, padding=1), conv_flops)
+        out[f"{name}_conv3x3_channels_last"] = (lambda x=xc, w=wc: F.conv2d(x, w, padding=1), conv_flops)
+    return out
 
 
 def measure_peak(device, quick: bool = False, kernels=None) -> dict:
@@ -319,272 +335,403 @@ def job_children(jobs, fps: float, python=sys.executable) -> list:
     return results
 
 
-# --------------------------------------------------------------------------- the run
-def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size=None, threads=None,
-        rss_fps=25.0, log=print) -> dict:
+# --------------------------------------------------------------------------- the phases
+class _Ctx:
+    """What the phases of one run share: device, model, inputs, renderer, results."""
+
+
+def phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log) -> "_Ctx":
+    """The model (random weights of the preset, seed 0, or the file), the synthetic
+    speech and reference, the options."""
     import torch
-    from ..config import load_config, tiny
-    from ..models.angie import Angie, load_model, save_model
-    from ..audio import motion_inputs
-    from ..infer import run_job
-    from ..motion import gpt_threads, predict_motion, resample_motion
-    from ..options import GenerateOptions
-    from ..render import FrameRenderer, default_batch, stream_frames
-    from ..runtime import resolve_device, setup_worker
+    from ..config import load_config
     from ..images import load_reference
-
-    settings = setup_worker(threads)
-    dev = resolve_device(device)
-    tmp = tempfile.TemporaryDirectory(prefix="angie-bench-")
-    work = tmp.name
-    t_run = time.perf_counter()
-
-    # the model: random weights of the preset, or the given file
+    from ..models.angie import Angie, load_model, save_model
+    from ..render import default_batch, resolve_precision
+    from ..runtime import resolve_device, setup_worker
+    from ..options import GenerateOptions
+    c = _Ctx()
+    c.log = log
+    c.settings = setup_worker(threads)
+    c.dev = resolve_device(device)
+    c.precision = resolve_precision(c.dev, precision)
+    c.tmp = tempfile.TemporaryDirectory(prefix="angie-bench-")
+    c.work = c.tmp.name
+    c.t_run = time.perf_counter()
     torch.manual_seed(0)
     if model_path:
-        model = load_model(model_path, device=dev)
-        cfg = model.cfg
+        c.model = load_model(model_path, device=c.dev)
+        c.cfg = c.model.cfg
     else:
-        cfg = load_config(cfg_name)
-        model = Angie(cfg).eval()
-        model_path = os.path.join(work, f"{cfg.name}.safetensors")
+        c.cfg = load_config(cfg_name)
+        model = Angie(c.cfg).eval()
+        model_path = os.path.join(c.work, f"{c.cfg.name}.safetensors")
         save_model(model, model_path)
-        model = model.to(dev)
-    S = cfg.image_size
-    batch = int(batch_size or default_batch(dev, S))
-    log(f"bench: {cfg.name} ({S} x {S}, {cfg.num_regions} regions), {_device_name(dev)}, batch {batch}")
+        c.model = model.to(c.dev)
+    c.model_path = model_path
+    c.S = c.cfg.image_size
+    c.batch = int(batch_size or default_batch(c.dev, c.S))
+    log(f"bench: {c.cfg.name} ({c.S} x {c.S}, {c.cfg.num_regions} regions), {_device_name(c.dev)}, "
+        f"batch {c.batch}, precision {c.precision}")
+    c.wave10, c.wave120 = synthetic_speech(10.0), synthetic_speech(120.0)
+    c.audio10 = _write_wav(os.path.join(c.work, "speech10.wav"), c.wave10)
+    c.audio120 = _write_wav(os.path.join(c.work, "speech120.wav"), c.wave120)
+    c.image = _write_png(os.path.join(c.work, "reference.png"), synthetic_reference(c.S))
+    c.source = load_reference(c.image, c.S)[0].to(c.dev)
+    c.n10 = 10 * NATIVE_FPS
+    n = int(frames) if frames else (c.n10 if c.cfg.name == "tiny" or c.S <= 64 else 16)
+    c.n_frames = max(1, n)
+    c.opts = GenerateOptions(fps=25.0, seed=0, batch_size=c.batch, device=str(c.dev), precision=c.precision)
+    c.quick = c.n_frames <= 16 and c.S <= 64
+    return c
 
-    # inputs
-    wave10, wave120 = synthetic_speech(10.0), synthetic_speech(120.0)
-    audio10 = _write_wav(os.path.join(work, "speech10.wav"), wave10)
-    audio120 = _write_wav(os.path.join(work, "speech120.wav"), wave120)
-    image = _write_png(os.path.join(work, "reference.png"), synthetic_reference(S))
-    source = load_reference(image, S)[0].to(dev)
-    n10 = 10 * NATIVE_FPS
-    n_frames = int(frames) if frames else (n10 if cfg.name == "tiny" or S <= 64 else 16)
-    n_frames = max(1, n_frames)
-    opts = GenerateOptions(fps=25.0, seed=0, batch_size=batch, device=str(dev))
 
-    quick = n_frames <= 16 and S <= 64
-    kernels = peak_kernels(dev)
-    peaks = [measure_peak(dev, quick, kernels)]
-    log(f"bench: peak {max(peaks[0].values()):.1f} GFLOP/s ({', '.join(f'{k} {v:.1f}' for k, v in peaks[0].items())})")
+def phase_peaks(c) -> None:
+    """The peaks of fp32 and bf16 (fp16 too on a GPU): matmul, 3x3 convolution NCHW and
+    channels-last, with all threads."""
+    c.kernels = peak_kernels(c.dev)
+    c.peaks = [measure_peak(c.dev, c.quick, c.kernels)]
+    c.log("bench: peaks " + ", ".join(f"{k} {v:.1f}" for k, v in c.peaks[0].items()) + " GFLOP/s")
 
-    # audio features, GPT, refinement
-    motion_inputs(wave10[:16000], NATIVE_FPS, cfg)            # warm-up: librosa's imports compile numba code
-    t_feat, (mfcc10, onset10) = _timed(lambda: motion_inputs(wave10, n10 + 1, cfg), dev)
-    t_feat120, (mfcc120, onset120) = _timed(lambda: motion_inputs(wave120, 120 * NATIVE_FPS + 1, cfg), dev)
-    gpt_opts = GenerateOptions(seed=0)
+
+def _best(peaks: dict, precision: str) -> tuple[str, float]:
+    """(kernel, GFLOP/s) of the best peak kernel of a precision."""
+    own = {k: v for k, v in peaks.items() if k.startswith(precision + "_")}
+    k = max(own, key=own.get)
+    return k, own[k]
+
+
+def phase_motion(c) -> None:
+    """Audio features, GPT (10 s and 120 s, interleaved), refinement."""
+    import torch
+    from ..audio import motion_inputs
+    from ..motion import gpt_threads
+    from ..options import GenerateOptions
+    dev, cfg, model = c.dev, c.cfg, c.model
+    motion_inputs(c.wave10[:16000], NATIVE_FPS, cfg)            # warm-up: librosa compiles numba code
+    c.t_feat, (c.mfcc10, c.onset10) = _timed(lambda: motion_inputs(c.wave10, c.n10 + 1, cfg), dev)
+    c.t_feat120, (_, c.onset120) = _timed(lambda: motion_inputs(c.wave120, 120 * NATIVE_FPS + 1, cfg), dev)
+    c.gpt_opts = GenerateOptions(seed=0)
 
     def gpt_time(onset):
         o = torch.from_numpy(np.ascontiguousarray(onset)).float().to(dev)[None]
         with torch.inference_mode(), gpt_threads(dev):       # as predict_motion runs it
-            c = time.process_time()
+            t = time.process_time()
             wall = _timed(lambda: model.gpt.generate(o, greedy=True), dev)[0]
-            return wall, time.process_time() - c
-    gpt_time(onset10[:4])                                    # warm-up
+            return wall, time.process_time() - t
+    gpt_time(c.onset10[:4])                                  # warm-up
     # interleaved (10 s, 120 s, 10 s, ...), so that a change in the machine's load hits both
-    runs = {10: [], 120: []}
-    runs[10].append(gpt_time(onset10))
-    for _ in range(1 if S > 64 or quick else 2):
-        runs[120].append(gpt_time(onset120))
-        runs[10].append(gpt_time(onset10))
+    runs = {10: [gpt_time(c.onset10)], 120: []}
+    for _ in range(1 if c.S > 64 or c.quick else 2):
+        runs[120].append(gpt_time(c.onset120))
+        runs[10].append(gpt_time(c.onset10))
     while len(runs[10]) < 3:
-        runs[10].append(gpt_time(onset10))
-    gpt10, gpt120 = (_median([w for w, _ in runs[k]]) for k in (10, 120))
-    gpt_cpu10, gpt_cpu120 = (_median([c for _, c in runs[k]]) for k in (10, 120))
-    log(f"bench: GPT {gpt10:.2f} s for 10 s, {gpt120:.2f} s for 120 s ({gpt120 / gpt10:.1f}x; "
-        f"CPU time {gpt_cpu120 / gpt_cpu10:.1f}x)")
-    m10 = torch.from_numpy(mfcc10).float().to(dev)[None]
+        runs[10].append(gpt_time(c.onset10))
+    c.gpt10, c.gpt120 = (_median([w for w, _ in runs[k]]) for k in (10, 120))
+    c.gpt_cpu10, c.gpt_cpu120 = (_median([t for _, t in runs[k]]) for k in (10, 120))
+    c.log(f"bench: GPT {c.gpt10:.2f} s for 10 s, {c.gpt120:.2f} s for 120 s ({c.gpt120 / c.gpt10:.1f}x; "
+          f"CPU time {c.gpt_cpu120 / c.gpt_cpu10:.1f}x)")
+    m10 = torch.from_numpy(c.mfcc10).float().to(dev)[None]
     with torch.inference_mode():
         model.refine(m10[:, :8])
-        t_refine = _median([_timed(lambda: model.refine(m10), dev)[0] for _ in range(3)])
+        c.t_refine = _median([_timed(lambda: model.refine(m10), dev)[0] for _ in range(3)])
 
-    # the reference, once
-    t_ref, renderer = _timed(lambda: FrameRenderer(model, source, opts.precision), dev)
+
+def phase_renderer(c) -> None:
+    """The reference once (the renderer in the chosen precision), the motion to render."""
+    import torch
+    from ..audio import motion_inputs
+    from ..motion import predict_motion, resample_motion
+    from ..render import FrameRenderer
+    c.t_ref, c.renderer = _timed(lambda: FrameRenderer(c.model, c.source, c.precision), c.dev)
     with torch.inference_mode():
-        t_regions = _timed(lambda: model.region_predictor(source), dev)[0]
-        t_encode = _timed(lambda: model.generator.encode(source), dev)[0]
-    n_native = n_frames + 2
-    mfcc_n, onset_n = motion_inputs(wave10, max(n_native, 1), cfg)
-    motion = predict_motion(model, mfcc_n, onset_n, renderer.mu0, renderer.Lp0, gpt_opts)
-    mu_all, Lp_all = resample_motion(motion, n_frames, 25.0)
+        c.t_regions = _timed(lambda: c.model.region_predictor(c.source), c.dev)[0]
+        c.t_encode = _timed(lambda: c.model.generator.encode(c.source), c.dev)[0]
+    mfcc_n, onset_n = motion_inputs(c.wave10, max(c.n_frames + 2, 1), c.cfg)
+    motion = predict_motion(c.model, mfcc_n, onset_n, c.renderer.mu0, c.renderer.Lp0, c.gpt_opts)
+    c.mu_all, c.Lp_all = resample_motion(motion, c.n_frames, 25.0)
 
-    # stage by stage: flow predictor, generator, writing
+
+def phase_stages(c) -> dict:
+    """ms per frame of each stage, run one after the other."""
     t_flow = t_gen = 0.0
-    outs = []
-    for start in range(0, n_frames, batch):
-        mu_b, Lp_b = mu_all[start:start + batch], Lp_all[start:start + batch]
-        dt, fo = _timed(lambda m=mu_b, L=Lp_b: renderer.predict_flow(m, L), dev)
+    r = c.renderer
+    for start in range(0, c.n_frames, c.batch):
+        mu_b, Lp_b = c.mu_all[start:start + c.batch], c.Lp_all[start:start + c.batch]
+        dt, fo = _timed(lambda m=mu_b, L=Lp_b: r.predict_flow(m, L), c.dev)
         t_flow += dt
-        dt, img = _timed(lambda f=fo: renderer.generate(f), dev)
-        t_gen += dt
-        outs.append(img)
-    del outs
-    t_write = _write_only(work, renderer, mu_all, Lp_all, opts)
-    stages_ms = {
-        "audio_features": 1000 * t_feat / n10,
-        "gpt": 1000 * gpt10 / n10,
-        "refinement": 1000 * t_refine / n10,
-        "region_flow": 1000 * (t_regions + t_flow) / n_frames,
-        "generator": 1000 * (t_encode + t_gen) / n_frames,
-        "writing": 1000 * t_write / n_frames,
+        t_gen += _timed(lambda f=fo: r.generate(f), c.dev)[0]
+    t_write = _write_only(c.work, r, c.mu_all, c.Lp_all, c.opts)
+    n, n10 = c.n_frames, c.n10
+    c.stages_ms = {
+        "audio_features": 1000 * c.t_feat / n10,
+        "gpt": 1000 * c.gpt10 / n10,
+        "refinement": 1000 * c.t_refine / n10,
+        "region_flow": 1000 * (c.t_regions + t_flow) / n,
+        "generator": 1000 * (c.t_encode + t_gen) / n,
+        "writing": 1000 * t_write / n,
     }
-    log("bench: stages (ms/frame) " + ", ".join(f"{k} {v:.2f}" for k, v in stages_ms.items()))
+    c.log("bench: stages (ms/frame) " + ", ".join(f"{k} {v:.2f}" for k, v in c.stages_ms.items()))
+    return c.stages_ms
 
-    # FLOPs
+
+def phase_flops(c) -> None:
+    """FLOPs of the per-frame networks (per frame) and of the once-per-job networks."""
+    import torch
+    from ..motion import predict_motion
+    from ..regions import L_to_cov
+    from ..render import FrameRenderer
+    r, model = c.renderer, c.model
     with torch.inference_mode():
-        B = min(batch, n_frames)
-        from ..regions import L_to_cov
+        B = min(c.batch, c.n_frames)
 
         def per_frame_nets():
-            fo = model.flow.forward_prepared(renderer.flow_prep, {"mu": mu_all[:B], "cov": L_to_cov(Lp_all[:B])})
-            model.generator.decode(renderer.encoded, fo["flow"], fo["occlusion"])
-        gflop_frame = count_flops(per_frame_nets) / B / 1e9
-        gflop_job = (count_flops(lambda: FrameRenderer(model, source, opts.precision))
-                     + count_flops(lambda: predict_motion(model, mfcc10, onset10, renderer.mu0, renderer.Lp0,
-                                                          gpt_opts))) / 1e9
+            fo = model.flow.forward_prepared(r.flow_prep, {"mu": c.mu_all[:B], "cov": L_to_cov(c.Lp_all[:B])})
+            model.generator.decode(r.encoded, fo["flow"], fo["occlusion"])
+        c.gflop_frame = count_flops(per_frame_nets) / B / 1e9
+        c.gflop_job = (count_flops(lambda: FrameRenderer(model, c.source, "fp32"))
+                       + count_flops(lambda: predict_motion(model, c.mfcc10, c.onset10, r.mu0, r.Lp0,
+                                                            c.gpt_opts))) / 1e9
 
-    # the real frame loop against the naive one, same frames, same weights
-    captured = {}
 
-    def keep(tag):
-        def f(start, imgs):
-            captured.setdefault(tag, {})[start] = imgs.detach().cpu().clone()
-        return f
-    real_s, naive_s = [], []
-    pair_budget = 0.0 if quick else 90.0
-    t_pairs = time.perf_counter()
+def _capture(store, tag):
+    def f(start, imgs):
+        store.setdefault(tag, {})[start] = imgs.detach().float().cpu().clone()
+    return f
+
+
+def _joined(store, tag):
+    import torch
+    return torch.cat([store[tag][k] for k in sorted(store[tag])])
+
+
+def phase_real_vs_naive(c) -> None:
+    """The real frame loop against the naive one: same frames, same networks (median of up
+    to 3 interleaved pairs)."""
+    from ..render import stream_frames
+    captured, real_s, naive_s = {}, [], []
+    budget = 0.0 if c.quick else 90.0
+    t0 = time.perf_counter()
     for rep in range(3):
-        d = os.path.join(work, f"real{rep}")
+        d = os.path.join(c.work, f"real{rep}")
         os.makedirs(d)
-        _sync(dev)
+        _sync(c.dev)
         t = time.perf_counter()
-        stream_frames(d, renderer, mu_all, Lp_all, opts, on_frames=keep("real") if rep == 0 else None)
-        _sync(dev)
+        stream_frames(d, c.renderer, c.mu_all, c.Lp_all, c.opts,
+                      on_frames=_capture(captured, "real") if rep == 0 else None)
+        _sync(c.dev)
         real_s.append(time.perf_counter() - t)
-        d = os.path.join(work, f"naive{rep}")
+        d = os.path.join(c.work, f"naive{rep}")
         os.makedirs(d)
-        naive_s.append(naive_frames(renderer, mu_all, Lp_all, d, opts,
-                                    on_frame=keep("naive") if rep == 0 else None))
-        if time.perf_counter() - t_pairs > pair_budget:
+        naive_s.append(naive_frames(c.renderer, c.mu_all, c.Lp_all, d, c.opts,
+                                    on_frame=_capture(captured, "naive") if rep == 0 else None))
+        if time.perf_counter() - t0 > budget:
             break
-    real = torch.cat([captured["real"][k] for k in sorted(captured["real"])])
-    naive = torch.cat([captured["naive"][k] for k in sorted(captured["naive"])])
-    max_diff = float((real - naive).abs().max())
-    png_equal = _same_files(os.path.join(work, "real0", "frames"), os.path.join(work, "naive0", "frames"))
-    speedup = _median(naive_s) / _median(real_s)
-    fps_frames = n_frames / _median(real_s)
-    log(f"bench: real frame loop {fps_frames:.2f} fps, naive {n_frames / _median(naive_s):.2f} fps, "
-        f"speed-up {speedup:.2f}x, max |diff| {max_diff:.3g}, PNGs equal {png_equal}")
+    c.real_frames = _joined(captured, "real")
+    naive = _joined(captured, "naive")
+    c.naive_max_diff = float((c.real_frames - naive).abs().max())
+    c.naive_png_levels = _max_png_level_diff(os.path.join(c.work, "real0", "frames"),
+                                             os.path.join(c.work, "naive0", "frames"))
+    c.real_s, c.naive_s = real_s, naive_s
+    c.speedup = _median(naive_s) / _median(real_s)
+    c.fps_frames = c.n_frames / _median(real_s)
+    c.log(f"bench: real frame loop {c.fps_frames:.2f} fps, naive {c.n_frames / _median(naive_s):.2f} fps, "
+          f"speed-up {c.speedup:.2f}x, max |diff| {c.naive_max_diff:.3g} ({c.naive_png_levels} PNG levels)")
 
-    # end to end: a whole job on the 10 s speech
-    out = os.path.join(work, "job")
-    job_opts = GenerateOptions(fps=25.0, seed=0, batch_size=batch, device=str(dev),
-                               frames=None if n_frames == n10 else n_frames)
-    t_job, res = _timed(lambda: run_job(audio10, image, model_path, out, job_opts), dev)
-    fps_e2e = res["frames"] / t_job
-    log(f"bench: end to end {res['frames']} frames in {t_job:.2f} s: {fps_e2e:.2f} fps")
 
-    if not quick:
-        peaks.append(measure_peak(dev, False, kernels))
-    peak = max(max(p.values()) for p in peaks)
-    utilisation_best = gflop_frame * fps_frames / peak
+def phase_vs_fp32(c) -> None:
+    """The same frames rendered in fp32 and in the chosen precision, interleaved (median of
+    3 pairs of frame loops without writing): speed-up and PSNR of the chosen against fp32."""
+    import torch
+    from ..render import FrameRenderer
+    if c.precision == "fp32":
+        c.speedup_fp32, c.psnr_fp32, c.fps_fp32 = 1.0, None, None
+        return
+    ref = FrameRenderer(c.model, c.source, "fp32")
+    n = min(c.n_frames, max(c.batch, 16 if c.S > 64 else 64))
 
-    # utilisation, robust to a machine whose load changes: the real frame loop once more,
-    # the peak kernel (the best one above) run after every batch; each batch's achieved
-    # rate is divided by the peak measured right after it
-    best = max(peaks[0], key=peaks[0].get)
-    probe_fn, probe_flops = kernels[best]
+    def loop(r):
+        outs = []
+        for s in range(0, n, c.batch):
+            outs.append(r.render(c.mu_all[s:min(s + c.batch, n)], c.Lp_all[s:min(s + c.batch, n)]).float().cpu())
+        return torch.cat(outs)
+    loop(ref)
+    t32, tp = [], []
+    for _ in range(3):
+        dt, f32 = _timed(lambda: loop(ref), c.dev)
+        t32.append(dt)
+        dt, fp = _timed(lambda: loop(c.renderer), c.dev)
+        tp.append(dt)
+    mse = float(((fp - f32) ** 2).mean())
+    c.speedup_fp32 = _median(t32) / _median(tp)
+    c.fps_fp32 = n / _median(t32)
+    c.psnr_fp32 = float("inf") if mse == 0 else 10 * math.log10(1.0 / mse)
+    c.log(f"bench: {c.precision} vs fp32 on {n} frames: {c.speedup_fp32:.2f}x ({n / _median(tp):.2f} vs "
+          f"{c.fps_fp32:.2f} fps), PSNR {c.psnr_fp32:.1f} dB")
+
+
+def phase_end_to_end(c) -> None:
+    """A whole job on the 10 s speech (model load, features, GPT, refinement, networks, writing)."""
+    from ..infer import run_job
+    from ..options import GenerateOptions
+    out = os.path.join(c.work, "job")
+    opts = GenerateOptions(fps=25.0, seed=0, batch_size=c.batch, device=str(c.dev), precision=c.precision,
+                           frames=None if c.n_frames == c.n10 else c.n_frames)
+    c.t_job, res = _timed(lambda: run_job(c.audio10, c.image, c.model_path, out, opts), c.dev)
+    c.job_frames = res["frames"]
+    c.fps_e2e = res["frames"] / c.t_job
+    c.log(f"bench: end to end {res['frames']} frames in {c.t_job:.2f} s: {c.fps_e2e:.2f} fps")
+
+
+def phase_utilisation(c) -> None:
+    """The real frame loop once more, the best peak kernel of the precision used run after
+    every batch; each batch's rate over the peak measured right after it, median."""
+    import torch
+    from ..render import stream_frames
+    if not c.quick:
+        c.peaks.append(measure_peak(c.dev, False, c.kernels))
+    best_kernel = _best(c.peaks[0], _peak_precision(c.precision))[0]
+    c.peak = max(p[best_kernel] for p in c.peaks)
+    c.utilisation_best = c.gflop_frame * c.fps_frames / c.peak
+    probe_fn, probe_flops = c.kernels[best_kernel]
     marks, probes = [], []
 
     def probe(start, imgs):
-        _sync(dev)
+        _sync(c.dev)
         marks.append((time.perf_counter(), imgs.shape[0]))
         with torch.inference_mode():
-            probes.append(probe_flops / _timed(probe_fn, dev)[0] / 1e9)
+            probes.append(probe_flops / _timed(probe_fn, c.dev)[0] / 1e9)
         marks.append((time.perf_counter(), 0))
-    d = os.path.join(work, "utilisation")
+    d = os.path.join(c.work, "utilisation")
     os.makedirs(d)
     with torch.inference_mode():
         probe_fn()
     marks.append((time.perf_counter(), 0))
-    stream_frames(d, renderer, mu_all, Lp_all, opts, on_frames=probe)
+    stream_frames(d, c.renderer, c.mu_all, c.Lp_all, c.opts, on_frames=probe)
     ratios = []
     for i in range(1, len(marks) - 1, 2):
         dt, nb = marks[i][0] - marks[i - 1][0], marks[i][1]
-        ratios.append(gflop_frame * nb / dt / probes[i // 2])
-    utilisation = _median(ratios)
-    log(f"bench: utilisation {100 * utilisation:.0f}% batch by batch against the peak kernel ({best}) "
-        f"run after each batch (median {_median(probes):.1f} GFLOP/s); {100 * utilisation_best:.0f}% "
-        f"of the best peak of the run")
+        ratios.append(c.gflop_frame * nb / dt / probes[i // 2])
+    c.utilisation, c.utilisation_batches, c.probes, c.best_kernel = _median(ratios), ratios, probes, best_kernel
+    c.log(f"bench: utilisation {100 * c.utilisation:.0f}% batch by batch against {best_kernel} run after "
+          f"each batch (median {_median(probes):.1f} GFLOP/s); {100 * c.utilisation_best:.0f}% of its best "
+          "peak of the run")
 
-    # memory of whole jobs, tiny preset
-    log("bench: memory of whole jobs (tiny) ...")
-    if cfg.name == "tiny" and not getattr(model, "loaded_stages", None):
-        tiny_path = model_path
+
+def _peak_precision(precision: str) -> str:
+    return precision if precision in ("fp32", "bf16", "fp16") else "fp32"
+
+
+def phase_memory(c) -> None:
+    """Peak RSS of whole worker jobs on 10 s and 120 s of speech, tiny preset."""
+    import torch
+    from ..config import tiny
+    from ..models.angie import Angie, save_model
+    c.log("bench: memory of whole jobs (tiny) ...")
+    if c.cfg.name == "tiny" and not getattr(c.model, "loaded_stages", None):
+        tiny_path = c.model_path
     else:
         torch.manual_seed(0)
-        tiny_path = os.path.join(work, "tiny-rss.safetensors")
+        tiny_path = os.path.join(c.work, "tiny-rss.safetensors")
         save_model(Angie(tiny()), tiny_path)
-    tiny_image = _write_png(os.path.join(work, "reference64.png"), synthetic_reference(tiny().image_size))
-    (rss10, worker10), (rss120, worker120) = job_children(
-        [(audio10, tiny_image, tiny_path, os.path.join(work, "rss10")),
-         (audio120, tiny_image, tiny_path, os.path.join(work, "rss120"))], rss_fps)
-    log(f"bench: peak RSS {rss10:.0f} MB (10 s), {rss120:.0f} MB (120 s); worker wall "
-        f"{worker10:.1f} s / {worker120:.1f} s")
+    tiny_image = _write_png(os.path.join(c.work, "reference64.png"), synthetic_reference(tiny().image_size))
+    (c.rss10, c.worker10), (c.rss120, c.worker120) = job_children(
+        [(c.audio10, tiny_image, tiny_path, os.path.join(c.work, "rss10")),
+         (c.audio120, tiny_image, tiny_path, os.path.join(c.work, "rss120"))], c.rss_fps)
+    c.log(f"bench: peak RSS {c.rss10:.0f} MB (10 s), {c.rss120:.0f} MB (120 s); worker wall "
+          f"{c.worker10:.1f} s / {c.worker120:.1f} s")
 
+
+def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size=None, threads=None,
+        rss_fps=25.0, log=print, precision="auto") -> dict:
+    import torch
+    c = phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log)
+    c.rss_fps = rss_fps
+    phase_peaks(c)
+    phase_motion(c)
+    phase_renderer(c)
+    phase_stages(c)
+    phase_flops(c)
+    phase_real_vs_naive(c)
+    phase_vs_fp32(c)
+    phase_end_to_end(c)
+    phase_utilisation(c)
+    phase_memory(c)
+    p0 = c.peaks[0]
     result = {
-        "config": cfg.name,
-        "device": _device_name(dev),
-        "image_size": S,
-        "num_regions": cfg.num_regions,
-        "frames_timed": n_frames,
-        "batch_size": batch,
-        "threads": settings["threads"],
+        "config": c.cfg.name,
+        "device": _device_name(c.dev),
+        "precision": c.precision,
+        "cpu_bf16_hardware": _cpu_bf16(),
+        "image_size": c.S,
+        "num_regions": c.cfg.num_regions,
+        "frames_timed": c.n_frames,
+        "batch_size": c.batch,
+        "threads": c.settings["threads"],
         "torch": torch.__version__,
-        "omp_wait_policy": settings["omp_wait_policy"],
-        "allocator_tuned": settings["allocator_tuned"],
-        "fps_end_to_end": fps_e2e,
-        "realtime_factor": fps_e2e / NATIVE_FPS,
-        "fps_frames": fps_frames,
-        "fps_naive": n_frames / _median(naive_s),
-        "end_to_end_s": t_job,
-        "end_to_end_frames": res["frames"],
-        "gflop_per_frame": gflop_frame,
-        "gflop_per_job_10s": gflop_job,
-        "achieved_gflops": gflop_frame * fps_frames,
-        "peak_gflops": peak,
-        "peak_runs": peaks,
-        "utilisation": utilisation,
-        "utilisation_batches": ratios,
-        "utilisation_probe_gflops": probes,
-        "utilisation_vs_best_peak": utilisation_best,
-        "speedup_vs_naive": speedup,
-        "real_s": real_s,
-        "naive_s": naive_s,
-        "naive_max_abs_diff": max_diff,
-        "naive_png_equal": png_equal,
-        "reference_s": t_ref,
-        "stages_ms": stages_ms,
-        "audio_features_s_120s": t_feat120,
-        "gpt_s_10s": gpt10,
-        "gpt_s_120s": gpt120,
-        "gpt_ratio_120s_10s": gpt120 / gpt10,
-        "gpt_cpu_s_10s": gpt_cpu10,
-        "gpt_cpu_s_120s": gpt_cpu120,
-        "gpt_codes_10s": int(onset10.shape[0]),
-        "gpt_codes_120s": int(onset120.shape[0]),
-        "peak_rss_mb_10s": rss10,
-        "peak_rss_mb_120s": rss120,
-        "rss_growth_mb": rss120 - rss10,
-        "rss_fps": rss_fps,
-        "worker_s_10s": worker10,
-        "worker_s_120s": worker120,
-        "bench_s": time.perf_counter() - t_run,
+        "omp_wait_policy": c.settings["omp_wait_policy"],
+        "allocator_tuned": c.settings["allocator_tuned"],
+        "fps_end_to_end": c.fps_e2e,
+        "realtime_factor": c.fps_e2e / NATIVE_FPS,
+        "fps_frames": c.fps_frames,
+        "fps_naive": c.n_frames / _median(c.naive_s),
+        "end_to_end_s": c.t_job,
+        "end_to_end_frames": c.job_frames,
+        "gflop_per_frame": c.gflop_frame,
+        "gflop_per_job_10s": c.gflop_job,
+        "achieved_gflops": c.gflop_frame * c.fps_frames,
+        "peak_gflops": c.peak,
+        "peak_kernel": c.best_kernel,
+        "peak_gflops_fp32": _best(p0, "fp32")[1],
+        "peak_gflops_bf16": _best(p0, "bf16")[1],
+        "peak_runs": c.peaks,
+        "utilisation": c.utilisation,
+        "utilisation_batches": c.utilisation_batches,
+        "utilisation_probe_gflops": c.probes,
+        "utilisation_vs_best_peak": c.utilisation_best,
+        "speedup_vs_fp32": c.speedup_fp32,
+        "psnr_vs_fp32_db": c.psnr_fp32,
+        "fps_frames_fp32": c.fps_fp32,
+        "speedup_vs_naive": c.speedup,
+        "real_s": c.real_s,
+        "naive_s": c.naive_s,
+        "naive_max_abs_diff": c.naive_max_diff,
+        "naive_png_max_level_diff": c.naive_png_levels,
+        "reference_s": c.t_ref,
+        "stages_ms": c.stages_ms,
+        "audio_features_s_120s": c.t_feat120,
+        "gpt_s_10s": c.gpt10,
+        "gpt_s_120s": c.gpt120,
+        "gpt_ratio_120s_10s": c.gpt120 / c.gpt10,
+        "gpt_cpu_s_10s": c.gpt_cpu10,
+        "gpt_cpu_s_120s": c.gpt_cpu120,
+        "gpt_codes_10s": int(c.onset10.shape[0]),
+        "gpt_codes_120s": int(c.onset120.shape[0]),
+        "peak_rss_mb_10s": c.rss10,
+        "peak_rss_mb_120s": c.rss120,
+        "rss_growth_mb": c.rss120 - c.rss10,
+        "rss_fps": c.rss_fps,
+        "worker_s_10s": c.worker10,
+        "worker_s_120s": c.worker120,
+        "bench_s": time.perf_counter() - c.t_run,
     }
-    tmp.cleanup()
+    c.tmp.cleanup()
     return result
+
+
+def _cpu_bf16() -> bool:
+    from ..render import cpu_has_bf16
+    return cpu_has_bf16()
+
+
+def _max_png_level_diff(a, b) -> int:
+    """The largest difference in 8-bit levels between same-named PNGs of two folders."""
+    import OpenImageIO as oiio
+    worst = 0
+    for name in sorted(os.listdir(a)):
+        x, y = (oiio.ImageInput.open(os.path.join(d, name)).read_image("uint8").astype(np.int16) for d in (a, b))
+        worst = max(worst, int(np.abs(x - y).max()))
+    return worst
 
 
 def _write_only(work, renderer, mu_all, Lp_all, opts) -> float:
@@ -639,7 +786,10 @@ def table(r: dict) -> str:
                         f"beside it; {r['achieved_gflops']:.1f} / {r['peak_gflops']:.1f} GFLOP/s = "
                         f"{100 * r['utilisation_vs_best_peak']:.0f}% of the run's best peak)"),
         ("speed-up vs naive", f"{r['speedup_vs_naive']:.2f}x (max |diff| {r['naive_max_abs_diff']:.3g}, "
-                              f"PNGs equal: {r['naive_png_equal']})"),
+                              f"PNG levels apart: {r['naive_png_max_level_diff']})"),
+        ("precision", f"{r['precision']}: {r['speedup_vs_fp32']:.2f}x fp32"
+                      + (f", PSNR {r['psnr_vs_fp32_db']:.1f} dB" if r["psnr_vs_fp32_db"] is not None else "")),
+        ("peaks fp32 / bf16", f"{r['peak_gflops_fp32']:.0f} / {r['peak_gflops_bf16']:.0f} GFLOP/s"),
         ("peak RSS, tiny, 10 s / 120 s", f"{r['peak_rss_mb_10s']:.0f} / {r['peak_rss_mb_120s']:.0f} MB "
                                          f"(+{r['rss_growth_mb']:.0f} MB)"),
         ("GPT 10 s / 120 s", f"{r['gpt_s_10s']:.2f} / {r['gpt_s_120s']:.2f} s ({r['gpt_ratio_120s_10s']:.1f}x)"),
@@ -649,28 +799,137 @@ def table(r: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="python -m core bench", description="Speed and memory of inference.")
-    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON (default tiny)")
+    p = argparse.ArgumentParser(prog="python -m core bench", description="Speed and memory of inference "
+                                "(--train: training throughput).")
+    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON (default tiny); "
+                   "with --train a comma-separated list (default tiny,paper)")
     p.add_argument("--model", default=None, help="a model file instead of random weights of --config")
     p.add_argument("--frames", type=int, default=None,
                    help="frames rendered and timed (default: 250 = 10 s for tiny, 16 for paper)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="the renderer's precision (default auto: by the hardware)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--rss-fps", type=float, default=25.0,
                    help="frame rate of the memory jobs (default 25; features and GPT cover the speech anyway)")
+    p.add_argument("--train", action="store_true",
+                   help="training throughput instead: steps/s of the motion and vq stages, fp32 and bf16")
+    p.add_argument("--image-size", type=int, default=None, help="--train: override the presets' image size")
+    p.add_argument("--reps", type=int, default=None, help="--train: timed steps per precision")
     p.add_argument("--json", default=None, help="write the results here")
     a = p.parse_args(argv)
     if a.frames is not None and a.frames < 1:
         raise AngieInputError(f"--frames {a.frames} must be at least 1")
     if not (1.0 <= a.rss_fps <= 240.0):
         raise AngieInputError(f"--rss-fps {a.rss_fps:g} is outside 1..240")
-    r = run(a.config, a.model, a.frames, a.device, a.batch_size, a.threads, a.rss_fps,
-            log=lambda s: print(s, file=sys.stderr, flush=True))
-    print(table(r))
+    log = lambda s: print(s, file=sys.stderr, flush=True)   # noqa: E731
+    if a.train:
+        given = "--config" in " ".join(argv)
+        configs = tuple(x for x in (a.config if given else "tiny,paper").split(",") if x)
+        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps, log=log)
+        keys = ("train_steps_per_s", "train_speedup_bf16", "train_utilisation")
+        print(json.dumps({k: r[k] for k in keys}, indent=1, default=float))
+        bad = [v for c in r["train_steps_per_s"].values() for st in c.values() for v in st.values()
+               if not (math.isfinite(v) and v > 0)]
+    else:
+        r = run(a.config, a.model, a.frames, a.device, a.batch_size, a.threads, a.rss_fps, log=log,
+                precision=a.precision)
+        print(table(r))
+        bad = [k for k in KEYS if isinstance(r[k], float) and not math.isfinite(r[k])]
     if a.json:
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w", encoding="utf-8") as f:
             json.dump(r, f, indent=2, default=float)
-    bad = [k for k in KEYS if isinstance(r[k], float) and not math.isfinite(r[k])]
     return 1 if bad else 0
+
+
+# --------------------------------------------------------------------------- training
+#: frame pairs (motion) and clips (vq) per timed step: small enough that the paper preset's
+#: motion step takes seconds, not minutes, on a 2-core CPU
+TRAIN_BENCH_BATCH = {"motion": 4, "vq": 32}
+
+
+def _train_step_fn(stage: str, cfg, device, precision: str):
+    """-> step() running one optimizer step of `stage` on a fixed synthetic batch in
+    `precision` (train.train_autocast), as the training loop runs it."""
+    import torch
+    from ..models.angie import Angie
+    from . import train as T
+    torch.manual_seed(0)
+    model = Angie(cfg).to(device)
+    B = TRAIN_BENCH_BATCH[stage]
+    g = torch.Generator().manual_seed(0)
+    if stage == "motion":
+        net = T.MotionStage(model).to(device).train()
+        S = cfg.image_size
+        src = torch.rand(B, 3, S, S, generator=g).to(device)
+        drv = (src + 0.05 * torch.randn(B, 3, S, S, generator=g).to(device)).clamp(0, 1)
+
+        def batch():
+            return src, drv, T.RandomTPS(B, device, torch.Generator().manual_seed(1), **T.TPS)
+    else:
+        net = T.VQStage(model).to(device).train()
+        K, L = cfg.num_regions, cfg.clip_frames
+        d_mu = (0.02 * torch.randn(B, 2 * K, L, generator=g)).to(device)
+        d_L = (0.01 * torch.randn(B, 3 * K, L, generator=g)).to(device)
+
+        def batch():
+            return d_mu, d_L
+    params = [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=1e-5)
+
+    def step():
+        torch.manual_seed(2)
+        with T.train_autocast(stage, device, precision):
+            loss, _ = net(*batch())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        return float(loss.detach())
+    return step
+
+
+def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="auto", threads=None,
+                image_size=None, reps=None, log=print) -> dict:
+    """Training throughput: optimizer steps per second of the convolutional stages (motion,
+    vq) per preset and precision, interleaved (fp32 step, bf16 step, ...; median), the
+    FLOPs of a step (forward + backward, FlopCounterMode) and the utilisation against the
+    peak of the precision measured in the same run.  `image_size` overrides the presets'
+    (e.g. 128 for stage 1 at 128 px)."""
+    import dataclasses
+    from ..config import load_config
+    from ..runtime import resolve_device, setup_worker
+    settings = setup_worker(threads)
+    dev = resolve_device(device)
+    peaks = measure_peak(dev, True)
+    out = {"device": _device_name(dev), "cpu_bf16_hardware": _cpu_bf16(), "threads": settings["threads"],
+           "peak_runs": [peaks], "batch": dict(TRAIN_BENCH_BATCH), "train_steps_per_s": {},
+           "train_utilisation": {}, "train_gflop_per_step": {}, "train_speedup_bf16": {}, "loss_first_step": {}}
+    for name in configs:
+        cfg = load_config(name)
+        if image_size:
+            cfg = dataclasses.replace(cfg, image_size=int(image_size))
+        key = f"{cfg.name}@{cfg.image_size}"
+        for stage in ("motion", "vq"):
+            steps = {p: _train_step_fn(stage, cfg, dev, p) for p in precisions}
+            losses = {p: fn() for p, fn in steps.items()}    # warm-up, on the same fresh weights
+            flops = count_flops(steps[precisions[0]])
+            n = reps or (2 if cfg.image_size > 128 and stage == "motion" else 5)
+            times = {p: [] for p in precisions}
+            for _ in range(n):
+                for p, fn in steps.items():
+                    times[p].append(_timed(fn, dev)[0])
+            sps = {p: 1.0 / _median(times[p]) for p in precisions}
+            util = {p: flops * sps[p] / 1e9 / _best(peaks, _peak_precision(p))[1] for p in precisions}
+            out["train_steps_per_s"].setdefault(key, {})[stage] = sps
+            out["train_utilisation"].setdefault(key, {})[stage] = util
+            out["train_gflop_per_step"].setdefault(key, {})[stage] = flops / 1e9
+            out["loss_first_step"].setdefault(key, {})[stage] = losses
+            if "fp32" in sps and "bf16" in sps:
+                out["train_speedup_bf16"].setdefault(key, {})[stage] = sps["bf16"] / sps["fp32"]
+            log(f"bench --train: {key} {stage}: " + ", ".join(
+                f"{p} {sps[p]:.3f} steps/s ({100 * util[p]:.0f}%)" for p in precisions)
+                + f"; {flops / 1e9:.1f} GFLOP/step, batch {TRAIN_BENCH_BATCH[stage]}")
+    out["peak_runs"].append(measure_peak(dev, True))
+    return out
