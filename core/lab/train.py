@@ -604,23 +604,38 @@ def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor):
     return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
 
 
-#: the stages whose networks are convolutions (bf16 autocast where the hardware has it)
-CONV_STAGES = ("motion", "vq")
+#: the stages trained in bf16 autocast where the hardware has it: the image networks (the VQ
+#: stage's conv1d ran 5x slower under bf16 autocast on the AMX CPU, so it stays fp32)
+CONV_STAGES = ("motion",)
 
 
 def train_autocast(stage: str, device: torch.device, precision: str = "auto"):
-    """The forward and loss of a training step: bf16 autocast for the convolutional
-    stages where `precision` resolves to bf16 (render.resolve_precision: "auto" is bf16 on
-    a CPU with AMX-BF16/AVX512-BF16 and on a GPU); the weights, gradients and the Adam
-    state stay fp32 (autocast casts per op), as do the region maths, flow and losses."""
+    """The forward and loss of a training step: bf16 (fp16) autocast for the image stage
+    when asked for ("bf16"; "auto" is bf16 on a GPU, fp32 on a CPU); the weights,
+    gradients and the Adam state stay fp32 (autocast casts per op), as do the region
+    maths, flow and losses."""
     import contextlib
     from ..render import resolve_precision
+    if precision in ("auto", None) and device.type == "cpu":
+        # measured on the AMX CPU (README): bf16 autocast made training slower, not faster
+        # (motion stage at 128 px 0.45x of fp32), so auto trains in fp32 on CPUs
+        precision = "fp32"
     p = resolve_precision(device, precision)
     if p == "fp16" and device.type != "cuda":
         raise AngieInputError("training precision 'fp16' needs a GPU; choose auto, fp32 or bf16")
     if stage not in CONV_STAGES or p == "fp32":
         return contextlib.nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
+
+
+def autocast_batch(batch, ctx):
+    """The batch as the step under `ctx` (train_autocast) takes it: under autocast the
+    images contiguous.  frames_to_tensor's images are channels-last in memory (a permuted
+    NHWC array), which suits fp32 (oneDNN's channels-last kernels), but bf16 autocast on
+    them hit a kernel that took minutes per step on the AMX CPU."""
+    if not isinstance(ctx, torch.autocast):
+        return batch
+    return tuple(b.contiguous() if isinstance(b, torch.Tensor) and b.dim() == 4 else b for b in batch)
 
 
 class StageRun:
@@ -917,8 +932,9 @@ class StageRun:
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * lr_factor(self.stage, step, self.steps)
             batch = self.make_batch(step, rng, gen)
-            with train_autocast(self.stage, self.dist.device, self.precision):
-                loss, parts = self.net(*batch)
+            ctx = train_autocast(self.stage, self.dist.device, self.precision)
+            with ctx:
+                loss, parts = self.net(*autocast_batch(batch, ctx))
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             if pause_at is not None and step == pause_at:
@@ -953,11 +969,8 @@ class StageRun:
                 "parts": parts_history, "seconds": time.monotonic() - t0}
 
     def _precision_name(self) -> str:
-        from ..render import resolve_precision
-        if self.stage not in CONV_STAGES:
-            return "fp32"
-        p = resolve_precision(self.dist.device, self.precision)
-        return p if p == "fp32" else f"{p} autocast, fp32 weights"
+        ctx = train_autocast(self.stage, self.dist.device, self.precision)
+        return "fp32" if not isinstance(ctx, torch.autocast) else f"{ctx.fast_dtype} autocast, fp32 weights"
 
     # --- fgd --------------------------------------------------------------------------------
     def _run_fgd(self) -> dict:
@@ -1078,8 +1091,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="vq stage: weight of an extra L1 on the cumulative sums (trajectories) "
                         "of the decoded deltas (default 0: the paper's loss only)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                   help="motion and vq stages: auto = bf16 autocast on a CPU with AMX-BF16/AVX512-BF16 "
-                        "or a GPU, else fp32 (weights stay fp32)")
+                   help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU, "
+                        "fp32 on a CPU (bf16 autocast measured slower there)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     return p

@@ -263,8 +263,8 @@ def test_trajectory_l1_measures_drift_of_decoded_deltas():
 
 
 def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_loss(monkeypatch):
-    """train_autocast: bf16 for motion and vq where the precision resolves to bf16, fp32
-    for the GPT and for `fp32`; a motion step under it gives fp32 gradients and a loss
+    """train_autocast: bf16 for the motion stage when asked for, fp32 for vq and the GPT,
+    for `fp32` and for `auto` on a CPU; a motion step under it gives fp32 gradients and a loss
     within 2 % of the fp32 one (same weights, same batch)."""
     import contextlib
     from core import render
@@ -272,11 +272,14 @@ def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_l
     from core.models.angie import Angie
     cpu = torch.device("cpu")
     assert isinstance(T.train_autocast("gpt", cpu, "bf16"), contextlib.nullcontext)
+    assert isinstance(T.train_autocast("vq", cpu, "bf16"), contextlib.nullcontext)
     assert isinstance(T.train_autocast("motion", cpu, "fp32"), contextlib.nullcontext)
     monkeypatch.setattr(render, "cpu_has_bf16", lambda: False)
     assert isinstance(T.train_autocast("motion", cpu, "auto"), contextlib.nullcontext)
     monkeypatch.setattr(render, "cpu_has_bf16", lambda: True)
-    assert isinstance(T.train_autocast("motion", cpu, "auto"), torch.autocast)
+    # auto trains in fp32 on a CPU even with bf16 hardware (measured slower there)
+    assert isinstance(T.train_autocast("motion", cpu, "auto"), contextlib.nullcontext)
+    assert isinstance(T.train_autocast("motion", cpu, "bf16"), torch.autocast)
     with pytest.raises(T.AngieInputError, match="fp16"):
         T.train_autocast("motion", cpu, "fp16")
     torch.manual_seed(0)
