@@ -204,7 +204,8 @@ def worker_options(settings, model_path: str) -> list[str]:
     opts = ["--seed", str(int(settings.seed)),
             "--sampling", "top1" if settings.sampling == "TOP1" else "sample",
             "--temperature", f"{settings.temperature:.6g}",
-            "--device", settings.device.lower()]
+            "--device", settings.device.lower(),
+            "--precision", getattr(settings, "precision", "AUTO").lower()]
     if settings.sampling == "SAMPLE" and settings.top_k > 0:
         opts += ["--top-k", str(int(settings.top_k))]
     if settings.overlay:

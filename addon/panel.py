@@ -91,6 +91,7 @@ class SEQUENCER_PT_angie_model(_Base, bpy.types.Panel):
         if not s.model_path:
             layout.label(text="Sample model of the add-on", icon="INFO")
         layout.prop(s, "device")
+        layout.prop(s, "precision")
         layout.prop(s, "seed")
         layout.prop(s, "sampling")
         if s.sampling == "SAMPLE":

@@ -68,6 +68,14 @@ class ANGIE_PG_settings(bpy.types.PropertyGroup):
                               ("CPU", "CPU", "Always the CPU"),
                               ("CUDA", "CUDA", "An NVIDIA GPU")],
         default="AUTO")
+    precision: EnumProperty(
+        name="Precision",
+        items=[("AUTO", "Auto", "bf16 on a GPU and on a CPU with bf16 hardware (AMX-BF16, AVX512-BF16), "
+                                "else fp32: chosen by the worker at run time"),
+               ("FP32", "FP32", "Full precision everywhere (slower where bf16 hardware exists)"),
+               ("BF16", "BF16", "bf16 convolutions, fp32 geometry (correct everywhere, slow without bf16 hardware)"),
+               ("FP16", "FP16", "fp16 convolutions (GPUs)")],
+        default="AUTO")
     seed: IntProperty(name="Seed", description="Seed of the sampling", default=0, min=0)
     sampling: EnumProperty(
         name="Sampling",

@@ -65,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--temperature", type=float, default=1.0)
     g.add_argument("--top-k", type=int, default=0)
     g.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto")
     g.add_argument("--no-overlay", action="store_true")
     g.add_argument("--overlay-width", type=float, default=2.0)
     g.add_argument("--overlay-labels", action="store_true")
@@ -212,6 +213,7 @@ def cmd_generate(a) -> int:
     s.temperature = a.temperature
     s.top_k = a.top_k
     s.device = a.device.upper()
+    s.precision = a.precision.upper()
     s.overlay = not a.no_overlay
     s.overlay_width = a.overlay_width
     s.overlay_labels = a.overlay_labels

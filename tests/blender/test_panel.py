@@ -208,3 +208,15 @@ def test_remove_and_overlay_operators_without_generated_strips(fresh, tmp_path):
     with pytest.raises(RuntimeError):
         bpy.ops.angie.open_output_folder()
     write_png(str(tmp_path / "x.png"))
+
+
+def test_worker_gets_precision_auto_by_default(fresh, tmp_path):
+    """The add-on leaves the precision to the worker's hardware check unless told."""
+    checks = addon_module("addon.checks")
+    s = bpy.context.scene.angie
+    assert s.precision == "AUTO"
+    opts = checks.worker_options(s, str(tmp_path / "m.safetensors"))
+    assert opts[opts.index("--precision") + 1] == "auto"
+    s.precision = "FP32"
+    opts = checks.worker_options(s, str(tmp_path / "m.safetensors"))
+    assert opts[opts.index("--precision") + 1] == "fp32"
