@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--top-k", type=int, default=None)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--batch-size", type=int, default=None,
-                   help="frames per network batch (default: by device; never changes the frames on the CPU)")
+                   help="frames per network batch (default: by device; another may move a pixel by 1/255)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="auto: bf16 on a GPU and on a CPU with bf16 hardware (AMX-BF16 or AVX512-BF16), else fp32")
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: every core)")
