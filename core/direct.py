@@ -148,10 +148,8 @@ def load_motion(path, num_regions: int):
 
 @torch.inference_mode()
 def reference_regions(model, source):
-    """The reference's regions exactly as FrameRenderer computes them."""
-    from .models.hourglass import inference_forms
-    with inference_forms():
-        r = model.region_predictor(source)
+    """The reference's regions exactly as FrameRenderer computes them (plain fp32 modules)."""
+    r = model.region_predictor(source)
     return r["mu"][0], r["Lp"][0]
 
 
@@ -307,7 +305,7 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
     from .models.angie import load_model
     from .provenance import writer_options
     from .regions import L_to_cov, regions_to_pixels
-    from .render import FrameRenderer, autocast_dtype, stream_frames
+    from .render import FrameRenderer, resolve_precision, stream_frames
     from .runtime import resolve_device
     from .writer import OutputDir
     report = progress or (lambda *a: None)
@@ -317,7 +315,7 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
     if K is not None:
         mu, Lp, data, rows = load_motion(motion_path, K)     # a bad motion fails before any work
     device = resolve_device(opts.device)
-    autocast_dtype(device, opts.precision)
+    resolve_precision(device, opts.precision)
     t0 = time.monotonic()
     with OutputDir(out) as job:
         if lifeline is not None:
@@ -496,6 +494,8 @@ def render_parser():
     p.add_argument("--overlay-labels", action="store_true")
     p.add_argument("--overlay-colors", default=None, help="'r,g,b,a;...' one per region, values 0..1")
     p.add_argument("--no-watermark", dest="watermark", action="store_false")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="auto: what the hardware runs best (as infer)")
     return p
 
 
@@ -518,7 +518,7 @@ def render_main(argv) -> int:
         raise AngieInputError(f"--batch-size {a.batch_size} must be at least 1")
     opts = GenerateOptions(device=a.device, batch_size=a.batch_size, fmt=a.fmt or _motion_fmt(a.motion),
                            overlay=a.overlay, overlay_width=a.overlay_width,
-                           overlay_labels=a.overlay_labels, watermark=a.watermark,
+                           overlay_labels=a.overlay_labels, watermark=a.watermark, precision=a.precision,
                            overlay_colors=_parse_colors(a.overlay_colors))
     as_json = a.progress == "json"
     cancel, line = _lifeline(a, as_json)

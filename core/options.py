@@ -29,5 +29,5 @@ class GenerateOptions:
     watermark: bool = True              # invisible mark in the frames' pixels (metadata is always written)
     energy: float = 1.0                 # gesture energy: the deltas about the reference pose scaled (0..2)
     freeze: tuple = ()                  # regions held at the reference pose
-    precision: str = "auto"             # "auto" (fp32 on the CPU, bf16/fp16 on a GPU), "fp32", "bf16", "fp16"
+    precision: str = "auto"             # "auto" (render.resolve_precision: by the hardware), "fp32", "bf16", "fp16"
 

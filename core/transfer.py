@@ -102,14 +102,12 @@ def _square(rgb: np.ndarray, size: int) -> torch.Tensor:
 @torch.inference_mode()
 def driving_regions(model, pictures: torch.Tensor, batch: int = 16):
     """The region predictor on each picture -> mu (N, K, 2), Lp (N, K, 3)."""
-    from .models.hourglass import inference_forms
     dev = next(model.region_predictor.parameters()).device
     mus, Lps = [], []
-    with inference_forms():
-        for s in range(0, pictures.shape[0], batch):
-            r = model.region_predictor(pictures[s:s + batch].to(dev))
-            mus.append(r["mu"])
-            Lps.append(r["Lp"])
+    for s in range(0, pictures.shape[0], batch):         # as FrameRenderer reads the reference
+        r = model.region_predictor(pictures[s:s + batch].to(dev))
+        mus.append(r["mu"])
+        Lps.append(r["Lp"])
     return torch.cat(mus), torch.cat(Lps)
 
 

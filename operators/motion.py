@@ -200,8 +200,8 @@ class RenderRun(JobRun):
 #: infer's worker options (addon/checks.worker_options) that take a value, and those of
 #: them and of its flags that `render` takes too (the rest shaped the motion, not the frames)
 _VALUED = {"--seed", "--sampling", "--temperature", "--top-k", "--device", "--overlay-width",
-           "--overlay-colors", "--energy", "--freeze"}
-_FOR_RENDER = {"--device", "--overlay-width", "--overlay-colors", "--overlay-labels", "--no-overlay",
+           "--overlay-colors", "--energy", "--freeze", "--precision"}
+_FOR_RENDER = {"--device", "--precision", "--overlay-width", "--overlay-colors", "--overlay-labels", "--no-overlay",
                "--no-watermark"}
 
 

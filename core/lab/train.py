@@ -506,6 +506,40 @@ def refine_target(vq, mu: torch.Tensor, Lp: torch.Tensor, anchor_s: float):
     return codes_mu, codes_L, torch.cat([mu - p_mu, Lp - p_L], dim=-1)
 
 
+#: the stages trained in bf16 autocast where the hardware has it: the image networks (the VQ
+#: stage's conv1d ran 5x slower under bf16 autocast on the AMX CPU, so it stays fp32)
+CONV_STAGES = ("motion",)
+
+
+def train_autocast(stage: str, device: torch.device, precision: str = "auto"):
+    """The forward and loss of a training step: bf16 (fp16) autocast for the image stage
+    when asked for ("bf16"; "auto" is bf16 on a GPU, fp32 on a CPU); the weights,
+    gradients and the Adam state stay fp32 (autocast casts per op), as do the region
+    maths, flow and losses."""
+    import contextlib
+    from ..render import resolve_precision
+    if precision in ("auto", None) and device.type == "cpu":
+        # measured on the AMX CPU (README): bf16 autocast made training slower, not faster
+        # (motion stage at 128 px 0.45x of fp32), so auto trains in fp32 on CPUs
+        precision = "fp32"
+    p = resolve_precision(device, precision)
+    if p == "fp16" and device.type != "cuda":
+        raise AngieInputError("training precision 'fp16' needs a GPU; choose auto, fp32 or bf16")
+    if stage not in CONV_STAGES or p == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
+
+
+def autocast_batch(batch, ctx):
+    """The batch as the step under `ctx` (train_autocast) takes it: under autocast the
+    images contiguous.  frames_to_tensor's images are channels-last in memory (a permuted
+    NHWC array), which suits fp32 (oneDNN's channels-last kernels), but bf16 autocast on
+    them hit a kernel that took minutes per step on the AMX CPU."""
+    if not isinstance(ctx, torch.autocast):
+        return batch
+    return tuple(b.contiguous() if isinstance(b, torch.Tensor) and b.dim() == 4 else b for b in batch)
+
+
 class StageRun:
     """One stage's run: data, model, optimizer, resume, the step loop and the files.
 
@@ -518,7 +552,8 @@ class StageRun:
 
     def __init__(self, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
                  lr: float | None, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
-                 init_from: str | None = None, log_every: float = 10.0):
+                 init_from: str | None = None, log_every: float = 10.0, precision: str = "auto"):
+        self.precision = precision
         self.cfg, self.data, self.run = cfg, data, run
         self.steps, self.batch, self.seed = int(steps), int(batch), int(seed)
         self.lr = float(lr if lr is not None else self.default_lr(cfg))
@@ -673,7 +708,12 @@ class StageRun:
         n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
         _log(f"train {self.stage}: steps {start + 1}..{self.steps}, batch {self.batch} x "
              f"{self.dist.world} rank(s), lr {self.lr:g}, {n / 1e6:.2f} M parameters, "
-             f"device {self.dist.device}, {len(self.ds)} training clips")
+             f"device {self.dist.device}, {len(self.ds)} training clips, precision "
+             f"{self._precision_name()}")
+
+    def _precision_name(self) -> str:
+        ctx = train_autocast(self.stage, self.dist.device, self.precision)
+        return "fp32" if not isinstance(ctx, torch.autocast) else f"{ctx.fast_dtype} autocast, fp32 weights"
 
     def _log_step(self, done: int, start: int, t0: float, lv: float, parts: dict) -> None:
         ips = (done - start) / max(time.monotonic() - t0, 1e-9)
@@ -705,7 +745,9 @@ class StageRun:
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * self.lr_factor(step)
             batch = self.make_batch(step, rng, gen)
-            loss, parts = self.net(*batch)
+            ctx = train_autocast(self.stage, self.dist.device, self.precision)
+            with ctx:
+                loss, parts = self.net(*autocast_batch(batch, ctx))
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer_step(step)
@@ -1023,6 +1065,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vq-traj-weight", type=float, default=0.0,
                    help="vq stage: weight of an extra L1 on the cumulative sums (trajectories) "
                         "of the decoded deltas (default 0: the paper's loss only)")
+    p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                   help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU, "
+                        "fp32 on a CPU (bf16 autocast measured slower there)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     return p
@@ -1046,7 +1091,7 @@ def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist) -> dict:
         raise AngieInputError("--ckpt-every and --vq-reset-every must be at least 1")
     r = stage_run(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
                   vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
-                  **RUNS[stage].options_from_args(a))
+                  precision=a.precision, **RUNS[stage].options_from_args(a))
     return r.execute()
 
 
