@@ -22,6 +22,7 @@ import torch
 from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
 from .motion_file import encode_exact, frame_values
+from .infer import progress_printer
 from .options import MAX_SECONDS, GenerateOptions
 from .regions_file import RegionsFile, read_regions
 
@@ -393,25 +394,6 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
 
 
 # --- command lines ----------------------------------------------------------------------
-def _progress(kind: str, as_json: bool):
-    last = [0.0]
-
-    def progress(stage, done, total, elapsed=None):
-        now = time.monotonic()
-        if as_json:
-            if stage == "frames":
-                eta = (elapsed / done * (total - done)) if elapsed and done else None
-                print(json.dumps({"event": "progress", "done": done, "total": total,
-                                  "eta_s": None if eta is None else round(eta, 1)}), flush=True)
-            else:
-                print(json.dumps({"event": "stage", "name": stage}), flush=True)
-        elif stage != "frames" or now - last[0] > 1.0 or done == total:
-            last[0] = now
-            print(f"{kind}: {stage}" + (f" {done}/{total}" if stage == "frames" else ""),
-                  file=sys.stderr, flush=True)
-    return progress
-
-
 def _lifeline(a, as_json: bool):
     """(cancel event, Lifeline): SIGTERM/SIGINT cancel; with --exit-with-parent so does
     the parent's death (core.lifeline), as for infer."""
@@ -470,7 +452,7 @@ def motion_main(argv) -> int:
     setup_worker(a.threads)
     as_json = a.progress == "json"
     res = motion_job(a.image, a.model, a.out, opts, audio_path=a.audio, driving=a.driving,
-                     takes=a.takes, progress=_progress("motion", as_json))
+                     takes=a.takes, progress=progress_printer("motion", as_json))
     if as_json:
         print(json.dumps({"event": "done", "out": res["motions"][0], **res}), flush=True)
     print(f"motion: wrote {len(res['motions'])} motion file(s) of {res['frames']} frames in "
@@ -525,7 +507,7 @@ def render_main(argv) -> int:
     setup_worker(a.threads)
     try:
         res = render_job(a.motion, a.image, a.model, a.out, opts, a.frames, a.keep_from,
-                         _progress("render", as_json), cancel, lifeline=line)
+                         progress_printer("render", as_json, line), cancel, lifeline=line)
     finally:
         line.finished.set()
     if as_json:
@@ -554,7 +536,7 @@ def infer_driving_main(argv) -> int:
     as_json = a.progress == "json"
     cancel, line = _lifeline(a, as_json)
     setup_worker(a.threads)
-    report = _progress("infer", as_json)
+    report = progress_printer("infer", as_json, line)
     import tempfile
     try:
         with tempfile.TemporaryDirectory(prefix="angie-drive-") as tmp:

@@ -272,6 +272,48 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def progress_printer(kind: str, as_json: bool, line=None):
+    """progress(stage, done, total, elapsed) of a job: JSON events on stdout (--progress
+    json) or lines on stderr for a person; a closed pipe is a cancel through `line`."""
+    last = [0.0]
+
+    def progress(stage, done, total, elapsed=None):
+        try:
+            _progress(stage, done, total, elapsed)
+        except (OSError, ValueError):          # a closed pipe: nobody reads the progress
+            if line is None:
+                raise
+            line.closed_pipe()
+            raise AngieCancelled() from None
+
+    def _progress(stage, done, total, elapsed=None):
+        now = time.monotonic()
+        if stage == "resume":
+            if as_json:
+                print(json.dumps({"event": "stage", "name": "resume", "kept": done, "total": total}),
+                      flush=True)
+            else:
+                print(f"{kind}: resume: {done} of {total} frames kept", file=sys.stderr, flush=True)
+            return
+        if as_json:
+            if stage == "frames":
+                eta = (elapsed / done * (total - done)) if elapsed and done else None
+                print(json.dumps({"event": "progress", "done": done, "total": total,
+                                  "eta_s": None if eta is None else round(eta, 1)}), flush=True)
+            else:
+                print(json.dumps({"event": "stage", "name": stage}), flush=True)
+        elif stage != "frames" or now - last[0] > 1.0 or done == total:
+            last[0] = now
+            if stage == "frames":
+                fps = done / elapsed if elapsed else 0.0
+                eta = (total - done) / fps if fps else 0.0
+                print(f"{kind}: frame {done}/{total} ({100 * done // max(total, 1)}%) {fps:.1f} fps, "
+                      f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
+            else:
+                print(f"{kind}: {stage}", file=sys.stderr, flush=True)
+    return progress
+
+
 def main(argv: list[str]) -> int:
     if "--driving" in argv:         # a video drives the motion instead of speech (core/direct.py)
         from .direct import infer_driving_main
@@ -292,40 +334,7 @@ def main(argv: list[str]) -> int:
     cancel = threading.Event()
     line = Lifeline(cancel, watch_parent=a.exit_with_parent, as_json=as_json)
     setup_worker(a.threads)
-    last = [0.0]
-
-    def progress(stage, done, total, elapsed=None):
-        try:
-            _progress(stage, done, total, elapsed)
-        except (OSError, ValueError):          # a closed pipe: nobody reads the progress
-            line.closed_pipe()
-            raise AngieCancelled() from None
-
-    def _progress(stage, done, total, elapsed=None):
-        now = time.monotonic()
-        if stage == "resume":
-            if as_json:
-                print(json.dumps({"event": "stage", "name": "resume", "kept": done, "total": total}),
-                      flush=True)
-            else:
-                print(f"infer: resume: {done} of {total} frames kept", file=sys.stderr, flush=True)
-            return
-        if as_json:
-            if stage == "frames":
-                eta = (elapsed / done * (total - done)) if elapsed and done else None
-                print(json.dumps({"event": "progress", "done": done, "total": total,
-                                  "eta_s": None if eta is None else round(eta, 1)}), flush=True)
-            else:
-                print(json.dumps({"event": "stage", "name": stage}), flush=True)
-        elif stage != "frames" or now - last[0] > 1.0 or done == total:
-            last[0] = now
-            if stage == "frames":
-                fps = done / elapsed if elapsed else 0.0
-                eta = (total - done) / fps if fps else 0.0
-                print(f"infer: frame {done}/{total} ({100 * done // total}%) {fps:.1f} fps, "
-                      f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
-            else:
-                print(f"infer: {stage}", file=sys.stderr, flush=True)
+    progress = progress_printer("infer", as_json, line)
 
     try:
         _check(cancel)

@@ -233,7 +233,7 @@ def naive_frames(renderer, mu_all, Lp_all, folder, opts, on_frame=None) -> float
 
 
 # --------------------------------------------------------------------------- memory
-# The child runs the worker command line unchanged and, as it exits, writes its own peak
+# The child runs the worker command line unchanged and, as it exits (atexit or os._exit), writes its own peak
 # resident size: VmHWM of /proc/self/status (Linux), which counts this program only.  The
 # rusage a parent gets from wait4 does not do: a child forked (vfork) from the bench
 # inherits the bench's high-water mark before it execs.
@@ -257,6 +257,8 @@ def _peak():
     with open(os.environ['ANGIE_BENCH_PEAK_FILE'], 'w') as f:
         f.write(str(kb))
 atexit.register(_peak)
+_exit = os._exit            # the worker leaves through os._exit (core.lifeline), past atexit
+os._exit = lambda code: (_peak(), _exit(code))
 sys.argv = ['python -m core'] + sys.argv[1:]
 runpy.run_module('core', run_name='__main__', alter_sys=True)
 """

@@ -115,7 +115,8 @@ def test_cli_bf16_job_on_the_cpu_matches_fp32(tmp_path):
                             os.path.join(ROOT, "samples", "speech.wav"), "--image",
                             os.path.join(ROOT, "samples", "speaker.png"), "--model", SAMPLE_MODEL,
                             "--out", str(out), "--frames", "6", "--device", "cpu",
-                            "--precision", precision], cwd=ROOT, env=env, capture_output=True, text=True)
+                            "--precision", precision, "--no-watermark"],   # the mark carries the settings' hash
+                           cwd=ROOT, env=env, capture_output=True, text=True)
         assert p.returncode == 0, p.stderr[-2000:]
         outs[precision] = out
     a = [oiio.ImageInput.open(str(f)).read_image("float") for f in sorted((outs["fp32"] / "frames").iterdir())]
