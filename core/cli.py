@@ -18,8 +18,8 @@ COMMANDS = {
     "motion": ("core.motion_cli", "speech or a driving video to motion files (no frames)"),
     "render": ("core.render_cli", "frames from a motion file (no audio)"),
     "synth": ("core.lab.synth", "render the synthetic speaker benchmark"),
-    "prepare": ("core.lab.data", "prepare a dataset of talking-speaker videos"),
-    "train": ("core.lab.train", "train a stage (motion, vq, gpt) or --all"),
+    "prepare": ("core.training.data", "prepare a dataset of talking-speaker videos"),
+    "train": ("core.training.train", "train a stage (motion, vq, gpt) or --all"),
     "eval": ("core.lab.evaluate", "FGD, BC and Diversity of a model on a dataset"),
     "bench": ("core.lab.bench", "speed and memory benchmark"),
     "info": ("core.checkpoint", "show what a model file holds"),
@@ -85,7 +85,8 @@ def _import(module: str):
     except ModuleNotFoundError as e:
         if module.startswith("core.lab") and e.name in ("core.lab", module):
             # the extension zip ships the runtime only
-            raise AngieInputError(f"'{module.split('.')[-1]}' belongs to the training lab, which the "
+            raise AngieInputError(f"'{module.split('.')[-1]}' belongs to the lab (evaluation, benchmarks, "
+                                  "synthesis), which the "
                                   "extension does not ship; run it from a source checkout of the "
                                   "project") from None
         raise

@@ -139,7 +139,7 @@ def prepared_synth(tmp_path_factory):
         src = synth_folders(str(base / "src"))
         cfg_path = write_config(base)
         data = str(base / "data")
-        from core.lab.data import prepare
+        from core.training.data import prepare
         prepare(src, data, mini_cfg(), progress=False)
         _CACHE["synth"] = (src, data, cfg_path)
     return _CACHE["synth"]

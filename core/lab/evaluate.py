@@ -236,7 +236,7 @@ def _video_audio_onsets(ds, vi: int, cfg) -> np.ndarray:
 
 
 def _motion_of(ds, model, device, what: str) -> dict:
-    from .train import extract_motion
+    from ..training.train import extract_motion
     t0 = time.monotonic()
 
     def prog(done, total, el):
@@ -333,7 +333,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
              pairs: int = STAGE1_PAIRS, device: str = "auto") -> dict:
     from ..audio import pool_to_codes
-    from .data import ClipDataset, frames_to_tensor
+    from ..training.data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
     from ..runtime import resolve_device
 

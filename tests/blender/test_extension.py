@@ -30,9 +30,10 @@ def test_zip_holds_the_addon_core_and_samples_but_no_tests():
         assert not n.startswith(("tests/", ".ci/", ".venv", "docs/", "dist/", ".git", "out/")), n
         assert "__pycache__" not in n and not n.endswith(".pyc"), n
         assert n not in ("Makefile",), n
-        assert not n.startswith("core/lab/"), n       # the lab (training, eval, bench, synth) stays out
+        assert not n.startswith("core/lab/"), n       # the lab (eval, bench, synth) stays out
         if n.startswith("tools/"):
             assert n == "tools/pins.py", n
+    assert "core/training/train.py" in names and "core/training/data.py" in names   # editors train
 
 
 def test_installed_as_an_extension_package():
@@ -52,7 +53,8 @@ def test_blender_never_imports_torch():
 
 def test_the_zip_alone_runs_a_job_and_refuses_lab_commands(tmp_path, media, tiny_model):
     """The runtime in the zip is complete: `python -m core infer` from the unpacked zip
-    (no source tree on the path) writes the frames; a lab command says it is not shipped."""
+    (no source tree on the path) writes the frames; training is there (its usage error is
+    argparse's, not a refusal), a lab command says it is not shipped."""
     unpacked = tmp_path / "zip"
     with zipfile.ZipFile(ZIP) as z:
         z.extractall(unpacked)
@@ -66,5 +68,8 @@ def test_the_zip_alone_runs_a_job_and_refuses_lab_commands(tmp_path, media, tiny
     assert sorted(os.listdir(out / "frames")) == [f"frame_00000{i}.png" for i in (1, 2, 3)]
     proc = subprocess.run([WORKER_PYTHON, "-s", "-m", "core", "train", "--all"], cwd=unpacked, env=env,
                           capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "--data" in proc.stderr and "lab" not in proc.stderr, proc.stderr
+    proc = subprocess.run([WORKER_PYTHON, "-s", "-m", "core", "eval"], cwd=unpacked, env=env,
+                          capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert "training lab" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert "lab" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

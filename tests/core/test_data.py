@@ -7,7 +7,7 @@ import numpy as np
 
 from helpers import mini_cfg, write_config
 
-from core.lab.data import (ClipDataset, clip_starts, cut_square, n_clips, prepare, split_videos,
+from core.training.data import (ClipDataset, clip_starts, cut_square, n_clips, prepare, split_videos,
                        square_box)
 
 def level(i):

@@ -47,7 +47,7 @@ def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     from core.config import tiny
-    from core.lab.data import prepare
+    from core.training.data import prepare
     src = str(tmp_path_factory.mktemp("src"))
     out = str(tmp_path_factory.mktemp("data"))
     _make_sources(src)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from core.lab import train as T
+from core.training import train as T
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 HOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_hooks.py")

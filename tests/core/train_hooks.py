@@ -11,7 +11,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
-from core.lab import train as T  # noqa: E402
+from core.training import train as T  # noqa: E402
 
 
 def pause_at(n: int) -> None:

@@ -952,7 +952,15 @@ class FGDRun(_OnMotionRun):
 
     def execute(self) -> dict:
         from .data import ClipDataset
-        from .metrics import train_motion_ae
+        try:
+            from ..lab.metrics import train_motion_ae
+        except ModuleNotFoundError as e:
+            if e.name not in ("core.lab", "core.lab.metrics"):
+                raise
+            # the extension zip ships training, not the evaluation's feature autoencoder
+            raise AngieInputError("the fgd stage trains the evaluation's feature autoencoder, which "
+                                  "belongs to the lab the extension does not ship; train with "
+                                  "--no-fgd, or from a source checkout of the project") from None
         self.ds = ClipDataset(self.data, "train", self.cfg)
         model = self.build_model()
         self.model = model
