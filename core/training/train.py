@@ -1,6 +1,6 @@
 """Training of the three ANGIE stages (and the FGD motion autoencoder).
 
-Details: docs/ARCHITECTURE.md, "core/lab/train.py".
+Details: docs/ARCHITECTURE.md, "core/training/train.py".
 """
 from __future__ import annotations
 
