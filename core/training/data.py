@@ -1,6 +1,6 @@
 """Datasets of talking-speaker videos: `python -m core prepare` and the clip loader.
 
-Details: docs/ARCHITECTURE.md, "core/lab/data.py".
+Details: docs/ARCHITECTURE.md, "core/training/data.py".
 """
 from __future__ import annotations
 
