@@ -126,6 +126,17 @@ def is_image(strip) -> bool:
     return strip is not None and strip.type == "IMAGE"
 
 
+def is_movie(strip) -> bool:
+    return strip is not None and strip.type == "MOVIE"
+
+
+def selected_movie_strips(scene) -> list:
+    """Selected movie strips of the scene, meta strips included (by the strips' own
+    selection flag, which every version and background mode have)."""
+    ed = scene.sequence_editor if scene else None
+    return [s for s in all_strips(ed) if is_movie(s) and s.select] if ed else []
+
+
 IMAGE_STRIP_CLASS = getattr(bpy.types, "ImageStrip", None) or bpy.types.ImageSequence
 SOUND_STRIP_CLASS = getattr(bpy.types, "SoundStrip", None) or bpy.types.SoundSequence
 

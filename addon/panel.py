@@ -3,7 +3,9 @@ from __future__ import annotations
 
 import bpy
 
-from . import checks, compat, env, state
+import os
+
+from . import checks, compat, env, models, state
 from .properties import generated_strips
 
 
@@ -90,8 +92,9 @@ class SEQUENCER_PT_angie_model(_Base, bpy.types.Panel):
         layout.use_property_decorate = False
         scene, s = _settings(context)
         layout.prop(s, "model_path")
-        if not s.model_path:
-            layout.label(text="Sample model of the add-on", icon="INFO")
+        path = bpy.path.abspath(s.model_path) if s.model_path else env.default_model_path()
+        m = models.info(path, sample=not s.model_path) if os.path.isfile(path) else None
+        layout.menu("ANGIE_MT_models", text=m.label() if m else "Choose a Model", icon="DOWNARROW_HLT")
         layout.prop(s, "device")
         layout.prop(s, "precision")
         layout.prop(s, "seed")
@@ -185,8 +188,61 @@ class SEQUENCER_PT_angie_motion(_Base, bpy.types.Panel):
         row.operator("angie.reset_motion", icon="LOOP_BACK")
 
 
+class SEQUENCER_PT_angie_train(_Base, bpy.types.Panel):
+    bl_label = "Train Speaker Model"
+    bl_parent_id = "SEQUENCER_PT_angie"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        scene, s = _settings(context)
+        t = s.train
+        st = state.train
+        if st.running:
+            box = layout.box()
+            if hasattr(box, "progress"):
+                box.progress(factor=st.fraction(), type="BAR", text=st.status_text())
+            else:
+                box.label(text=st.status_text(), icon="TIME")
+            box.operator("angie.pause_training", icon="PAUSE")
+            box.label(text="Pause (or Esc) checkpoints; Resume continues later", icon="INFO")
+            return
+        col = layout.column()
+        col.use_property_split = True
+        col.use_property_decorate = False
+        col.prop(t, "source")
+        if t.source == "FOLDER":
+            col.prop(t, "folder")
+        else:
+            n = len(compat.selected_movie_strips(scene))
+            col.label(text=f"{n} movie strip(s) selected" if n else "Select the speaker's movie strips",
+                      icon="SEQUENCE" if n else "INFO")
+        col.prop(t, "name")
+        col.prop(t, "preset")
+        col.prop(t, "start")
+        if t.start == "FILE":
+            col.prop(t, "init_model")
+        col.prop(t, "steps")
+        col.prop(t, "device")
+        col.prop(t, "models_dir")
+        row = layout.row()
+        row.scale_y = 1.3
+        row.operator("angie.train_speaker", icon="OUTLINER_OB_ARMATURE")
+        for run_dir, job in models.unfinished_runs():
+            box = layout.box()
+            box.label(text=f"Paused: {job.get('name', os.path.basename(run_dir))} ({job.get('created', '')})",
+                      icon="PAUSE")
+            row = box.row(align=True)
+            row.operator("angie.train_speaker", text="Resume", icon="PLAY").resume = run_dir
+            row.operator("angie.discard_training", text="Discard", icon="TRASH").run_dir = run_dir
+        if st.last_message:
+            layout.label(text=st.last_message, icon="INFO")
+        for f, why in st.skipped:
+            layout.label(text=f"Left out {os.path.basename(f)}: {why}", icon="ERROR")
+
+
 CLASSES = (SEQUENCER_PT_angie, SEQUENCER_PT_angie_model, SEQUENCER_PT_angie_output,
-           SEQUENCER_PT_angie_overlay, SEQUENCER_PT_angie_motion)
+           SEQUENCER_PT_angie_overlay, SEQUENCER_PT_angie_motion, SEQUENCER_PT_angie_train)
 
 # registers in order, unregisters in reverse
 register, unregister = bpy.utils.register_classes_factory(CLASSES)

@@ -45,6 +45,43 @@ def _redraw(self, context):
                 area.tag_redraw()
 
 
+class ANGIE_PG_train(bpy.types.PropertyGroup):
+    """Options of Train Speaker Model (operators/train.py)."""
+    source: EnumProperty(
+        name="Footage",
+        items=[("SELECTED", "Selected Strips", "The selected movie strips (their files, with the sound in them)"),
+               ("FOLDER", "Folder", "Every video in a folder (mp4, mov, mkv, ...)")],
+        default="SELECTED")
+    folder: StringProperty(name="Footage Folder", description="Folder of videos of the speaker",
+                           subtype="DIR_PATH", default="", options=compat.PATH_OPTIONS)
+    name: StringProperty(name="Name", description="Name of the new model (its file name too)",
+                         default="speaker")
+    preset: EnumProperty(
+        name="Preset",
+        items=[("tiny", "Tiny", "64 x 64 px, 10 regions: trains in minutes on a CPU"),
+               ("paper", "Paper", "256 x 256 px, the paper's sizes: wants a GPU")],
+        default="tiny")
+    start: EnumProperty(
+        name="Start From",
+        items=[("SAMPLE", "Sample Model", "Fine-tune the add-on's sample model (needs the Tiny preset)"),
+               ("FILE", "Model File", "Fine-tune a model file of the same preset"),
+               ("SCRATCH", "Scratch", "Train every network from random weights")],
+        default="SAMPLE")
+    init_model: StringProperty(name="Model File", description="Model to fine-tune (.safetensors)",
+                               subtype="FILE_PATH", default="", options=compat.PATH_OPTIONS)
+    device: EnumProperty(
+        name="Device", items=[("AUTO", "Auto", "CUDA when available, else the CPU"),
+                              ("CPU", "CPU", "Always the CPU"),
+                              ("CUDA", "CUDA", "An NVIDIA GPU")],
+        default="AUTO")
+    steps: IntProperty(name="Steps per Stage",
+                       description="Training steps of each stage (0: the preset's defaults, hours on a CPU)",
+                       default=2000, min=0, max=1000000)
+    models_dir: StringProperty(name="Models Folder",
+                               description="Where the model goes (empty: the add-on's user folder)",
+                               subtype="DIR_PATH", default="", options=compat.PATH_OPTIONS)
+
+
 class ANGIE_PG_settings(bpy.types.PropertyGroup):
     sound_strip: StringProperty(
         name="Sound Strip",
@@ -138,9 +175,10 @@ class ANGIE_PG_settings(bpy.types.PropertyGroup):
     render_all: BoolProperty(name="Render All Frames",
                              description="Render every frame again, not only those whose motion changed",
                              default=False)
+    train: PointerProperty(type=ANGIE_PG_train)
 
 
-CLASSES = (ANGIE_PG_settings,)
+CLASSES = (ANGIE_PG_train, ANGIE_PG_settings)
 
 
 def register():

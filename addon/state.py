@@ -13,16 +13,18 @@ class JobState:
 
     def reset(self):
         self.running = False
-        self.kind = ""          # "generate" | "install"
+        self.kind = ""          # "generate" | "install" | "train"
         self.scene = ""
         self.strip = ""
         self.stage = ""
         self.done = 0
         self.total = 0
         self.eta_s = None
+        self.loss = None
         self.started = 0.0
         self.cancel_requested = False
         self.last_message = ""
+        self.skipped = []       # training: (file, reason) of the footage it left out
 
     def start(self, kind: str, scene: str = "", strip: str = ""):
         self.reset()
@@ -36,6 +38,12 @@ class JobState:
         """'ANGIE: frames 12/75, ETA 8 s' (or the current stage)."""
         if self.kind == "install":
             return f"ANGIE: {self.stage or 'installing'}"
+        if self.kind == "train":
+            if not self.total:
+                return f"ANGIE: {self.stage or 'starting'}"
+            loss = f", loss {self.loss:.4g}" if isinstance(self.loss, (int, float)) else ""
+            eta = f", ETA {format_eta(self.eta_s)}" if self.eta_s is not None else ""
+            return f"ANGIE: {self.stage} step {self.done}/{self.total}{loss}{eta}"
         if self.total:
             eta = f", ETA {format_eta(self.eta_s)}" if self.eta_s is not None else ""
             return f"ANGIE: frames {self.done}/{self.total}{eta}"
@@ -70,3 +78,4 @@ def file_loaded() -> None:
 
 job = JobState()          # the generation job (one at a time)
 install = JobState()      # the dependency install
+train = JobState()        # the training of a speaker's model (beside a generation)

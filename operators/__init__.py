@@ -1,13 +1,13 @@
-"""Operators (generate, remove, overlay toggle, output folder, dependency install), the
-worker launcher and the ``blender -c angie`` command.  No model math here: the model
-runs in a worker process."""
+"""Operators (generate, remove, overlay toggle, output folder, dependency install, motion,
+training), the worker launcher and the ``blender -c angie`` command.  No model math here:
+the model runs in a worker process."""
 from __future__ import annotations
 
 import bpy
 
-from . import cli, generate, install, motion, worker
+from . import cli, generate, install, motion, train, worker
 
-CLASSES = generate.CLASSES + install.CLASSES + motion.CLASSES
+CLASSES = generate.CLASSES + install.CLASSES + motion.CLASSES + train.CLASSES
 
 
 def register():

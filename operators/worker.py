@@ -52,6 +52,8 @@ class Worker:
         self.total = 0
         self.eta_s = None
         self.done_event: dict | None = None
+        self.loss = None                # training progress carries the loss
+        self.skipped: list = []         # footage the training left out: (file, reason)
         self.error_message = ""
         self.returncode: int | None = None
         self.cancel_requested = False
@@ -144,7 +146,10 @@ class Worker:
             except (TypeError, ValueError):
                 pass
             self.eta_s = ev.get("eta_s")
-            self.stage = "frames"
+            self.loss = ev.get("loss")
+            self.stage = str(ev.get("stage") or "frames")
+        elif kind == "skipped":
+            self.skipped.append((str(ev.get("file", "")), one_line(str(ev.get("reason", "")))))
         elif kind == "done":
             self.done_event = ev
         elif kind == "error":

@@ -143,3 +143,45 @@ def prepared_synth(tmp_path_factory):
         prepare(src, data, mini_cfg(), progress=False)
         _CACHE["synth"] = (src, data, cfg_path)
     return _CACHE["synth"]
+
+
+# --------------------------------------------------------------------------- footage
+_VIDEO_SCRIPT = r"""
+import sys, av, numpy as np
+from core.lab.synth import render_clip
+out, seconds, size, audio, speaker, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1", int(sys.argv[5]), int(sys.argv[6])
+wave, frames, _ = render_clip(speaker, seed=seed, seconds=seconds, fps=25, size=size)
+with av.open(out, "w") as c:
+    v = c.add_stream("libx264", rate=25)
+    v.width, v.height, v.pix_fmt = size, size, "yuv420p"
+    v.options = {"crf": "12"}
+    a = c.add_stream("aac", rate=16000, layout="mono") if audio else None
+    for f in frames:
+        for p in v.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+            c.mux(p)
+    for p in v.encode():
+        c.mux(p)
+    if a is not None:
+        x = wave.astype(np.float32)
+        for i in range(0, len(x), 1024):
+            fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(x[None, i:i + 1024]), format="fltp", layout="mono")
+            fr.sample_rate = 16000
+            for p in a.encode(fr):
+                c.mux(p)
+        for p in a.encode(None):
+            c.mux(p)
+"""
+
+
+def write_speaker_video(path, seconds=6.0, size=64, audio=True, speaker=0, seed=1, python=None) -> str:
+    """An mp4 (H.264, with AAC speech unless audio=False) of the synthetic speaker: the
+    footage an editor trains from.  Runs in a subprocess of `python` (torch, PyAV), so
+    Blender-side tests can make it too."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run([python or sys.executable, "-c", _VIDEO_SCRIPT, str(path), str(seconds), str(size),
+                           "1" if audio else "0", str(speaker), str(seed)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:
+        raise RuntimeError(f"writing {path} failed: {proc.stderr[-2000:]}")
+    return str(path)

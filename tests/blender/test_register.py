@@ -10,7 +10,10 @@ CLASS_NAMES = ("ANGIE_OT_generate", "ANGIE_OT_remove_generated", "ANGIE_OT_toggl
                "ANGIE_OT_open_output_folder", "ANGIE_OT_install_dependencies",
                "ANGIE_OT_check_dependencies", "SEQUENCER_PT_angie", "SEQUENCER_PT_angie_model",
                "SEQUENCER_PT_angie_output", "SEQUENCER_PT_angie_overlay", "ANGIE_PG_settings",
-               "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion")
+               "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion",
+               "ANGIE_PG_train", "ANGIE_OT_train_speaker", "ANGIE_OT_pause_training",
+               "ANGIE_OT_discard_training", "ANGIE_OT_use_model", "ANGIE_MT_models",
+               "SEQUENCER_PT_angie_train")
 
 
 def _registered_classes():

@@ -146,3 +146,52 @@ def test_watermark_is_on_by_default_and_the_panel_warns_when_off(fresh, media, t
     log = []
     _draw_all(log)
     assert len([t for t in _texts(log) if "Watermark off" in t]) == 2
+
+
+def test_train_panel_draws_options_progress_and_paused_runs(fresh):
+    """Issue 16: the Train Speaker Model sub-panel offers its options and the button; a
+    running training shows stage, step, loss and ETA with Pause; a paused run on disk
+    (a job.json in the user folder's training/) is listed with Resume and Discard."""
+    import json
+    import os
+    models = addon_module("addon.models")
+    scene = bpy.context.scene
+    scene.sequence_editor_create()
+    log = []
+    _draw_all(log)
+    ops = [a[0] for name, a, kw, e in log if name == "operator"]
+    assert "angie.train_speaker" in ops and "angie.pause_training" not in ops
+    assert {"source", "name", "preset", "start", "steps", "device"} <= {a[1] for n, a, kw, e in log if n == "prop"}
+    assert any("Select the speaker's movie strips" in t for t in _texts(log))
+    assert [a[0] for n, a, kw, e in log if n == "menu"] == ["ANGIE_MT_models"]
+    state = addon_module("addon.state")
+    state.train.start("train")
+    state.train.stage, state.train.done, state.train.total = "train vq", 120, 400
+    state.train.loss, state.train.eta_s = 0.01234, 95
+    try:
+        log = []
+        _draw_all(log)
+    finally:
+        state.train.reset()
+    assert [kw.get("text") for n, a, kw, e in log if n == "progress"] == [
+        "ANGIE: train vq step 120/400, loss 0.01234, ETA 1 min 35 s"]
+    assert "angie.pause_training" in [a[0] for n, a, kw, e in log if n == "operator"]
+    run = os.path.join(models.runs_dir(create=True), "anna")
+    os.makedirs(run, exist_ok=True)
+    with open(os.path.join(run, models.JOB_FILE), "w") as f:
+        json.dump({"name": "anna", "args": [], "created": "2026-12-16 10:00:00"}, f)
+    try:
+        log = []
+        _draw_all(log)
+        assert any("Paused: anna" in t for t in _texts(log))
+        texts = [kw.get("text") for n, a, kw, e in log if n == "operator"]
+        assert "Resume" in texts and "Discard" in texts
+        assert bpy.ops.angie.discard_training("EXEC_DEFAULT", run_dir=run) == {"FINISHED"}
+        assert not os.path.exists(run)
+        with pytest.raises(RuntimeError, match="is not a paused training"):    # never any other folder
+            bpy.ops.angie.discard_training("EXEC_DEFAULT", run_dir=os.path.dirname(run))
+        assert os.path.isdir(os.path.dirname(run))
+    finally:
+        if os.path.exists(run):
+            import shutil
+            shutil.rmtree(run)
