@@ -4,14 +4,17 @@
         [--model M.safetensors] [--fps 25] [--format png|exr] [--save job.blend] \\
         [--render preview.mp4] [--no-watermark] [--worker-python /path/to/python]
     blender -c angie generate --blend edit.blend --strip "Dialogue" --save edit.blend
+    blender -c angie train --videos a.mp4 b.mov --name anna [--preset tiny] \\
+        [--from sample|scratch|M.safetensors] [--steps 2000] [--models-dir D] [--resume]
     blender -c angie env [--worker-python PY]
 
 ``generate`` makes a new scene (or opens ``--blend``), adds the audio as a sound strip,
 runs the Generate operator synchronously, and optionally saves the .blend (paths made
 relative to it) and renders the sequencer to a movie (H.264 + AAC), to which the worker
-Python then adds the job's provenance metadata (``python -m core stamp``: a remux).  Exit status 0 on
-success, 2 with one line on stderr for bad input or a failed job, 1 for an internal
-error.
+Python then adds the job's provenance metadata (``python -m core stamp``: a remux).
+``train`` puts the videos as selected movie strips in an empty scene and runs Train
+Speaker Model (Ctrl-C pauses it; ``--resume`` continues).  Exit status 0 on success, 2
+with one line on stderr for bad input, a failed or a paused job, 1 for an internal error.
 """
 from __future__ import annotations
 
@@ -22,7 +25,7 @@ import sys
 
 import bpy
 
-from ..addon import compat, env
+from ..addon import checks, compat, env
 from ..core.errors import AngieInputError, one_line
 from ..core.framerate import parse_fps
 from ..core.regions_file import read_header
@@ -83,6 +86,19 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--channel", type=int, default=1)
     g.add_argument("--save", help="save the .blend here afterwards")
     g.add_argument("--render", help="render the sequencer to this movie (.mp4, H.264 + AAC)")
+    t = sub.add_parser("train", help="train a speaker's model from videos (the panel's Train Speaker Model)")
+    src = t.add_mutually_exclusive_group()
+    src.add_argument("--videos", nargs="+", help="videos of the speaker with sound (mp4, mov, mkv, ...)")
+    src.add_argument("--folder", help="a folder of such videos")
+    t.add_argument("--name", required=True, help="name of the model (its file name too)")
+    t.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    t.add_argument("--from", dest="start", default="sample",
+                   help="sample (fine-tune the sample model, default), scratch, or a model file")
+    t.add_argument("--steps", type=int, default=2000, help="steps of each stage (0: the preset's defaults)")
+    t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    t.add_argument("--models-dir", default="", help="where the model goes (default: the add-on's user folder)")
+    t.add_argument("--resume", action="store_true", help="continue the paused training of this name")
+    t.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None)
     e = sub.add_parser("env", help="which torch, which device, where it lives")
     e.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None)
     return p
@@ -102,18 +118,23 @@ def _set_worker_python(python: str | None) -> None:
     prefs.python_path = _abs(python)
 
 
-def _run_operator(sound_name: str) -> str:
+def _call(op, what: str, **kw) -> None:
+    """Run an operator; its error report becomes the command's one line."""
     try:
-        result = bpy.ops.angie.generate(sound_strip=sound_name)
+        result = op(**kw)
     except RuntimeError as e:
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-        msg = lines[0] if lines else "generation failed"
+        msg = lines[0] if lines else f"{what} failed"
         for prefix in ("Error: ", "Warning: "):
             if msg.startswith(prefix):
                 msg = msg[len(prefix):]
         raise CliError(msg) from None
     if "FINISHED" not in result:
-        raise CliError("generation was cancelled")
+        raise CliError(f"{what} was cancelled")
+
+
+def _run_operator(sound_name: str) -> str:
+    _call(bpy.ops.angie.generate, "generation", sound_strip=sound_name)
     return ""
 
 
@@ -276,6 +297,49 @@ def cmd_generate(a) -> int:
     return 0
 
 
+def cmd_train(a) -> int:
+    """The panel's Train Speaker Model in a new empty scene: the videos become selected
+    movie strips (or the folder is the footage), then the same operator runs."""
+    from ..addon import models
+    _set_worker_python(a.worker_python)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    if a.resume:
+        run = os.path.join(models.runs_dir(), checks.safe_name(a.name))
+        if models.read_job(run) is None:
+            raise CliError(f"no paused training named '{a.name}' in {models.runs_dir()}; train it "
+                           "without --resume")
+        _call(bpy.ops.angie.train_speaker, "training", resume=run)
+        return 0
+    t = scene.angie.train
+    t.name, t.preset, t.steps, t.device = a.name, a.preset, a.steps, a.device.upper()
+    t.models_dir = _abs(a.models_dir) or ""
+    if a.start in ("sample", "scratch"):
+        t.start = a.start.upper()
+    else:
+        t.start, t.init_model = "FILE", _abs(a.start)
+    if a.folder:
+        t.source, t.folder = "FOLDER", _abs(a.folder)
+    elif a.videos:
+        t.source = "SELECTED"
+        ed = scene.sequence_editor_create()
+        for i, path in enumerate(_abs(v) for v in a.videos):
+            if not os.path.isfile(path):
+                raise CliError(f"the video '{path}' does not exist")
+            try:
+                compat.top_strips(ed).new_movie(os.path.basename(path), path, 1 + i % 32, 1).select = True
+            except RuntimeError:
+                print(f"angie: left out {path}: Blender cannot open it as a movie", file=sys.stderr,
+                      flush=True)
+        if not compat.selected_movie_strips(scene):
+            raise CliError("none of the --videos can be opened as a movie; give videos with sound "
+                           "(mp4, mov, mkv, ...)")
+    else:
+        raise CliError("train: give --videos or --folder")
+    _call(bpy.ops.angie.train_speaker, "training")
+    return 0
+
+
 def cmd_env(a) -> int:
     _set_worker_python(a.worker_python)
     python, why = env.worker_python()
@@ -294,6 +358,8 @@ def cli_main(argv) -> int:
         a = build_parser().parse_args(list(argv))
         if a.command == "generate":
             return cmd_generate(a)
+        if a.command == "train":
+            return cmd_train(a)
         if a.command == "env":
             return cmd_env(a)
         build_parser().print_help()
