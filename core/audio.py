@@ -18,7 +18,7 @@ from .framerate import NATIVE_FPS
 
 __all__ = [
     "AudioFeatures", "audio_duration", "detect_beats", "extract", "load_audio", "mfcc",
-    "mfcc_windows", "n_video_frames", "onset_analysis", "onset_features", "onset_times",
+    "mfcc_windows", "psf_mfcc", "n_video_frames", "onset_analysis", "onset_features", "onset_times",
     "pool_to_codes",
 ]
 
@@ -265,11 +265,19 @@ def _mfcc_params(cfg: AudioConfig):
 
 
 def mfcc(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
-    """MFCC frames (1 + len // hop, n_cepstra - 1) float32; frame i centred at i * step."""
+    """MFCC frames (1 + len // hop, n_cepstra - 1) float32; frame i centred at i * step.
+    cfg.mfcc picks the variant: "librosa" (c1..c12 of a Hann-windowed dB mel spectrum)
+    or "psf" (python_speech_features, see psf_mfcc)."""
     import librosa
     import scipy.fft
     w = _as_wave(wave)
     win, hop = _mfcc_params(cfg)
+    if cfg.mfcc == "psf":
+        # win // 2 zeros in front centre frame i at i * step as in the librosa variant;
+        # the model reads n_cepstra - 1 columns: the log energy and c1..c11 (the paper's
+        # "12 MFCCs" of 13 do not say which one it dropped; the energy is the loudness
+        # that gestures follow, the last liftered cepstrum the least of it)
+        return psf_mfcc(w, cfg, lead=win // 2, n_frames=1 + len(w) // hop)[:, :cfg.n_cepstra - 1]
     n_fft = max(cfg.n_fft, win)
     fb = librosa.filters.mel(sr=cfg.sample_rate, n_fft=n_fft, n_mels=cfg.n_filters
                              ).astype(np.float32)
@@ -279,6 +287,64 @@ def mfcc(wave: np.ndarray, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
         mel_db = 10.0 * np.log10(np.maximum(fb @ p, _AMIN))
         c = scipy.fft.dct(mel_db, type=2, norm="ortho", axis=0)[1:cfg.n_cepstra]
         out[a:a + c.shape[1]] = c.T
+    return out
+
+
+def psf_mfcc(wave: np.ndarray, cfg: AudioConfig = AudioConfig(), lead: int = 0,
+             n_frames: Optional[int] = None) -> np.ndarray:
+    """python_speech_features 0.6 `mfcc(wave, sr, winlen, winstep, n_cepstra, n_filters,
+    n_fft)` with its other defaults (pre-emphasis 0.97, rectangular window, power / NFFT,
+    mel filters 0 Hz..sr/2 on floor((NFFT + 1) f / sr) bins, natural log, DCT-II ortho,
+    lifter 22, first column the log frame energy), as float32 (frames, n_cepstra), in
+    blocks of frames so that an hour needs no hour-long copies.  `lead` zeros go in front
+    of the wave before the pre-emphasis; `n_frames` (default: psf's count) frames are
+    cut, zeros past the end as psf's framesig pads them."""
+    import scipy.fft
+    sr = cfg.sample_rate
+    w = np.asarray(wave, np.float64).reshape(-1)
+    win = int(math.floor(sr * cfg.mfcc_win_ms / 1000.0 + 0.5))     # psf's round_half_up
+    hop = int(math.floor(sr * cfg.mfcc_step_ms / 1000.0 + 0.5))
+    nfft = max(cfg.n_fft, win)       # = n_fft for the supplement's numbers (psf truncates)
+    n = lead + len(w)                # the length of the padded signal
+    if n_frames is None:
+        n_frames = 1 if n <= win else 1 + int(math.ceil((n - win) / hop))
+    mel = 2595.0 * np.log10(1.0 + (sr / 2.0) / 700.0)
+    bins = np.floor((nfft + 1) * (700.0 * (10.0 ** (np.linspace(0.0, mel, cfg.n_filters + 2)
+                                                     / 2595.0) - 1.0)) / sr)
+    fb = np.zeros((cfg.n_filters, nfft // 2 + 1))
+    k = np.arange(nfft // 2 + 1)
+    for j in range(cfg.n_filters):
+        lo, mid, hi = bins[j], bins[j + 1], bins[j + 2]
+        up = (k >= lo) & (k < mid)
+        down = (k >= mid) & (k < hi)
+        fb[j, up] = (k[up] - lo) / (mid - lo)
+        fb[j, down] = (hi - k[down]) / (hi - mid)
+    lift = 1.0 + (22 / 2.0) * np.sin(np.pi * np.arange(cfg.n_cepstra) / 22)
+    eps = np.finfo(float).eps
+    out = np.empty((n_frames, cfg.n_cepstra), np.float32)
+    for a in range(0, n_frames, _BLOCK_FRAMES):
+        b = min(n_frames, a + _BLOCK_FRAMES)
+        s0, s1 = a * hop, (b - 1) * hop + win          # padded-signal samples of the block
+        # the padded signal over [s0 - 1, s1): zeros outside [lead, n)
+        seg = np.zeros(s1 - s0 + 1)
+        i0, i1 = max(s0 - 1, lead), min(s1, n)
+        if i1 > i0:
+            seg[i0 - (s0 - 1):i1 - (s0 - 1)] = w[i0 - lead:i1 - lead]
+        e = seg[1:] - 0.97 * seg[:-1]                  # pre-emphasis; e[0] = x[0]
+        if s0 == 0:
+            e[0] = seg[1]
+        if s1 > n:                                     # framesig pads after the pre-emphasis
+            e[max(n - s0, 0):] = 0.0
+        frames = np.lib.stride_tricks.sliding_window_view(e, win)[::hop]
+        spec = np.fft.rfft(frames, nfft, axis=1)
+        pspec = (spec.real ** 2 + spec.imag ** 2) / nfft
+        energy = pspec.sum(1)
+        energy = np.where(energy == 0, eps, energy)
+        feat = pspec @ fb.T
+        feat = np.where(feat == 0, eps, feat)
+        c = scipy.fft.dct(np.log(feat), type=2, axis=1, norm="ortho")[:, :cfg.n_cepstra] * lift
+        c[:, 0] = np.log(energy)
+        out[a:b] = c
     return out
 
 

@@ -17,6 +17,9 @@ from .errors import AngieInputError
 from .framerate import NATIVE_FPS
 
 
+#: the MFCC variants of AudioConfig.mfcc (core.audio.mfcc)
+MFCC_VARIANTS = ("librosa", "psf")
+
 _LAYER_COUNTS = ("num_blocks", "num_down_blocks", "num_bottleneck_blocks", "n_layer", "lstm_layers")
 
 
@@ -32,6 +35,12 @@ class AudioConfig:
     n_filters: int = 26
     n_fft: int = 512
     mfcc_window: int = 28           # sliding window of MFCC frames per video frame
+    # which MFCC (core.audio.mfcc): "librosa" (Hann window, power in dB, c1..c12), what
+    # every model made before the variant existed was trained on, hence the default of a
+    # config without the key; "psf", python_speech_features 0.6's `mfcc` whose defaults
+    # are the supplement's numbers (pre-emphasis, rectangular window, natural log,
+    # lifter 22, log energy as the first coefficient), for new models
+    mfcc: str = "librosa"
     # onset features: librosa, hop 512, tempogram window 384, lag 1
     onset_hop: int = 512
     tempogram_win: int = 384
@@ -42,6 +51,15 @@ class AudioConfig:
     @property
     def n_mfcc(self) -> int:
         return self.n_cepstra - 1
+
+    def feature_dict(self) -> dict:
+        """The fields as a dict, without `mfcc` when it is the default "librosa": configs,
+        model files and prepared datasets made before the variant existed carry no such
+        key, and a model rebuilt with the old variant keeps a byte-identical header."""
+        d = dict(self.__dict__)
+        if d.get("mfcc") == "librosa":
+            del d["mfcc"]
+        return d
 
     @property
     def onset_dim(self) -> int:
@@ -139,7 +157,9 @@ class ModelConfig:
         return self.clip_frames // self.vq.downsample
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["audio"] = self.audio.feature_dict()
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -188,6 +208,8 @@ class ModelConfig:
                 raise AngieInputError(f"audio.{name} {getattr(a, name)} is outside 1..65536")
         if not (0 < a.mfcc_win_ms <= 1000 and 0 < a.mfcc_step_ms <= 1000):
             raise AngieInputError("audio.mfcc_win_ms and mfcc_step_ms must be in (0, 1000]")
+        if a.mfcc not in MFCC_VARIANTS:
+            raise AngieInputError(f"audio.mfcc '{a.mfcc}' is not one of {', '.join(MFCC_VARIANTS)}")
         if self.vq.downsample < 1 or self.clip_frames % self.vq.downsample:
             raise AngieInputError(f"clip_frames {self.clip_frames} must be a multiple of "
                                   f"the VQ downsampling {self.vq.downsample}")
@@ -215,7 +237,9 @@ class ModelConfig:
 
 
 def paper() -> ModelConfig:
-    return ModelConfig()
+    # the supplement's MFCC is python_speech_features' (PAPER_FACTS, "MFCC as the
+    # supplement describes it"); `tiny` keeps the variant the shipped model was trained on
+    return ModelConfig(audio=AudioConfig(mfcc="psf"))
 
 
 def tiny() -> ModelConfig:

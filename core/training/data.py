@@ -277,7 +277,7 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float) -> str:
     def stat(p):
         st = os.stat(p)
         return [p, st.st_size, st.st_mtime_ns]
-    parts = {"kind": s.kind, "size": cfg.image_size, "audio": cfg.audio.__dict__,
+    parts = {"kind": s.kind, "size": cfg.image_size, "audio": cfg.audio.feature_dict(),
              "crop": crop, "frames_fps": frames_fps, "version": INDEX_VERSION}
     if s.kind == "video":
         parts["files"] = [stat(s.path)]
@@ -543,7 +543,7 @@ def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
     videos.sort(key=lambda v: v["id"])
     index = {"format": INDEX_FORMAT, "version": INDEX_VERSION, "fps": NATIVE_FPS,
              "image_size": cfg.image_size, "clip_frames": T, "clip_stride": cfg.clip_stride,
-             "audio": dict(cfg.audio.__dict__), "onset_dim": cfg.audio.onset_dim,
+             "audio": cfg.audio.feature_dict(), "onset_dim": cfg.audio.onset_dim,
              "config": cfg.name, "seed": int(seed), "test_fraction": float(test_fraction),
              "crop": list(crop) if crop else None, "src": os.path.abspath(src),
              "videos": videos, "skipped": skipped}
@@ -625,7 +625,7 @@ class ClipDataset:
                 raise AngieInputError(f"dataset '{data_dir}' was prepared at {size} x {size}; the "
                                       f"config '{cfg.name}' needs {cfg.image_size}: prepare it again "
                                       f"with --config {cfg.name}")
-            if dict(cfg.audio.__dict__) != self.index.get("audio"):
+            if cfg.audio.feature_dict() != self.index.get("audio"):
                 raise AngieInputError(f"dataset '{data_dir}' was prepared with other audio "
                                       f"features than config '{cfg.name}'; prepare it again")
             self.T, self.stride = cfg.clip_frames, cfg.clip_stride

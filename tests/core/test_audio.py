@@ -155,6 +155,33 @@ def test_mfcc_matches_librosa():
     np.testing.assert_allclose(A.mfcc(y, CFG), ref, atol=1e-3)
 
 
+def test_psf_mfcc_matches_python_speech_features():
+    """The "psf" variant is python_speech_features 0.6's mfcc (the supplement's numbers
+    are its defaults), to float32 precision, across a block boundary (2048 frames) and
+    through digital silence (its eps floor)."""
+    import python_speech_features as psf
+    from python_speech_features.sigproc import preemphasis
+    cfg = AudioConfig(mfcc="psf")
+    rng = np.random.default_rng(5)
+    for n in (300, 401, 16077, 16000 * 21 + 33):
+        y = (0.1 * rng.standard_normal(n)).astype(np.float32)
+        y[n // 3:n // 3 + 4000] = 0.0
+        ref = psf.mfcc(y.astype(np.float64), SR)          # its defaults: 25 ms, 10 ms, 13, 26, 512
+        got = A.psf_mfcc(y, cfg)
+        assert got.shape == ref.shape and got.dtype == np.float32
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-4)
+        # mfcc(): win // 2 zeros in front (frame i centred at i * 10 ms), 1 + n // hop
+        # frames, the energy and c1..c11
+        nt = 1 + n // 160
+        e = preemphasis(np.concatenate([np.zeros(200), y.astype(np.float64)]), 0.97)
+        e = np.concatenate([e, np.zeros((nt - 1) * 160 + 400 - len(e))])
+        ref_c = psf.mfcc(e, SR, preemph=0)[:nt, :12]
+        np.testing.assert_allclose(A.mfcc(y, cfg), ref_c, rtol=0, atol=1e-4)
+    # the default variant (what the shipped model was trained on) is not that one
+    y = (0.1 * rng.standard_normal(SR)).astype(np.float32)
+    assert np.abs(A.mfcc(y, CFG) - A.mfcc(y, cfg)).max() > 1.0
+
+
 def test_mfcc_windows_are_centred():
     t0 = 1.0
     y = np.zeros(int(2.0 * SR), np.float32)

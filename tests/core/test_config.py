@@ -1,10 +1,13 @@
 """Configs: the paper preset holds the paper's numbers; JSON round trip; bad configs refused."""
 import json
+import os
 
 import pytest
 
 from core.config import ModelConfig, load_config, paper, preset, tiny
 from core.errors import AngieInputError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def test_paper_preset_numbers():
@@ -74,4 +77,25 @@ def test_native_rate_is_the_one_constant():
     d = tiny().to_dict()
     d["audio"]["fps"] = 30
     with pytest.raises(AngieInputError, match="native rate"):
+        ModelConfig.from_dict(d)
+
+
+def test_mfcc_variant_is_recorded_and_old_configs_keep_theirs():
+    """audio.mfcc picks the MFCC.  A config without the key (every model file and
+    prepared dataset made before the variant existed, the shipped sample model among
+    them) reads as "librosa" and its audio section is written back without it; the
+    paper preset uses python_speech_features' MFCC (the supplement's numbers)."""
+    from core.checkpoint import read_header
+    assert tiny().audio.mfcc == "librosa" and paper().audio.mfcc == "psf"
+    assert '"mfcc"' not in tiny().to_json()
+    assert ModelConfig.from_json(paper().to_json()).audio.mfcc == "psf"
+    meta, _ = read_header(os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors"))
+    stored = meta["config"]
+    assert '"mfcc"' not in stored
+    cfg = ModelConfig.from_json(stored)
+    assert cfg.audio.mfcc == "librosa"
+    assert cfg.to_dict()["audio"] == json.loads(stored)["audio"]
+    d = tiny().to_dict()
+    d["audio"]["mfcc"] = "htk"
+    with pytest.raises(AngieInputError, match="audio.mfcc"):
         ModelConfig.from_dict(d)
