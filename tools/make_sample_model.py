@@ -2,7 +2,9 @@
 
     python tools/make_sample_model.py [--work out/sample-model] [--minutes 15] [--threads 2]
 
-1. `python -m core synth`: 2 speakers x --minutes minutes in 20 s clips, 64 px, seed 0;
+1. `python -m core synth --version 2`: 2 speakers x --minutes minutes in 20 s clips, 64 px,
+   seed 0 (version 2 of the footage, byte-identical to what the shipped model was trained
+   on; version 3 is the default of `synth` since issue 14);
 2. `python -m core prepare --config tiny` (split seed 0: 10 % of the clips, spread over
    both speakers, are held out as the test split);
 3. `python -m core train --all --config tiny` with the step counts below (chosen so the
@@ -34,6 +36,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:          # the ship step reads the model's header with core/
     sys.path.insert(0, ROOT)
 
+# the synthetic footage version the shipped tiny model was trained on (core.lab.synth
+# VERSIONS); a new sample model on version 3 footage is issue 14's section 5
+SYNTH_VERSION = 2
 STEPS = {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
 # The trainer's default learning rates (MRAA's motion lr 2e-4); the VQ adds the
@@ -149,7 +154,6 @@ def main(argv=None) -> int:
                 m = json.load(f)
         except (OSError, ValueError):
             return False
-        from core.lab.synth import VERSION as SYNTH_VERSION
         return (m.get("version") == SYNTH_VERSION and m.get("minutes") == a.minutes
                 and m.get("seed") == SEED and m.get("size") == 64
                 and len(m.get("speakers", [])) == 2)
@@ -159,7 +163,8 @@ def main(argv=None) -> int:
             if os.path.isdir(d):
                 print(f"make_sample_model: {d} is from other settings; removing it", file=sys.stderr)
                 shutil.rmtree(d)
-        step("synth", lambda: run([py, "-m", "core", "synth", "--out", synth, "--speakers", "2",
+        step("synth", lambda: run([py, "-m", "core", "synth", "--version", str(SYNTH_VERSION),
+                                   "--out", synth, "--speakers", "2",
                                    "--minutes", str(a.minutes), "--seed", str(SEED), "--size", "64",
                                    "--clip-seconds", "20"], env))
     step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,

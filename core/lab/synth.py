@@ -17,14 +17,28 @@ import numpy as np
 
 from ..errors import AngieInputError
 from ..writer import write_png
+from . import synth_draw
+from .synth_draw import LOOK_SETS, LOOKS, POINTS, TRAIN_LOOKS, UNSEEN_LOOKS  # noqa: F401
 
 SAMPLE_RATE = 16000
 FORMAT = "angie-synth"
-VERSION = 2
+VERSION = 3
+#: the versions `--version` can render: 2 is the footage the shipped tiny model was trained
+#: on (tools/make_sample_model.py asks for it), kept byte-identical
+VERSIONS = (2, 3)
 
 JOINTS = ("head_dx", "head_dy", "head_roll", "torso_lean", "breath",
           "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "mouth")
 _J = {n: i for i, n in enumerate(JOINTS)}
+# Version 3 adds: head turn, torso sway about the hips (radians), shoulder shrugs (image
+# half-widths, up), hand opening (0 fist .. 1 spread) and turn about the forearm
+# (radians, 0 = palm to the camera).
+JOINTS_V3 = JOINTS + ("head_yaw", "torso_tilt", "r_shrug", "l_shrug", "r_hand_open",
+                      "l_hand_open", "r_hand_turn", "l_hand_turn")
+# hand opening and palm turn (towards the camera) of a stroke of amplitude 1 per kind
+HAND_OPEN = {"up": 0.7, "sweep": 1.0, "flick": 0.5, "raise": 0.8, "baton": 0.3}
+HAND_TURN = {"up": 0.3, "sweep": 1.0, "flick": 0.5, "raise": 0.6, "baton": 0.2}
+HAND_REST = {"open": 0.25, "turn": 1.15}
 
 # Angles (radians).  An arm segment's absolute angle is measured from straight down,
 # positive away from the body's midline; the shoulder joint is the upper arm's absolute
@@ -48,8 +62,9 @@ _VOWELS = np.array([[730, 1090, 2440], [530, 1840, 2480], [270, 2290, 3010],
                     [570, 840, 2410], [300, 870, 2240]], dtype=np.float64)
 
 
-def _style(name, skin, shirt, shirt2, hair, bg1, bg2, pattern, sleeves, body, voice, gesture):
-    return {"name": name,
+def _style(name, skin, shirt, shirt2, hair, bg1, bg2, pattern, sleeves, body, voice, gesture,
+           look):
+    return {"name": name, "look": look,
             "appearance": {"skin": skin, "shirt": shirt, "shirt_stripe": shirt2, "hair": hair,
                            "bg": [bg1, bg2], "bg_pattern": pattern, "long_sleeves": sleeves},
             "body": body, "voice": voice, "gesture": gesture}
@@ -69,7 +84,9 @@ SPEAKERS = [
            gesture={"arms": "right", "main_prob": 0.85, "strokes": {"up": 0.8, "flick": 0.2},
                     "amp": 1.0, "attack": 0.04, "decay": 0.14, "release": 0.25,
                     "baton": 0.55, "nod": 0.030, "roll": 0.05, "lean": 0.03, "breath": 0.004,
-                    "breath_period": 4.0}),
+                    "breath_period": 4.0,
+                    "turn": 0.22, "sway": 0.030, "shrug": 0.25},
+           look="amber_blue_stripes"),
     _style("both_sweeps",
            skin=[0.56, 0.38, 0.27], shirt=[0.72, 0.20, 0.18], shirt2=[0.55, 0.13, 0.12],
            hair=[0.08, 0.06, 0.06], bg1=[0.35, 0.50, 0.58], bg2=[0.80, 0.74, 0.52],
@@ -83,7 +100,9 @@ SPEAKERS = [
            gesture={"arms": "both", "main_prob": 1.0, "strokes": {"sweep": 1.0},
                     "amp": 0.85, "attack": 0.04, "decay": 0.20, "release": 0.30,
                     "baton": 0.45, "nod": 0.020, "roll": 0.0, "lean": 0.0, "breath": 0.004,
-                    "breath_period": 3.4}),
+                    "breath_period": 3.4,
+                    "turn": 0.15, "sway": 0.020, "shrug": 0.35},
+           look="umber_red"),
     _style("left_flicks",
            skin=[0.78, 0.60, 0.44], shirt=[0.85, 0.70, 0.22], shirt2=[0.70, 0.55, 0.14],
            hair=[0.45, 0.28, 0.12], bg1=[0.50, 0.42, 0.55], bg2=[0.72, 0.70, 0.78],
@@ -97,7 +116,9 @@ SPEAKERS = [
            gesture={"arms": "left", "main_prob": 0.8, "strokes": {"flick": 0.7, "up": 0.3},
                     "amp": 0.8, "attack": 0.032, "decay": 0.10, "release": 0.22,
                     "baton": 0.60, "nod": 0.035, "roll": 0.06, "lean": 0.02, "breath": 0.004,
-                    "breath_period": 4.5}),
+                    "breath_period": 4.5,
+                    "turn": 0.25, "sway": 0.035, "shrug": 0.20},
+           look="tan_mustard_checks"),
     _style("alternating_raises",
            skin=[0.95, 0.80, 0.70], shirt=[0.38, 0.24, 0.52], shirt2=[0.28, 0.16, 0.40],
            hair=[0.80, 0.66, 0.40], bg1=[0.62, 0.74, 0.60], bg2=[0.40, 0.52, 0.40],
@@ -111,7 +132,9 @@ SPEAKERS = [
            gesture={"arms": "alternate", "main_prob": 1.0, "strokes": {"raise": 0.6, "up": 0.4},
                     "amp": 0.95, "attack": 0.04, "decay": 0.17, "release": 0.28,
                     "baton": 0.50, "nod": 0.025, "roll": 0.04, "lean": 0.025, "breath": 0.004,
-                    "breath_period": 3.8}),
+                    "breath_period": 3.8,
+                    "turn": 0.20, "sway": 0.030, "shrug": 0.30},
+           look="rose_purple_bands"),
 ]
 
 
@@ -125,6 +148,7 @@ def speaker_style(i: int) -> dict:
     rng = np.random.default_rng(np.random.SeedSequence([7919, i]))
     s = copy.deepcopy(SPEAKERS[i % len(SPEAKERS)])
     s["name"] = f"{s['name']}_var{i}"
+    s["look"] = TRAIN_LOOKS[i % len(TRAIN_LOOKS)]
     ap = s["appearance"]
     for k in ("skin", "shirt", "shirt_stripe", "hair"):
         ap[k] = [float(np.clip(c + rng.uniform(-0.12, 0.12), 0.03, 0.97)) for c in ap[k]]
@@ -302,8 +326,12 @@ def _stroke_profile(u, attack, tau):
 
 
 def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
-            rng: np.random.Generator):
-    """Ground-truth joints (T, len(JOINTS)) at the frame times t, and per-beat info."""
+            rng: np.random.Generator, aux: dict | None = None):
+    """Ground-truth joints (T, len(JOINTS)) at the frame times t, and per-beat info.
+    `aux` (a dict) receives what version 3's extra joints are made from: per arm the
+    summed stroke and baton profiles weighted by HAND_OPEN and HAND_TURN, the side the
+    gestures lean to, and the phrase gate; filling it draws no random numbers, so the
+    joints of a seed are those of version 2."""
     g = style["gesture"]
     T = len(t)
     J = np.zeros((T, len(JOINTS)), np.float64)
@@ -321,6 +349,7 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
     probs /= probs.sum()
     act = {"r": np.zeros((T, 3)), "l": np.zeros((T, 3))}
     a_sum = {"r": np.zeros(T), "l": np.zeros(T)}
+    hand = {k: {"r": np.zeros(T), "l": np.zeros(T)} for k in ("open", "turn")}
     nod = np.zeros(T)
     beat_info = []
     alt = int(rng.integers(2))
@@ -344,6 +373,8 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
         for arm in arms:
             act[arm] += a * p[:, None] * vec[None, :]
             a_sum[arm] += a * p
+            hand["open"][arm] += a * p * HAND_OPEN[kind]
+            hand["turn"][arm] += a * p * HAND_TURN[kind]
         nod += ab * _stroke_profile(t - tb, float(g["attack"]), 0.6 * float(g["decay"])) * gate
         beat_info.append({"time": round(float(tb), 5), "amplitude": round(a, 5),
                           "arms": "both" if len(arms) == 2 else
@@ -373,6 +404,8 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
         vec = np.asarray(BATON) * rng.uniform(0.85, 1.15, 3)
         for arm in arms:
             act[arm] += a * p[:, None] * vec[None, :]
+            hand["open"][arm] += a * p * HAND_OPEN["baton"]
+            hand["turn"][arm] += a * p * HAND_TURN["baton"]
         nod += 0.5 * float(s["amp"]) * prof * gate
     lim = np.array([1.25 * max(abs(STROKES[n][c]) for n in names) + 1e-6 for c in range(3)])
     for arm, pre in (("r", "r_"), ("l", "l_")):
@@ -387,7 +420,67 @@ def _motion(style: dict, tl: dict, t: np.ndarray, art_frames: np.ndarray,
     J[:, _J["head_dy"]] = float(g["nod"]) * np.tanh(nod)
     J[:, _J["breath"]] = float(g["breath"]) * np.sin(2 * np.pi * t / float(g["breath_period"]) + phase)
     J[:, _J["mouth"]] = np.clip(art_frames / 0.5, 0.0, 1.0) ** 0.7
+    if aux is not None:
+        aux.update(hand=hand, side=side)
     return J, beat_info
+
+
+def _phrase_envelope(tl: dict, t: np.ndarray, values, rise: float, release: float):
+    """sum_k values[k] * (a raised-cosine rise over `rise` s from phrase k's start, held,
+    released over `release` s after its end): a posture taken for a phrase and dropped
+    in the pause after it, still in the pause's interior."""
+    out = np.zeros(len(t))
+    for (a, b), v in zip(tl["phrases"], values):
+        out += v * _raised((t - a) / rise) * (1.0 - _raised((t - b) / release))
+    return out
+
+
+def _motion_v3(style: dict, tl: dict, t: np.ndarray, beat_info: list, aux: dict,
+               rng: np.random.Generator) -> np.ndarray:
+    """Version 3's extra joints (T, len(JOINTS_V3) - len(JOINTS)), caused by the same
+    audio events: the head turns and the torso sways per phrase (a posture drawn for each
+    phrase, dropped in the pause after it) and towards the busier arm; the shoulders shrug
+    on some stressed syllables (the speaker's `shrug` habit, twice as often on a phrase's
+    last stroke); the hands open and turn their palms to the camera with each stroke and
+    baton, and relax to a half-closed rest in pauses."""
+    g = style["gesture"]
+    T = len(t)
+    rel = float(g["release"])
+    n_ph = len(tl["phrases"])
+    yaw_t = rng.uniform(-1.0, 1.0, n_ph)
+    tilt_t = rng.uniform(-1.0, 1.0, n_ph)
+    side = aux["side"]
+    gate = _phrase_envelope(tl, t, np.ones(n_ph), 0.4, rel)
+    yaw = float(g.get("turn", 0.2)) * (0.6 * _phrase_envelope(tl, t, yaw_t, 0.4, rel) + 0.4 * side * gate)
+    tilt = float(g.get("sway", 0.03)) * (0.7 * _phrase_envelope(tl, t, tilt_t, 0.6, rel) + 0.3 * side * gate)
+    ends = np.array([b for _, b in tl["phrases"]] or [np.inf])
+    last_beat = {}
+    for k, b in enumerate(beat_info):          # the last stroke of each phrase
+        last_beat[int(np.searchsorted(ends, b["time"] - 1e-9))] = k
+    last = set(last_beat.values())
+    shrug = {"r": np.zeros(T), "l": np.zeros(T)}
+    p_shrug = float(g.get("shrug", 0.25))
+    for k, b in enumerate(beat_info):
+        u = rng.random()
+        if u >= min(1.0, p_shrug * (2.0 if k in last else 1.0)):
+            continue
+        tb = b["time"]
+        pe = ends[min(int(np.searchsorted(ends, tb - 1e-9)), len(ends) - 1)]
+        prof = _stroke_profile(t - tb, float(g["attack"]) * 2, float(g["decay"]) * 1.5)
+        prof *= 1.0 - _raised((t - pe) / rel)
+        a = 0.035 * float(b["amplitude"]) / max(float(g["amp"]), 1e-6)
+        main = {"both": ("r", "l"), "right": ("r",), "left": ("l",)}[b["arms"]]
+        for arm in ("r", "l"):
+            shrug[arm] += a * prof * (1.0 if arm in main else 0.7)
+    out = np.zeros((T, len(JOINTS_V3) - len(JOINTS)))
+    out[:, 0] = yaw
+    out[:, 1] = tilt
+    out[:, 2] = 0.05 * np.tanh(shrug["r"] / 0.05)
+    out[:, 3] = 0.05 * np.tanh(shrug["l"] / 0.05)
+    for c, arm in ((4, "r"), (5, "l")):
+        out[:, c] = HAND_REST["open"] + (1.0 - HAND_REST["open"]) * np.tanh(1.5 * aux["hand"]["open"][arm])
+        out[:, c + 2] = HAND_REST["turn"] - 1.0 * np.tanh(1.5 * aux["hand"]["turn"][arm])
+    return out
 
 
 # --------------------------------------------------------------------------- drawing
@@ -633,13 +726,17 @@ def _as_style(speaker_style) -> dict:
     return speaker_style
 
 
-def _plan_clip(style: dict, seed: int, seconds: float, fps: float):
-    """Audio, joints and meta (no frames) of one clip."""
+def _plan_clip(style: dict, seed: int, seconds: float, fps: float, version: int = VERSION,
+               look=None):
+    """Audio, joints and meta (no frames) of one clip.  Version 3 adds the joints of
+    JOINTS_V3, the look and the clip's framing (meta["look"], meta["framing"])."""
     if seconds <= 0:
         raise AngieInputError(f"clip length {seconds} s must be positive")
     if fps <= 0:
         raise AngieInputError(f"fps {fps} must be positive")
-    ss_tl, ss_audio, ss_motion = np.random.SeedSequence(int(seed)).spawn(3)
+    _check_version(version)
+    # spawn(5)[:3] are spawn(3): version 3 keeps version 2's audio and joints of a seed
+    ss_tl, ss_audio, ss_motion, ss_v3, ss_framing = np.random.SeedSequence(int(seed)).spawn(5)
     tl = _timeline(style, np.random.default_rng(ss_tl), float(seconds))
     n_samples = int(round(seconds * SAMPLE_RATE))
     audio, art = _synth_audio(style, tl, n_samples, np.random.default_rng(ss_audio))
@@ -650,9 +747,15 @@ def _plan_clip(style: dict, seed: int, seconds: float, fps: float):
     lo = np.clip(np.round((t - 0.5 / fps) * SAMPLE_RATE).astype(int), 0, n_samples)
     hi = np.clip(np.round((t + 0.5 / fps) * SAMPLE_RATE).astype(int), 0, n_samples)
     art_f = (c[hi] - c[lo]) / np.maximum(hi - lo, 1)
-    J, beat_info = _motion(style, tl, t, art_f, np.random.default_rng(ss_motion))
+    aux = {}
+    J, beat_info = _motion(style, tl, t, art_f, np.random.default_rng(ss_motion), aux)
+    names = JOINTS
+    if version >= 3:
+        J = np.concatenate([J, _motion_v3(style, tl, t, beat_info, aux,
+                                          np.random.default_rng(ss_v3))], 1)
+        names = JOINTS_V3
     meta = {
-        "format": FORMAT + "-clip", "version": VERSION,
+        "format": FORMAT + "-clip", "version": int(version),
         "fps": float(fps), "n_frames": T, "seconds": float(seconds),
         "sample_rate": SAMPLE_RATE, "n_samples": n_samples, "seed": int(seed),
         "frame_times": "frame k (file %06d, k + 1) shows time k / fps",
@@ -661,40 +764,82 @@ def _plan_clip(style: dict, seed: int, seconds: float, fps: float):
         "syllable_onsets": [round(s["onset"], 5) for s in tl["syllables"]],
         "phrases": [[round(a, 5), round(b, 5)] for a, b in tl["phrases"]],
         "pauses": [[round(a, 5), round(b, 5)] for a, b in tl["pauses"]],
-        "joint_names": list(JOINTS),
+        "joint_names": list(names),
         "joint_units": "radians, except head_dx, head_dy, breath (image half-widths) "
-                       "and mouth (0 closed .. 1 open)",
+                       "and mouth (0 closed .. 1 open)" + (
+                           "; r_shrug, l_shrug image half-widths up, r_hand_open, "
+                           "l_hand_open 0 fist .. 1 spread" if version >= 3 else ""),
         "joints": J,
         "style": style,
     }
+    if version >= 3:
+        lk = synth_draw.get_look(look if look is not None else style.get("look", TRAIN_LOOKS[0]))
+        meta["look"] = lk
+        meta["look_split"] = "unseen" if lk["name"] in UNSEEN_LOOKS else (
+            "train" if lk["name"] in TRAIN_LOOKS else "custom")
+        meta["framing"] = synth_draw.clip_framing(lk, np.random.default_rng(ss_framing))
     return audio, J, meta
+
+
+def _renderer(style: dict, meta: dict, size: int):
+    if meta["version"] == 2:
+        return _Renderer(style, int(size))
+    return synth_draw.Renderer(meta["look"], int(size), meta["framing"], meta["joint_names"])
+
+
+def _add_points(meta: dict, r) -> None:
+    """meta["joints_2d"]: (T, len(POINTS), 2) pixel positions (version 3)."""
+    if meta["version"] >= 3:
+        meta["joints_2d_names"] = list(POINTS)
+        meta["joints_2d_units"] = ("pixels, x right and y down from the image's top left "
+                                   "corner, pixel k spanning [k, k + 1); may lie outside it")
+        meta["joints_2d"] = r.points(meta["joints"])
 
 
 def _meta_json(meta: dict) -> dict:
     m = dict(meta)
     m["joints"] = [[round(float(x), 5) for x in row] for row in np.asarray(meta["joints"])]
+    if "joints_2d" in m:
+        m["joints_2d"] = np.round(np.asarray(meta["joints_2d"], np.float64), 2).tolist()
     return m
 
 
 def render_clip(speaker_style, seed: int, seconds: float = 20.0, fps: float = 25,
-                size: int = 64):
+                size: int = 128, look=None, version: int = VERSION, parts: bool = False):
     """One clip in memory: (audio float32 (n,) at 16 kHz, frames uint8 (T, H, W, 3),
-    meta dict).  `speaker_style` is a dict of SPEAKERS (or an index); T = ceil(seconds
-    * fps), n = round(seconds * 16000).  meta["joints"] is a float array (T, J) here."""
+    meta dict).  `speaker_style` is a dict of SPEAKERS (or an index); `look` a name of
+    LOOKS (default: the style's "look"); T = ceil(seconds * fps), n = round(seconds *
+    16000).  meta["joints"] is a float array (T, J) here, meta["joints_2d"] (T, 13, 2).
+    With parts (version 3), a fourth item: the part label map (T, H, W) uint8 of
+    synth_draw.PARTS."""
     style = _as_style(speaker_style)
     _check_size(size)
-    audio, J, meta = _plan_clip(style, seed, seconds, fps)
-    r = _Renderer(style, int(size))
+    audio, J, meta = _plan_clip(style, seed, seconds, fps, version, look)
+    r = _renderer(style, meta, size)
     frames = np.empty((len(J), size, size, 3), np.uint8)
-    for k, chunk in r.frames(J):
-        frames[k:k + len(chunk)] = chunk
+    if parts and version < 3:
+        raise AngieInputError("part label maps are drawn by version 3 only")
+    labels = np.empty((len(J), size, size), np.uint8) if parts else None
+    if parts:
+        for k in range(0, len(J), r.chunk):
+            frames[k:k + r.chunk], labels[k:k + r.chunk] = r.draw(J[k:k + r.chunk], parts=True)
+    else:
+        for k, chunk in r.frames(J):
+            frames[k:k + len(chunk)] = chunk
     meta["size"] = int(size)
-    return audio, frames, meta
+    _add_points(meta, r)
+    return (audio, frames, meta, labels) if parts else (audio, frames, meta)
 
 
 def _check_size(size):
-    if int(size) != size or size < 16:
-        raise AngieInputError(f"--size {size} must be an integer of at least 16")
+    if int(size) != size or not 16 <= size <= 2048:
+        raise AngieInputError(f"--size {size} must be an integer from 16 to 2048 "
+                              "(version 3 is drawn for 64..512)")
+
+
+def _check_version(version):
+    if version not in VERSIONS:
+        raise AngieInputError(f"--version {version} must be one of {', '.join(map(str, VERSIONS))}")
 
 
 def _write_clip(job: dict) -> dict:
@@ -702,7 +847,8 @@ def _write_clip(job: dict) -> dict:
     import soundfile as sf
     t0 = time.time()
     style = speaker_style(job["speaker"])
-    audio, J, meta = _plan_clip(style, job["seed"], job["seconds"], job["fps"])
+    audio, J, meta = _plan_clip(style, job["seed"], job["seconds"], job["fps"],
+                                job.get("version", VERSION), job.get("look"))
     meta["size"] = job["size"]
     meta["speaker"] = job["speaker"]
     meta["clip"] = job["clip"]
@@ -711,10 +857,11 @@ def _write_clip(job: dict) -> dict:
         shutil.rmtree(d)
     fdir = os.path.join(d, "frames")
     os.makedirs(fdir)
-    r = _Renderer(style, job["size"])
+    r = _renderer(style, meta, job["size"])
     for k0, chunk in r.frames(J):
         for k, img in enumerate(chunk, start=k0):
             write_png(os.path.join(fdir, f"{k + 1:06d}.png"), img)
+    _add_points(meta, r)
     sf.write(os.path.join(d, "audio.wav"), audio, SAMPLE_RATE, subtype="PCM_16")
     with open(os.path.join(d, "meta.json"), "w", encoding="utf-8") as f:
         json.dump(_meta_json(meta), f)
@@ -744,11 +891,17 @@ def _parser():
     p.add_argument("--minutes", type=float, default=1.0,
                    help="minutes of footage per speaker (default 1)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--size", type=int, default=64,
-                   help="frame size in pixels (default 64, the tiny preset; 256 for paper)")
+    p.add_argument("--size", type=int, default=128,
+                   help="frame size in pixels (default 128; 64 for the tiny preset, 256 for paper)")
     p.add_argument("--clip-seconds", type=float, default=20.0,
                    help="length of each clip in seconds (default 20)")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
+    p.add_argument("--looks", choices=sorted(LOOK_SETS), default="train",
+                   help="the looks the clips cycle through: train (default), unseen (never "
+                        "used in training: the unseen-look test) or all (version 3)")
+    p.add_argument("--version", type=int, default=VERSION, choices=VERSIONS,
+                   help=f"footage version (default {VERSION}; 2 is what the shipped tiny model "
+                        "was trained on)")
     return p
 
 
@@ -771,23 +924,30 @@ def _run(args) -> int:
     if not args.fps > 0:
         raise AngieInputError(f"--fps {args.fps} must be positive")
     _check_size(args.size)
+    _check_version(args.version)
     out = os.path.abspath(args.out)
     try:
         os.makedirs(out, exist_ok=True)
     except OSError as e:
         raise AngieInputError(f"cannot create output folder '{args.out}': {e.strerror}") from None
     lengths = clip_lengths(args.minutes, args.clip_seconds)
+    pool = LOOK_SETS[args.looks]
     jobs = []
     for i in range(args.speakers):
         for j, sec in enumerate(lengths):
             seed = int(np.random.SeedSequence([int(args.seed) & 0xFFFFFFFF, i, j])
                        .generate_state(1)[0])
+            # clip j of speaker i wears look (i + j * speakers) of the pool: every speaker
+            # (a voice and gesture habit) wears every look of the pool over its clips
+            look = pool[(i + j * args.speakers) % len(pool)] if args.version >= 3 else None
             jobs.append({"speaker": i, "clip": j, "seed": seed, "seconds": sec,
                          "fps": float(args.fps), "size": int(args.size),
+                         "version": int(args.version), "look": look,
                          "dir": os.path.join(out, f"speaker_{i}", f"clip_{j}")})
     workers = _n_workers(len(jobs))
-    print(f"synth: {args.speakers} speaker(s) x {len(lengths)} clip(s) of {args.clip_seconds:g} s "
-          f"at {args.size}x{args.size}, {args.fps:g} fps -> {out} ({workers} worker(s))",
+    print(f"synth: version {args.version}, {args.speakers} speaker(s) x {len(lengths)} clip(s) of "
+          f"{args.clip_seconds:g} s at {args.size}x{args.size}, {args.fps:g} fps"
+          f"{', ' + args.looks + ' looks' if args.version >= 3 else ''} -> {out} ({workers} worker(s))",
           file=sys.stderr, flush=True)
     t0 = time.time()
     results = []
@@ -810,10 +970,12 @@ def _run(args) -> int:
         for jb in jobs:
             report(_write_clip(jb))
     manifest = {
-        "format": FORMAT, "version": VERSION, "layout": "frame folders with audio.wav",
+        "format": FORMAT, "version": int(args.version), "layout": "frame folders with audio.wav",
         "fps": float(args.fps), "size": int(args.size), "sample_rate": SAMPLE_RATE,
         "seed": int(args.seed), "clip_seconds": float(args.clip_seconds),
         "minutes": float(args.minutes),
+        **({"looks": args.looks, "look_names": list(pool), "train_looks": list(TRAIN_LOOKS),
+            "unseen_looks": list(UNSEEN_LOOKS)} if args.version >= 3 else {}),
         "speakers": [{"index": i, "name": speaker_style(i)["name"], "dir": f"speaker_{i}",
                       "style": speaker_style(i)} for i in range(args.speakers)],
         "clips": [{"speaker": jb["speaker"], "clip": jb["clip"],
@@ -822,7 +984,8 @@ def _run(args) -> int:
                    "audio": f"speaker_{jb['speaker']}/clip_{jb['clip']}/audio.wav",
                    "meta": f"speaker_{jb['speaker']}/clip_{jb['clip']}/meta.json",
                    "seconds": jb["seconds"], "n_frames": n_frames_for(jb["seconds"], jb["fps"]),
-                   "seed": jb["seed"]} for jb in jobs],
+                   "seed": jb["seed"], **({"look": jb["look"]} if jb["look"] else {})}
+                  for jb in jobs],
     }
     tmp = os.path.join(out, f"manifest.json.partial-{os.getpid()}")
     with open(tmp, "w", encoding="utf-8") as f:

@@ -166,8 +166,9 @@ def test_driving_video_transfers_the_gestures_to_another_look(tmp_path, capsys):
     from core.lab.synth import render_clip, write_png
     from core.models.angie import load_model
     from core.transfer import driving_regions, read_driving
-    _, drv, _ = render_clip(0, seed=4, seconds=2.0, fps=25, size=64)
-    _, look, _ = render_clip(1, seed=9, seconds=0.2, fps=25, size=64)
+    # version 2 of the footage: the looks the sample model was trained on
+    _, drv, _ = render_clip(0, seed=4, seconds=2.0, fps=25, size=64, version=2)
+    _, look, _ = render_clip(1, seed=9, seconds=0.2, fps=25, size=64, version=2)
     video = _encode(tmp_path / "driver.mp4", drv)
     ref = write_png(str(tmp_path / "look.png"), look[0])
     out = tmp_path / "out"

@@ -212,7 +212,8 @@ def test_main_writes_the_layout(tmp_path, monkeypatch):
     assert (out / "speaker_1" / "clip_1" / "frames" / "000100.png").read_bytes() == png
     assert (out / "speaker_1" / "clip_1" / "audio.wav").read_bytes() == wav
     c = man["clips"][3]
-    _, frames, _ = synth.render_clip(synth.speaker_style(1), c["seed"], 6.0, 25, 32)
+    assert c["look"] == synth.TRAIN_LOOKS[1 + 1 * 2]       # look (i + j * speakers) of the pool
+    _, frames, _ = synth.render_clip(synth.speaker_style(1), c["seed"], 6.0, 25, 32, look=c["look"])
     inp = oiio.ImageInput.open(str(out / "speaker_1" / "clip_1" / "frames" / "000100.png"))
     assert np.array_equal(inp.read_image(format="uint8"), frames[99])
     inp.close()
