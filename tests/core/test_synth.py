@@ -224,3 +224,159 @@ def test_main_rejects_bad_input(tmp_path, capsys):
     assert "--speakers" in capsys.readouterr().err
     assert synth.main(["--out", str(tmp_path / "x"), "--minutes", "0"]) == 2
     assert synth.main(["--out", str(tmp_path / "x"), "--size", "8"]) == 2
+
+
+# ------------------------------------------------------------------ version 3
+
+def test_version_2_footage_is_unchanged():
+    """`--version 2` draws the footage the shipped tiny model was trained on, pixel for
+    pixel (hashes of the version-2 code before version 3 existed), and version 3 keeps a
+    seed's audio and its version-2 joint angles."""
+    import hashlib
+    a2, f2, m2 = synth.render_clip(0, 3, 1.0, 25, 64, version=2)
+    assert hashlib.sha256(f2.tobytes()).hexdigest() == \
+        "131333f6b04b9f882824350c73a6f6525688c8fa5a9667f021f992690325d0c5"
+    assert hashlib.sha256(a2.tobytes()).hexdigest() == \
+        "acc623fdd7131b404994e43165dfc4e5d264d2e6ea1cafc87aca21c635b8f8ba"
+    a3, f3, m3 = synth.render_clip(0, 3, 1.0, 25, 64)
+    assert m2["version"] == 2 and m3["version"] == synth.VERSION == 3
+    assert a3.tobytes() == a2.tobytes()
+    assert np.array_equal(m3["joints"][:, :len(synth.JOINTS)], m2["joints"])
+    assert m3["joint_names"] == list(synth.JOINTS_V3) and "joints_2d" not in m2
+
+
+@pytest.fixture(scope="module")
+def v3():
+    """6 s of speaker 0 (right-arm up-strokes: the forearm crosses the chest) at 128 px
+    in a short-sleeved training look and an unseen look, with part label maps."""
+    return {lk: synth.render_clip(0, 21, 6.0, FPS, 128, look=lk, parts=True)
+            for lk in ("amber_blue_stripes", "unseen_teal_bands")}
+
+
+def _at(labels, pts, k, name):
+    x, y = pts[k, synth.POINTS.index(name)]
+    return int(labels[k, min(max(int(y), 0), 127), min(max(int(x), 0), 127)])
+
+
+def test_joints_lie_on_the_drawn_body(v3):
+    from core.lab.synth_draw import PARTS
+    P = {n: i for i, n in enumerate(PARTS)}
+    for name, (_a, frames, meta, labels) in v3.items():
+        pts = np.asarray(meta["joints_2d"])
+        T = len(frames)
+        assert pts.shape == (T, len(synth.POINTS), 2) and meta["joints_2d_names"] == list(synth.POINTS)
+        assert (pts[:, 0, 1] < pts[:, 1, 1]).all() and (pts[:, 1, 1] < pts[:, 2, 1]).all()
+        # the left arm is drawn last, nothing covers it: its joints are on it
+        assert all(_at(labels, pts, k, "l_wrist") in (P["l_forearm"], P["l_hand"]) for k in range(T))
+        assert all(_at(labels, pts, k, "l_elbow") in (P["l_upper_arm"], P["l_forearm"]) for k in range(T))
+        assert all(_at(labels, pts, k, "l_hand_tip") in (P["l_hand"], P["l_forearm"])
+                   or P["l_hand"] in labels[k, int(pts[k, 10, 1]) - 1:int(pts[k, 10, 1]) + 2,
+                                            int(pts[k, 10, 0]) - 1:int(pts[k, 10, 0]) + 2]
+                   for k in range(T))
+        # the right wrist is on an arm (the left hand may cover it at rest)
+        arms = {P[n] for n in PARTS if n[2:] in ("forearm", "hand")}
+        assert all(_at(labels, pts, k, "r_wrist") in arms for k in range(T))
+        assert all(_at(labels, pts, k, "nose") == P["head"] for k in range(T))
+        # a short-sleeved look: the pixel at the left wrist is skin, not shirt
+        if not meta["look"]["long_sleeves"]:
+            skin = np.asarray(meta["look"]["skin"]) * 255
+            shirt = np.asarray(meta["look"]["shirt"]) * 255
+            col = np.array([frames[k, min(int(pts[k, 8, 1]), 127), min(int(pts[k, 8, 0]), 127)]
+                            for k in range(T)], np.float64)
+            assert (np.abs(col - skin).sum(1) < np.abs(col - shirt).sum(1)).mean() > 0.95, name
+
+
+def test_arm_occludes_the_torso_with_a_contact_shadow(v3, monkeypatch):
+    """In frames where the right forearm crosses the chest its pixels there show the
+    forearm (skin, labelled forearm) inside the shirt's outline, and the shirt just below
+    and right of it is darker than when drawn without the contact shadow."""
+    from core.lab import synth_draw
+    from core.lab.synth_draw import PARTS
+    P = {n: i for i, n in enumerate(PARTS)}
+    _a, frames, meta, labels = v3["amber_blue_stripes"]
+    pts = np.asarray(meta["joints_2d"])
+    crossing = []
+    for k in range(len(frames)):
+        mid = 0.5 * (pts[k, 5] + pts[k, 7])          # right forearm's middle
+        x, y = int(mid[0]), int(mid[1])
+        row = labels[k, y]
+        if labels[k, y, x] == P["r_forearm"] and (row[:x] == P["torso"]).any() and \
+                (row[x:] == P["torso"]).any():
+            crossing.append((k, x, y))
+    assert len(crossing) > 20
+    skin = np.asarray(meta["look"]["skin"]) * 255
+    shirt = np.asarray(meta["look"]["shirt"]) * 255
+    for k, x, y in crossing:
+        c = frames[k, y, x].astype(np.float64)
+        assert np.abs(c - skin).sum() < np.abs(c - shirt).sum()
+    # the same joints drawn without the shadow: brighter shirt near the arm, same elsewhere
+    r = synth_draw.Renderer(meta["look"], 128, meta["framing"], meta["joint_names"])
+    J = np.asarray(meta["joints"])[[k for k, _, _ in crossing[:8]]]
+    with_shadow, lab = r.draw(J, parts=True)
+    monkeypatch.setattr(synth_draw.Renderer, "contact_shadow", lambda *a: None)
+    without = r.draw(J)
+    torso = lab == P["torso"]
+    diff = without.astype(np.float64).sum(-1) - with_shadow.astype(np.float64).sum(-1)
+    assert diff[torso].max() > 40 and (diff >= -1e-9).all()
+    # the shirt, what covers it (the arms), and 2 px around them (anti-aliased edges)
+    near = torso | np.isin(lab, [P[n] for n in PARTS if n[2:] in ("upper_arm", "forearm", "hand")])
+    near0 = near.copy()
+    for dy in (-2, -1, 1, 2):
+        for dx in (-2, -1, 1, 2):
+            near |= np.roll(np.roll(near0, dy, 1), dx, 2)
+    away = ~near & np.isin(lab, [P["background"], P["head"], P["hair"]])
+    assert away.sum() > 1000 and np.array_equal(without[away], with_shadow[away])
+
+
+def test_looks_split_and_differ(v3, tmp_path):
+    from core.lab.synth_draw import LOOKS, get_look
+    assert len(LOOKS) >= 12 and len(synth.UNSEEN_LOOKS) >= 3
+    assert not set(synth.TRAIN_LOOKS) & set(synth.UNSEEN_LOOKS)
+    assert set(synth.LOOK_SETS["all"]) == {lk["name"] for lk in LOOKS}
+    for u in synth.UNSEEN_LOOKS:        # no training look wears an unseen look's shirt
+        for t in synth.TRAIN_LOOKS:
+            assert np.linalg.norm(np.subtract(get_look(u)["shirt"], get_look(t)["shirt"])) > 0.15
+    f_train, f_unseen = v3["amber_blue_stripes"][1], v3["unseen_teal_bands"][1]
+    assert np.abs(f_train.reshape(-1, 3).mean(0) - f_unseen.reshape(-1, 3).mean(0)).sum() > 30
+    out = tmp_path / "u"
+    assert synth.main(["--out", str(out), "--speakers", "2", "--minutes", "0.1", "--size", "32",
+                       "--clip-seconds", "3", "--looks", "unseen"]) == 0
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["version"] == 3 and man["unseen_looks"] == list(synth.UNSEEN_LOOKS)
+    assert {c["look"] for c in man["clips"]} <= set(synth.UNSEEN_LOOKS)
+    assert len({c["look"] for c in man["clips"]}) == 4
+    meta = json.loads((out / man["clips"][0]["meta"]).read_text())
+    assert meta["look_split"] == "unseen" and len(meta["joints_2d"]) == meta["n_frames"]
+
+
+def test_v3_deterministic_and_sizes():
+    """A seed gives the same frames, joints and framing; another seed another framing;
+    64 and 256 px draw the same picture (256 px box-filtered to 64 px is close to the
+    64 px frame: anti-aliased, not aliased) with the 2D joints scaled by 4."""
+    a = synth.render_clip(2, 5, 0.4, FPS, 64, look="tan_mustard_checks")
+    b = synth.render_clip(2, 5, 0.4, FPS, 64, look="tan_mustard_checks")
+    c = synth.render_clip(2, 6, 0.4, FPS, 64, look="tan_mustard_checks")
+    assert a[1].tobytes() == b[1].tobytes() and a[2]["framing"] == b[2]["framing"]
+    assert np.array_equal(a[2]["joints_2d"], b[2]["joints_2d"])
+    assert a[2]["framing"] != c[2]["framing"]
+    big = synth.render_clip(2, 5, 0.4, FPS, 256, look="tan_mustard_checks")
+    assert big[1].shape == (10, 256, 256, 3)
+    np.testing.assert_allclose(big[2]["joints_2d"], 4 * a[2]["joints_2d"], atol=1e-6)
+    down = big[1].astype(np.float64).reshape(10, 64, 4, 64, 4, 3).mean((2, 4))
+    assert np.abs(down - a[1]).mean() < 6.0
+
+
+def test_v3_extra_joints_follow_the_speech(clips):
+    """Head turn, sway, shrugs and hands move in speech and rest in pause interiors."""
+    for i, (_a, _f, meta) in clips.items():
+        J = np.asarray(meta["joints"])
+        n = meta["joint_names"]
+        pause, speech = masks(meta, len(J))
+        ex = [n.index(k) for k in synth.JOINTS_V3[len(synth.JOINTS):]]
+        rest = np.array([0, 0, 0, 0, synth.HAND_REST["open"], synth.HAND_REST["open"],
+                         synth.HAND_REST["turn"], synth.HAND_REST["turn"]])
+        assert np.abs(J[pause][:, ex] - rest).max() < 0.02, i
+        assert J[speech][:, n.index("head_yaw")].std() > 0.02
+        hands = J[speech][:, [n.index("r_hand_open"), n.index("l_hand_open")]]
+        assert hands.max() > 0.6
+        assert J[speech][:, [n.index("r_shrug"), n.index("l_shrug")]].max() > 0.01
