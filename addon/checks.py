@@ -37,6 +37,7 @@ class Inputs:
     options: list = field(default_factory=list)   # worker options after the inputs
     packed_audio: str = ""      # extension of a packed sound (written out at job start)
     packed_image: str = ""      # extension of a packed image
+    driving: str = ""           # a movie strip's video file: it drives the motion instead of speech
 
 
 def settings_of(scene):
@@ -67,6 +68,47 @@ def find_sound_strip(scene, name: str = ""):
     if len(sounds) == 1:
         return sounds[0]
     return None
+
+
+def find_movie_strip(scene, name: str = ""):
+    """The movie strip that drives a job: the named one, else the active strip when it is a
+    movie strip (or a strip generated from one), else the only movie strip of the scene."""
+    ed = scene.sequence_editor if scene else None
+    if ed is None:
+        return None
+    settings = settings_of(scene)
+    name = name or (settings.movie_strip if settings else "")
+    if name:
+        s = compat.get_strip(ed, name)
+        return s if compat.is_movie(s) else None
+    act = ed.active_strip
+    if compat.is_movie(act):
+        return act
+    if act is not None and act.get(TAG_JOB) is not None:
+        for s in compat.all_strips(ed):
+            if compat.is_movie(s) and s.get(TAG_SOUND_ID) == act.get(TAG_SOURCE):
+                return s
+    movies = [s for s in compat.all_strips(ed) if compat.is_movie(s)]
+    return movies[0] if len(movies) == 1 else None
+
+
+def find_source(scene, name: str = ""):
+    """The driving strip of the panel's choice (a sound strip, or a movie strip)."""
+    settings = settings_of(scene)
+    if settings is not None and settings.driver == "MOVIE":
+        return find_movie_strip(scene, name)
+    return find_sound_strip(scene, name)
+
+
+def frozen_regions(scene, source) -> list[int]:
+    """The regions frozen in the Regions list of the frames strip generated from ``source``."""
+    sid = source.get(TAG_SOUND_ID) if source is not None else None
+    if not sid:
+        return []
+    for g in compat.all_strips(scene.sequence_editor):
+        if g.get(TAG_SOURCE) == sid and g.get("angie_role") == "frames":
+            return [k for k, r in enumerate(g.angie.regions) if r.frozen]
+    return []
 
 
 def safe_name(name: str) -> str:
@@ -159,6 +201,17 @@ def resolve_output(scene, settings, strip_name: str) -> tuple[str, str, str]:
     return abs_dir, shown, ""
 
 
+def resolve_movie(strip) -> tuple[str, str]:
+    """(video path, error).  Whether it has a readable video stream the worker tells."""
+    path = compat.movie_filepath(strip)
+    if not path:
+        return "", f"The movie strip '{strip.name}' has no file; pick another strip"
+    if not os.path.isfile(path):
+        return path, (f"The video file of '{strip.name}' is missing ({path}); relink it "
+                      "(File > External Data > Find Missing Files)")
+    return path, ""
+
+
 # --------------------------------------------------------------------------- model header
 def model_num_regions(path: str) -> int | None:
     """K from the model file's header (no tensor read); None when it is not a model."""
@@ -182,7 +235,15 @@ def overlay_colors(settings, model_path: str) -> list[tuple] | None:
 
 
 # --------------------------------------------------------------------------- gather
-def worker_options(settings, model_path: str) -> list[str]:
+def freeze_text(settings, frozen=()) -> str:
+    """--freeze: the panel's Frozen Regions and the regions frozen in the Regions list."""
+    given = [v.strip() for v in settings.freeze.split(",") if v.strip()]
+    ks = sorted({int(v) for v in given if v.isdigit()} | {int(k) for k in frozen})
+    bad = [v for v in given if not v.isdigit()]
+    return ",".join(bad + [str(k) for k in ks])      # a typo reaches the worker, which names it
+
+
+def worker_options(settings, model_path: str, frozen=()) -> list[str]:
     opts = ["--seed", str(int(settings.seed)),
             "--sampling", "top1" if settings.sampling == "TOP1" else "sample",
             "--temperature", f"{settings.temperature:.6g}",
@@ -204,14 +265,16 @@ def worker_options(settings, model_path: str) -> list[str]:
         opts.append("--no-watermark")
     if abs(settings.energy - 1.0) > 1e-6:
         opts += ["--energy", f"{settings.energy:.4g}"]
-    if settings.freeze.strip():
-        opts += ["--freeze", settings.freeze.strip()]
+    freeze = freeze_text(settings, frozen)
+    if freeze:
+        opts += ["--freeze", freeze]
     return opts
 
 
-def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=None
-           ) -> tuple[Inputs | None, list[str]]:
-    """Resolve a job's inputs; (Inputs, []) or (None, reasons)."""
+def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=None,
+           driver: str = "") -> tuple[Inputs | None, list[str]]:
+    """Resolve a job's inputs; (Inputs, []) or (None, reasons).  ``driver`` 'SOUND' or
+    'MOVIE' (default: the panel's choice); ``sound_strip`` names the driving strip."""
     from . import state
     scene = scene or compat.sequencer_scene(context)
     reasons: list[str] = []
@@ -222,22 +285,37 @@ def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=N
         return None, ["The ANGIE add-on is not enabled"]
     if state.job.running:
         reasons.append("A generation is already running (Esc cancels it)")
-    strip = find_sound_strip(scene, sound_strip)
-    audio = ""
+    driver = driver or getattr(settings, "driver", "SOUND")
+    audio = driving = ""
     packed_audio = ""
-    if strip is None:
-        if sound_strip or settings.sound_strip:
-            reasons.append(f"No sound strip named '{sound_strip or settings.sound_strip}' in the "
-                           "sequencer; pick a sound strip")
+    if driver == "MOVIE":
+        strip = find_movie_strip(scene, sound_strip)
+        if strip is None:
+            if sound_strip or settings.movie_strip:
+                reasons.append(f"No movie strip named '{sound_strip or settings.movie_strip}' in the "
+                               "sequencer; pick a movie strip")
+            else:
+                reasons.append("No movie strip selected: select a movie strip in the sequencer (or "
+                               "choose one in the panel)")
         else:
-            reasons.append("No sound strip selected: select a sound strip in the sequencer (or "
-                           "choose one in the panel)")
+            driving, why = resolve_movie(strip)
+            if why:
+                reasons.append(why)
     else:
-        audio, packed_audio, why = resolve_audio(strip)
-        if why:
-            reasons.append(why)
-        elif strip.frame_duration < 1:
-            reasons.append(f"The sound strip '{strip.name}' is empty")
+        strip = find_sound_strip(scene, sound_strip)
+        if strip is None:
+            if sound_strip or settings.sound_strip:
+                reasons.append(f"No sound strip named '{sound_strip or settings.sound_strip}' in the "
+                               "sequencer; pick a sound strip")
+            else:
+                reasons.append("No sound strip selected: select a sound strip in the sequencer (or "
+                               "choose one in the panel)")
+        else:
+            audio, packed_audio, why = resolve_audio(strip)
+            if why:
+                reasons.append(why)
+            elif strip.frame_duration < 1:
+                reasons.append(f"The sound strip '{strip.name}' is empty")
     image, packed_image, label, why = resolve_image(settings)
     if why:
         reasons.append(why)
@@ -263,8 +341,8 @@ def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=N
         image_label=label, model=model, out_dir=out_dir, out_dir_given=out_given,
         fmt="exr" if settings.output_format == "EXR" else "png", fps=compat.fps_text(scene),
         frames=int(strip.frame_duration), python=python,
-        options=worker_options(settings, model), packed_audio=packed_audio,
-        packed_image=packed_image)
+        options=worker_options(settings, model, frozen_regions(scene, strip)), packed_audio=packed_audio,
+        packed_image=packed_image, driving=driving)
     return inputs, []
 
 

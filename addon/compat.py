@@ -126,8 +126,20 @@ def is_image(strip) -> bool:
     return strip is not None and strip.type == "IMAGE"
 
 
+def is_movie(strip) -> bool:
+    return strip is not None and strip.type == "MOVIE"
+
+
+def movie_filepath(strip) -> str:
+    """Absolute path of a movie strip's file."""
+    return bpy.path.abspath(getattr(strip, "filepath", "") or "")
+
+
 IMAGE_STRIP_CLASS = getattr(bpy.types, "ImageStrip", None) or bpy.types.ImageSequence
 SOUND_STRIP_CLASS = getattr(bpy.types, "SoundStrip", None) or bpy.types.SoundSequence
+#: the base class of every strip (4.4 renamed Sequence to Strip): registered properties
+#: on it are stored per strip, saved with the .blend and copied with the strip
+STRIP_CLASS = getattr(bpy.types, "Strip", None) or bpy.types.Sequence
 
 
 def active_strip(context=None):

@@ -182,9 +182,14 @@ def strip_regions(strip, frame: int) -> list[tuple[int, list[tuple]]]:
     return lines
 
 
-def region_set(text: str) -> set:
-    """'2,5' -> {2, 5}; anything that is no number is ignored (a list being typed)."""
-    return {int(v) for v in str(text).replace(" ", "").split(",") if v.isdigit()}
+def region_state(strip, is_active: bool) -> tuple[set, int | None]:
+    """(regions hidden in the strip's Regions list, the region to highlight: the list's
+    selection, on the active strip only)."""
+    group = getattr(strip, "angie", None)
+    regs = group.regions if group is not None else []
+    hidden = {k for k, r in enumerate(regs) if r.hidden}
+    sel = group.active_index if group is not None and is_active and len(regs) else None
+    return hidden, sel
 
 
 # --------------------------------------------------------------------------- drawing
@@ -233,10 +238,11 @@ def _draw(context):
     width = settings.overlay_width
     gpu.state.blend_set("ALPHA")
     try:
-        hidden = region_set(settings.hidden_regions)
+        active_strip = compat.active_strip(context)
         for strip in strips:
             lines = strip_regions(strip, frame)
             cols = palette(max([k for k, _ in lines], default=0) + 1)
+            hidden, selected = region_state(strip, strip == active_strip)
             for i, pts in lines:
                 if i in hidden:
                     continue
@@ -245,10 +251,10 @@ def _draw(context):
                 else:
                     col = cols[i]
                 col = (col[0], col[1], col[2], col[3] * settings.overlay_opacity)
-                if i == settings.active_region:      # the selected region stands out
+                if i == selected:      # the selected region stands out
                     col = (1.0, 1.0, 1.0, 1.0)
                 _shader.bind()
-                _shader.uniform_float("lineWidth", width * (2.5 if i == settings.active_region else 1.0))
+                _shader.uniform_float("lineWidth", width * (2.5 if i == selected else 1.0))
                 seg = []
                 for j in range(len(pts)):
                     x0, y0 = pts[j]

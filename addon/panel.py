@@ -23,6 +23,30 @@ class _Base:
         return settings is not None
 
 
+def _draw_driver(layout, scene, settings):
+    """What drives the gestures: a sound strip (speech) or a movie strip (a video)."""
+    ed = scene.sequence_editor
+    col = layout.column(align=True)
+    col.row().prop(settings, "driver", expand=True)
+    movie = settings.driver == "MOVIE"
+    name_prop = "movie_strip" if movie else "sound_strip"
+    if ed is not None:
+        col.prop_search(settings, name_prop, ed, compat.all_strips_prop_name(ed), text="",
+                        icon="FILE_MOVIE" if movie else "SOUND")
+    else:
+        col.label(text="No strips in this scene yet", icon="INFO")
+    strip = checks.find_source(scene)
+    if strip is not None and not getattr(settings, name_prop):
+        col.label(text=f"Using '{strip.name}'", icon="CHECKMARK")
+
+
+def keyed_strip(context):
+    """The generated frames strip the Regions and Motion panels work on (the active one,
+    else the only one), or None."""
+    from ..operators.motion import _target
+    return _target(context)[1]
+
+
 class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
     bl_label = "ANGIE Gestures"
     bl_idname = "SEQUENCER_PT_angie"
@@ -32,16 +56,7 @@ class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
         scene, settings = _settings(context)
         ed = scene.sequence_editor
 
-        col = layout.column(align=True)
-        col.label(text="Speech")
-        if ed is not None:
-            col.prop_search(settings, "sound_strip", ed, compat.all_strips_prop_name(ed), text="",
-                            icon="SOUND")
-        else:
-            col.label(text="No strips in this scene yet", icon="INFO")
-        strip = checks.find_sound_strip(scene)
-        if strip is not None and not settings.sound_strip:
-            col.label(text=f"Using '{strip.name}'", icon="CHECKMARK")
+        _draw_driver(layout, scene, settings)
 
         col = layout.column(align=True)
         col.label(text="Reference Image")
@@ -124,7 +139,7 @@ class SEQUENCER_PT_angie_output(_Base, bpy.types.Panel):
         if not s.watermark:
             layout.label(text="Watermark off: frames not marked as generated (metadata only)",
                          icon="ERROR")
-        strip = checks.find_sound_strip(scene)
+        strip = checks.find_source(scene)
         if strip is not None:
             abs_dir, shown, why = checks.resolve_output(scene, s, strip.name)
             layout.label(text=why or f"Writes {shown}", icon="ERROR" if why else "FILE_FOLDER")
@@ -153,6 +168,44 @@ class SEQUENCER_PT_angie_overlay(_Base, bpy.types.Panel):
         col.prop(s, "overlay_opacity")
 
 
+class ANGIE_UL_regions(bpy.types.UIList):
+    """The regions of a generated strip: select (highlighted in the live overlay), hide
+    (left out of the overlay), freeze (kept at the reference pose)."""
+    bl_idname = "ANGIE_UL_regions"
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
+        row = layout.row(align=True)
+        row.label(text=f"Region {index}" + ("  (frozen)" if item.frozen else ""),
+                  icon="FREEZE" if item.frozen else "DOT")
+        row.prop(item, "hidden", text="", emboss=False, icon="HIDE_ON" if item.hidden else "HIDE_OFF")
+        op = row.operator("angie.freeze_region", text="", icon="FREEZE", depress=item.frozen)
+        op.index = index
+
+
+class SEQUENCER_PT_angie_regions(_Base, bpy.types.Panel):
+    bl_label = "Regions"
+    bl_parent_id = "SEQUENCER_PT_angie"
+
+    def draw(self, context):
+        layout = self.layout
+        strip = keyed_strip(context)
+        if strip is None or not len(strip.angie.regions):
+            layout.label(text="Select a generated strip (Generate first)", icon="INFO")
+            return
+        layout.label(text=f"'{strip.name}'", icon="SEQUENCE")
+        layout.template_list("ANGIE_UL_regions", "", strip.angie, "regions", strip.angie, "active_index",
+                             rows=5)
+        k = strip.angie.active_index
+        if 0 <= k < int(strip.get("angie_regions", 0)):
+            # the selected region's keyed values at the current frame (its curves are the
+            # Graph Editor's channels "ANGIE region k" under the strip)
+            col = layout.column(align=True)
+            col.use_property_split = True
+            col.use_property_decorate = False
+            for p in ("x", "y", "sx", "sy", "rot"):
+                col.prop(strip, f'["angie_r{k}_{p}"]', text=p)
+
+
 class SEQUENCER_PT_angie_motion(_Base, bpy.types.Panel):
     bl_label = "Motion"
     bl_parent_id = "SEQUENCER_PT_angie"
@@ -165,20 +218,22 @@ class SEQUENCER_PT_angie_motion(_Base, bpy.types.Panel):
         col.use_property_decorate = False
         col.prop(s, "energy")
         col.prop(s, "freeze")
-        col.prop(s, "hidden_regions")
-        col.prop(s, "active_region")
-        keyed = [g for g in generated_strips(scene, role="frames") if g.get("angie_regions")]
-        if keyed:
-            # the selected region's keyed values at the current frame (edit them in the
-            # Graph Editor, channels "ANGIE region N" under the strip)
-            k = s.active_region
-            strip = compat.active_strip(context)
-            strip = strip if strip in keyed else keyed[0]
-            if 0 <= k < int(strip.get("angie_regions", 0)):
-                box = layout.box()
-                box.label(text=f"Region {k} of '{strip.name}'")
-                for p in ("x", "y", "sx", "sy", "rot"):
-                    box.prop(strip, f'["angie_r{k}_{p}"]', text=p)
+        strip = keyed_strip(context)
+        # takes: alternative motions, previewed in the live overlay before one is rendered
+        box = layout.box()
+        row = box.row(align=True)
+        row.prop(s, "takes")
+        row.operator("angie.make_takes", icon="SHADERFX")
+        n = int(strip.get("angie_takes", 0)) if strip is not None else 0
+        if n:
+            chosen = int(strip.get("angie_take", 0))
+            grid = box.grid_flow(columns=min(n + 1, 5), align=True)
+            for i in range(n + 1):
+                op = grid.operator("angie.choose_take", text="Generated" if i == 0 else f"Take {i}",
+                                   depress=(i == chosen))
+                op.take = i
+            if not s.live_overlay:
+                box.prop(s, "live_overlay", text="Preview with the Live Overlay")
         layout.prop(s, "render_all")
         row = layout.row(align=True)
         row.operator("angie.render_motion", icon="RENDER_ANIMATION")
@@ -186,7 +241,8 @@ class SEQUENCER_PT_angie_motion(_Base, bpy.types.Panel):
 
 
 CLASSES = (SEQUENCER_PT_angie, SEQUENCER_PT_angie_model, SEQUENCER_PT_angie_output,
-           SEQUENCER_PT_angie_overlay, SEQUENCER_PT_angie_motion)
+           SEQUENCER_PT_angie_overlay, SEQUENCER_PT_angie_regions, SEQUENCER_PT_angie_motion)
+LISTS = (ANGIE_UL_regions,)
 
 # registers in order, unregisters in reverse
-register, unregister = bpy.utils.register_classes_factory(CLASSES)
+register, unregister = bpy.utils.register_classes_factory(LISTS + CLASSES)

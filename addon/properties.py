@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty,
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
                        IntProperty, PointerProperty, StringProperty)
 
 from . import compat
@@ -46,6 +46,15 @@ def _redraw(self, context):
 
 
 class ANGIE_PG_settings(bpy.types.PropertyGroup):
+    driver: EnumProperty(
+        name="Driver", description="What drives the gestures",
+        items=[("SOUND", "Sound Strip", "Speech: the model makes gestures to a sound strip"),
+               ("MOVIE", "Movie Strip", "A video of a person: its motion is carried onto the picture")],
+        default="SOUND")
+    movie_strip: StringProperty(
+        name="Movie Strip",
+        description="Movie strip whose motion drives the gestures (empty: the active movie strip)",
+        default="")
     sound_strip: StringProperty(
         name="Sound Strip",
         description="Sound strip that drives the gestures (empty: the active sound strip)",
@@ -129,27 +138,47 @@ class ANGIE_PG_settings(bpy.types.PropertyGroup):
                                       "from the reference pose scaled)",
                           default=1.0, min=0.0, max=2.0, subtype="FACTOR")
     freeze: StringProperty(name="Frozen Regions",
-                           description="Regions that keep the reference pose, e.g. 3,7", default="")
-    active_region: IntProperty(name="Region", description="The region shown highlighted in the preview",
-                               default=-1, min=-1, max=63, update=_redraw)
-    hidden_regions: StringProperty(name="Hidden Regions",
-                                   description="Regions the live overlay leaves out, e.g. 0,4",
-                                   default="", update=_redraw)
+                           description="Regions that keep the reference pose on Generate, e.g. 3,7 "
+                                       "(besides those frozen in the Regions list)", default="")
+    takes: IntProperty(name="Takes", description="How many alternative motions Make Takes samples "
+                                                 "(seed, seed + 1, ...)",
+                       default=4, min=2, max=16)
     render_all: BoolProperty(name="Render All Frames",
                              description="Render every frame again, not only those whose motion changed",
                              default=False)
 
 
-CLASSES = (ANGIE_PG_settings,)
+class ANGIE_PG_region(bpy.types.PropertyGroup):
+    """One region of a generated strip, as the Regions list shows it."""
+    hidden: BoolProperty(name="Hidden", description="Leave this region out of the live overlay",
+                         default=False, update=_redraw)
+    frozen: BoolProperty(name="Frozen",
+                         description="Keyed at the reference pose (Freeze Region); Generate and Make "
+                                     "Takes keep it there too",
+                         default=False)
+
+
+class ANGIE_PG_strip(bpy.types.PropertyGroup):
+    """Per generated strip (``strip.angie``): its regions' list state.  Stored on the strip,
+    so it is saved with the .blend and copied with the strip."""
+    regions: CollectionProperty(type=ANGIE_PG_region)
+    active_index: IntProperty(name="Region", description="The region highlighted in the live overlay",
+                              default=0, min=0, update=_redraw)
+
+
+CLASSES = (ANGIE_PG_settings, ANGIE_PG_region, ANGIE_PG_strip)
 
 
 def register():
     for c in CLASSES:
         bpy.utils.register_class(c)
     bpy.types.Scene.angie = PointerProperty(type=ANGIE_PG_settings)
+    compat.STRIP_CLASS.angie = PointerProperty(type=ANGIE_PG_strip)
 
 
 def unregister():
+    if hasattr(compat.STRIP_CLASS, "angie"):
+        del compat.STRIP_CLASS.angie
     if hasattr(bpy.types.Scene, "angie"):
         del bpy.types.Scene.angie
     for c in reversed(CLASSES):

@@ -33,6 +33,24 @@ from .worker import Worker, one_line, write_log
 
 
 # --------------------------------------------------------------------------- a job
+def write_packed(inputs: checks.Inputs, scene, folder: str) -> tuple[str, str]:
+    """(audio, image) for the worker: a sound or image packed into the .blend is written
+    into ``folder`` first."""
+    audio, image = inputs.audio, inputs.image
+    os.makedirs(folder, exist_ok=True)
+    if inputs.packed_audio:
+        sound = compat.get_strip(scene.sequence_editor, inputs.strip_name).sound
+        audio = os.path.join(folder, "audio" + inputs.packed_audio)
+        with open(audio, "wb") as f:
+            f.write(bytes(sound.packed_file.data))
+    if inputs.packed_image:
+        img = scene.angie.image
+        image = os.path.join(folder, "image" + inputs.packed_image)
+        with open(image, "wb") as f:
+            f.write(bytes(img.packed_file.data))
+    return audio, image
+
+
 class JobRun:
     """One generation: the resolved inputs, the worker, temporary copies of packed data."""
 
@@ -43,18 +61,7 @@ class JobRun:
         audio, image = inputs.audio, inputs.image
         if inputs.packed_audio or inputs.packed_image:
             self.tmp = os.path.join(env.user_dir(), "tmp", self.job_id)
-            os.makedirs(self.tmp, exist_ok=True)
-            ed = scene.sequence_editor
-            if inputs.packed_audio:
-                sound = compat.get_strip(ed, inputs.strip_name).sound
-                audio = os.path.join(self.tmp, "audio" + inputs.packed_audio)
-                with open(audio, "wb") as f:
-                    f.write(bytes(sound.packed_file.data))
-            if inputs.packed_image:
-                img = scene.angie.image
-                image = os.path.join(self.tmp, "image" + inputs.packed_image)
-                with open(image, "wb") as f:
-                    f.write(bytes(img.packed_file.data))
+            audio, image = write_packed(inputs, scene, self.tmp)
         ed = scene.sequence_editor
         sound = compat.get_strip(ed, inputs.strip_name)
         self.sound_id = str(sound.get("angie_id", "")) if sound is not None else ""
@@ -62,8 +69,10 @@ class JobRun:
         # another file, or a new scene after a deletion, is not this one
         self.file_generation = state.file_generation
         self.scene_uid = getattr(scene, "session_uid", None)
+        # speech, or a movie strip's video (core/direct.py: infer --driving)
+        driver = ["--driving", inputs.driving] if inputs.driving else ["--audio", audio]
         self.argv = [inputs.python, "-s", "-m", "core", "infer",
-                     "--audio", audio, "--image", image, "--model", inputs.model,
+                     *driver, "--image", image, "--model", inputs.model,
                      "--out", inputs.out_dir, "--fps", inputs.fps, "--frames", str(inputs.frames),
                      "--format", inputs.fmt, *inputs.options, "--progress", "json",
                      "--exit-with-parent"]
@@ -116,15 +125,22 @@ def finish(run: JobRun) -> tuple[bool, str]:
     if sound is None:
         return False, (f"The sound strip '{inp.strip_name}' was removed while generating; the "
                        f"frames are in {inp.out_dir}")
+    from .motion import import_motion, region_flags       # the regions become the strip's animation
+    flags = region_flags(scene, sound)      # the Regions list of the strip this one replaces
     try:
         frames, overlay = strips_mod.insert_result(scene, sound, inp.out_dir, inp.out_dir_given,
                                                    inp.fmt, run.job_id, scene.angie.show_overlay)
     except strips_mod.PlacementError as e:
         return False, str(e)
     n = len(frames.elements)
-    from .motion import import_motion       # the regions become the strip's animation
+    for s in (frames, overlay):
+        if s is not None:
+            s["angie_driver"] = "MOVIE" if inp.driving else "SOUND"
+    frozen = {int(v) for v in (checks.freeze_text(scene.angie, flags.get("frozen", ())) or "").split(",")
+              if v.isdigit()}
     try:
-        import_motion(scene, frames, os.path.join(inp.out_dir, "regions.json"))
+        import_motion(scene, frames, os.path.join(inp.out_dir, "regions.json"),
+                      hidden=flags.get("hidden", ()), frozen=frozen)
     except AngieInputError as e:
         return True, f"Generated {n} frames for '{sound.name}' in {inp.out_dir} (no region curves: {e})"
     return True, f"Generated {n} frames for '{sound.name}' in {inp.out_dir}"
@@ -185,23 +201,26 @@ class ANGIE_OT_generate(bpy.types.Operator):
     def _end(self, context, result=None) -> set:
         run = self._run
         self._run = None
-        if run is not None:
-            run.cleanup()
         state.job.running = False
-        if result is None:
-            return {"CANCELLED"}
-        if result.status == "done":
-            ok, msg = run.finish() if hasattr(run, "finish") else finish(run)
+        try:
+            if result is None:
+                return {"CANCELLED"}
+            if result.status == "done":
+                # before cleanup: a motion job's finish reads what the worker left there
+                ok, msg = run.finish() if hasattr(run, "finish") else finish(run)
+                state.job.last_message = msg
+                if ok:
+                    self.report({"INFO"}, msg)
+                    return {"FINISHED"}
+                self.report({"ERROR"}, msg)
+                return {"CANCELLED"}
+            msg = run.failure_message(result)
             state.job.last_message = msg
-            if ok:
-                self.report({"INFO"}, msg)
-                return {"FINISHED"}
-            self.report({"ERROR"}, msg)
+            self.report({"WARNING"} if result.status == "cancelled" else {"ERROR"}, msg)
             return {"CANCELLED"}
-        msg = run.failure_message(result)
-        state.job.last_message = msg
-        self.report({"WARNING"} if result.status == "cancelled" else {"ERROR"}, msg)
-        return {"CANCELLED"}
+        finally:
+            if run is not None:
+                run.cleanup()
 
     # background / scripted: synchronous -------------------------------------------------
     def execute(self, context):

@@ -23,6 +23,10 @@ from .worker import Worker, one_line
 
 TAG_REGIONS = "angie_regions"       # K: regions keyed on the strip
 TAG_GENERATED = "angie_generated"   # the generated values, N * K * 5 (Reset Motion)
+TAG_REF = "angie_ref_"              # + k: region k's reference pose (x, y, sx, sy, rot), once known
+TAG_TAKE = "angie_take_"            # + i: take i's values, N * K * 5 (Make Takes)
+TAG_TAKES = "angie_takes"           # how many takes the strip holds
+TAG_CHOSEN = "angie_take"           # the take keyed on the strip (0: the generated motion)
 
 
 def prop_name(k: int, p: str) -> str:
@@ -55,49 +59,118 @@ def remove_curves(scene, strip) -> None:
             fcs.remove(fc)
 
 
+def _key_region(scene, strip, k: int, start: int, values: list) -> None:
+    """Key region k's five properties at frames start, start + 1, ... (values: per frame
+    (x, y, sx, sy, rot)), replacing its curves."""
+    n = len(values)
+    frames = [float(start + i) for i in range(n)]
+    fcs = compat.fcurves_of(scene)
+    for j, p in enumerate(PROPS):
+        name = prop_name(k, p)
+        strip[name] = float(values[0][j])       # (the path of a property exists once it does)
+        if fcs is not None:
+            old = fcs.find(_path(strip, name))
+            if old is not None:
+                fcs.remove(old)
+        strip.keyframe_insert(f'["{name}"]', frame=start, group=f"ANGIE region {k}")
+        fcs = compat.fcurves_of(scene)
+        fc = fcs.find(_path(strip, name))
+        pts = fc.keyframe_points
+        if len(pts) < n:
+            pts.add(n - len(pts))
+        co = [0.0] * (2 * n)
+        co[0::2] = frames
+        co[1::2] = [float(values[i][j]) for i in range(n)]
+        pts.foreach_set("co", co)
+        for kp in pts:
+            kp.interpolation = "LINEAR"
+        fc.update()
+
+
 def key_motion(scene, strip, props: list) -> None:
     """Key per frame and region (x, y, sx, sy, rot) on the strip, replacing its curves."""
     remove_curves(scene, strip)
-    n, K = len(props), len(props[0])
+    K = len(props[0])
     strip[TAG_REGIONS] = K
     start = int(round(strip.frame_start))
-    frames = [float(start + i) for i in range(n)]
     for k in range(K):
-        for j, p in enumerate(PROPS):
-            name = prop_name(k, p)
-            strip[name] = float(props[0][k][j])
-            strip.keyframe_insert(f'["{name}"]', frame=start, group=f"ANGIE region {k}")
-            fc = compat.fcurves_of(scene).find(_path(strip, name))
-            pts = fc.keyframe_points
-            if len(pts) < n:
-                pts.add(n - len(pts))
-            co = [0.0] * (2 * n)
-            co[0::2] = frames
-            co[1::2] = [float(props[i][k][j]) for i in range(n)]
-            pts.foreach_set("co", co)
-            for kp in pts:
-                kp.interpolation = "LINEAR"
-            fc.update()
+        _key_region(scene, strip, k, start, [row[k] for row in props])
 
 
-def import_motion(scene, strip, regions_path: str) -> int:
-    """After a job: key its regions.json on the frames strip and keep them for Reset."""
+def import_motion(scene, strip, regions_path: str, hidden=(), frozen=()) -> int:
+    """After a job: key its regions.json on the frames strip and keep them for Reset; the
+    Regions list gets one entry per region (``hidden``, ``frozen``: their flags, carried
+    over from the strip this one replaces; the job froze ``frozen`` at the reference
+    pose, so that pose is known for them)."""
     data = read_regions(regions_path)
     props = frames_to_props(data["frames"])
     key_motion(scene, strip, props)
     strip["angie_size"] = [int(data["width"]), int(data["height"])]
-    strip[TAG_GENERATED] = [v for row in props for reg in row for v in reg]
+    strip[TAG_GENERATED] = flat_props(props)
+    regs = strip.angie.regions
+    regs.clear()
+    for k in range(len(props[0])):
+        r = regs.add()
+        r.name = f"Region {k}"
+        r.hidden = k in set(hidden)
+        r.frozen = k in set(frozen)
+        if r.frozen:
+            strip[f"{TAG_REF}{k}"] = [float(v) for v in props[0][k]]
     return len(props)
 
 
-def generated_props(strip) -> list:
-    flat = list(strip.get(TAG_GENERATED, []))
-    K = int(strip.get(TAG_REGIONS, 0))
-    if not K or not flat:
-        return []
+def flat_props(props: list) -> list:
+    return [float(v) for row in props for reg in row for v in reg]
+
+
+def unflat_props(flat, K: int) -> list:
+    flat = list(flat)
     per = K * len(PROPS)
     return [[tuple(flat[i * per + k * 5: i * per + k * 5 + 5]) for k in range(K)]
             for i in range(len(flat) // per)]
+
+
+def region_flags(scene, source) -> dict:
+    """{"hidden": [k], "frozen": [k]} of the frames strip generated from ``source``."""
+    from ..addon.properties import TAG_SOUND_ID, TAG_SOURCE
+    sid = source.get(TAG_SOUND_ID) if source is not None else None
+    for g in generated_strips(scene, role="frames"):
+        if sid and g.get(TAG_SOURCE) == sid:
+            regs = g.angie.regions
+            return {"hidden": [k for k, r in enumerate(regs) if r.hidden],
+                    "frozen": [k for k, r in enumerate(regs) if r.frozen]}
+    return {}
+
+
+def reference_pose(strip, k: int):
+    """Region k's reference pose (x, y, sx, sy, rot) when known, else None."""
+    v = strip.get(f"{TAG_REF}{k}")
+    return tuple(float(x) for x in v) if v is not None and len(v) == len(PROPS) else None
+
+
+def set_frozen(scene, strip, k: int, frozen: bool) -> None:
+    """Freeze: key region k at its reference pose on every frame; thaw: key its generated
+    values again (the edits of a frozen region are gone either way)."""
+    gen = generated_props(strip)
+    start = int(round(strip.frame_start))
+    if frozen:
+        _key_region(scene, strip, k, start, [reference_pose(strip, k)] * len(gen))
+    else:
+        _key_region(scene, strip, k, start, [row[k] for row in gen])
+    strip.angie.regions[k].frozen = frozen
+
+
+def generated_props(strip) -> list:
+    K = int(strip.get(TAG_REGIONS, 0))
+    return unflat_props(strip.get(TAG_GENERATED, []), K) if K else []
+
+
+def take_props(strip, i: int) -> list:
+    """Take i's motion (1..N), or the generated one for 0; [] when there is none."""
+    if i == 0:
+        return generated_props(strip)
+    K = int(strip.get(TAG_REGIONS, 0))
+    return unflat_props(strip.get(f"{TAG_TAKE}{i}", []), K) if K else []
 
 
 def current_props(scene, strip) -> list:
@@ -215,28 +288,38 @@ def _render_options(opts: list) -> list:
     return out
 
 
-class ANGIE_OT_render_motion(bpy.types.Operator):
+class _WorkerOperator:
+    """Generate's worker handling (progress, Esc, the modal timer, synchronous in the
+    background), borrowed: a registered operator class cannot be subclassed.  The
+    operator defines ``_start(context) -> bool`` that sets ``self._run``."""
+    _run = None
+    _timer = None
+    poll = ANGIE_OT_generate.__dict__["poll"]
+    _end, execute, invoke, modal, cancel, _status, _close_ui = (
+        ANGIE_OT_generate.__dict__[n] for n in ("_end", "execute", "invoke", "modal", "cancel", "_status",
+                                                "_close_ui"))
+
+
+def _gather_for(context, scene, strip):
+    """The job inputs of a generated strip: its own driver (sound or movie strip)."""
+    from ..addon import checks
+    return checks.gather(context, str(strip.get("angie_sound_name", "")), scene=scene,
+                         driver=str(strip.get("angie_driver", "SOUND")))
+
+
+class ANGIE_OT_render_motion(_WorkerOperator, bpy.types.Operator):
     """Render the frames again from the edited region curves (only changed frames unless
     Render All Frames is on)"""
     bl_idname = "angie.render_motion"
     bl_label = "Render Edited Motion"
     bl_options = {"REGISTER", "UNDO"}
-    _run = None
-    _timer = None
-    # Generate's worker handling (progress, Esc, the modal timer, synchronous in the
-    # background); a registered operator class cannot be subclassed, so it is borrowed
-    poll = ANGIE_OT_generate.__dict__["poll"]
-    _end, execute, invoke, modal, cancel = (ANGIE_OT_generate.__dict__[n] for n in
-                                            ("_end", "execute", "invoke", "modal", "cancel"))
-    _status, _close_ui = ANGIE_OT_generate.__dict__["_status"], ANGIE_OT_generate.__dict__["_close_ui"]
 
     def _start(self, context) -> bool:
-        from ..addon import checks
         scene, strip = _target(context)
         if strip is None:
             self.report({"ERROR"}, "Select the generated strip whose motion to render (it has region curves)")
             return False
-        inputs, reasons = checks.gather(context, str(strip.get("angie_sound_name", "")), scene=scene)
+        inputs, reasons = _gather_for(context, scene, strip)
         if reasons:
             self.report({"ERROR"}, reasons[0])
             return False
@@ -262,8 +345,221 @@ class ANGIE_OT_reset_motion(bpy.types.Operator):
             self.report({"ERROR"}, "Select a generated strip that has region curves")
             return {"CANCELLED"}
         key_motion(scene, strip, gen)
-        self.report({"INFO"}, f"Motion of '{strip.name}' reset to the generated one")
+        strip[TAG_CHOSEN] = 0
+        refrozen = [k for k, r in enumerate(strip.angie.regions) if r.frozen and reference_pose(strip, k)]
+        for k in refrozen:                  # frozen regions stay at the reference pose
+            set_frozen(scene, strip, k, True)
+        self.report({"INFO"}, f"Motion of '{strip.name}' reset to the generated one"
+                    + (f" (regions {', '.join(map(str, refrozen))} stay frozen)" if refrozen else ""))
         return {"FINISHED"}
 
 
-CLASSES = (ANGIE_OT_render_motion, ANGIE_OT_reset_motion)
+# --------------------------------------------------------------------------- motion jobs
+#: infer's worker options that `motion` takes too (the rest shape the frames)
+_FOR_MOTION = {"--seed", "--sampling", "--temperature", "--top-k", "--device", "--energy", "--freeze"}
+
+
+def _motion_options(opts: list, drop=()) -> list:
+    out, i = [], 0
+    while i < len(opts):
+        n = 2 if opts[i] in _VALUED else 1
+        if opts[i] in _FOR_MOTION and opts[i] not in drop:
+            out += opts[i:i + n]
+        i += n
+    return out
+
+
+class MotionRun(JobRun):
+    """A `python -m core motion` job for a generated strip (no frames): its reference pose
+    (energy 0, one frame) or its takes; ``apply`` puts the result on the strip."""
+
+    def __init__(self, inputs, scene, strip, extra: list, apply):
+        import tempfile
+        from .generate import write_packed
+        self.inputs = inputs
+        self.job_id = str(strip.get("angie_job", ""))
+        self.strip_name, self.scene_name = strip.name, scene.name
+        self.apply = apply
+        self.tmp = tempfile.mkdtemp(prefix="angie-motion-")
+        audio, image = write_packed(inputs, scene, self.tmp)
+        driver = ["--driving", inputs.driving] if inputs.driving else ["--audio", audio]
+        self.argv = [inputs.python, "-s", "-m", "core", "motion", "--exit-with-parent", *driver,
+                     "--image", image, "--model", inputs.model,
+                     "--out", os.path.join(self.tmp, "motion.json"), "--fps", inputs.fps, *extra,
+                     "--progress", "json"]
+        from ..addon import env
+        try:
+            self.worker = Worker(self.argv, cwd=env.ADDON_DIR, env=env.worker_environ(), name="ANGIE worker")
+        except RuntimeError:
+            self.cleanup()
+            raise
+
+    def finish(self):
+        scene = bpy.data.scenes.get(self.scene_name)
+        ed = scene.sequence_editor if scene is not None else None
+        strip = compat.get_strip(ed, self.strip_name)
+        if strip is None or not strip.get(TAG_REGIONS):
+            return False, f"The strip '{self.strip_name}' is gone; nothing was changed"
+        ev = self.worker.done_event or {}
+        paths = ev.get("motions") or [ev.get("out", "")]
+        K, n = int(strip.get(TAG_REGIONS)), len(generated_props(strip))
+        motions = []
+        try:
+            for p in paths:
+                data = read_regions(p)
+                if int(data["num_regions"]) != K:
+                    raise AngieInputError(f"'{p}' has {data['num_regions']} regions, the strip {K}")
+                motions.append(frames_to_props(data["frames"]))
+        except AngieInputError as e:
+            return False, one_line(str(e))
+        return True, self.apply(scene, strip, motions, n)
+
+
+def _apply_reference(k: int):
+    def apply(scene, strip, motions, n):
+        ref = motions[0][0]
+        for j, reg in enumerate(ref):
+            strip[f"{TAG_REF}{j}"] = [float(v) for v in reg]
+        set_frozen(scene, strip, k, True)
+        return f"Region {k} of '{strip.name}' frozen at the reference pose"
+    return apply
+
+
+def _apply_takes(scene, strip, motions, n):
+    for i, m in enumerate(motions, 1):
+        if len(m) != n:
+            return f"Take {i} has {len(m)} frames, the strip {n}; nothing kept"
+    for i in range(1, int(strip.get(TAG_TAKES, 0)) + 1):
+        strip.pop(f"{TAG_TAKE}{i}", None)
+    for i, m in enumerate(motions, 1):
+        strip[f"{TAG_TAKE}{i}"] = flat_props(m)
+    strip[TAG_TAKES] = len(motions)
+    return (f"{len(motions)} takes of '{strip.name}' ready: pick one (Motion > Takes) to preview it in "
+            "the live overlay, then Render Edited Motion")
+
+
+class ANGIE_OT_freeze_region(_WorkerOperator, bpy.types.Operator):
+    """Freeze the region at the reference pose (every frame keyed there), or thaw it back to
+    the generated motion; the first freeze of a strip asks the worker for the reference pose"""
+    bl_idname = "angie.freeze_region"
+    bl_label = "Freeze Region"
+    bl_options = {"REGISTER", "UNDO"}
+
+    index: bpy.props.IntProperty(name="Region", default=-1, min=-1, options={"SKIP_SAVE"},
+                                 description="The region (-1: the one selected in the Regions list)")
+
+    def _region(self, context):
+        scene, strip = _target(context)
+        if strip is None or not generated_props(strip):
+            return scene, strip, None, "Select a generated strip that has region curves"
+        k = self.index if self.index >= 0 else strip.angie.active_index
+        if not 0 <= k < len(strip.angie.regions):
+            return scene, strip, None, (f"Region {k} is not one of the {len(strip.angie.regions)} regions "
+                                        f"of '{strip.name}'; pick one in the Regions list")
+        return scene, strip, k, ""
+
+    def _instant(self, context):
+        """Thaw, or freeze with a known reference pose: no worker.  None: the worker is needed."""
+        scene, strip, k, why = self._region(context)
+        if why:
+            self.report({"ERROR"}, why)
+            return {"CANCELLED"}
+        reg = strip.angie.regions[k]
+        if reg.frozen:
+            set_frozen(scene, strip, k, False)
+            self.report({"INFO"}, f"Region {k} of '{strip.name}' follows the generated motion again")
+            return {"FINISHED"}
+        if reference_pose(strip, k) is not None:
+            set_frozen(scene, strip, k, True)
+            self.report({"INFO"}, f"Region {k} of '{strip.name}' frozen at the reference pose")
+            return {"FINISHED"}
+        return None
+
+    def execute(self, context):
+        done = self._instant(context)
+        return done if done is not None else _WorkerOperator.execute(self, context)
+
+    def invoke(self, context, event):
+        done = self._instant(context)
+        return done if done is not None else _WorkerOperator.invoke(self, context, event)
+
+    def _start(self, context) -> bool:
+        scene, strip, k, why = self._region(context)
+        inputs, reasons = _gather_for(context, scene, strip)
+        if why or reasons:
+            self.report({"ERROR"}, why or reasons[0])
+            return False
+        try:
+            self._run = MotionRun(inputs, scene, strip, ["--frames", "1", "--energy", "0",
+                                                         *_motion_options(inputs.options, {"--energy", "--freeze"})],
+                                  _apply_reference(k))
+        except (RuntimeError, OSError) as e:
+            self.report({"ERROR"}, one_line(str(e)))
+            return False
+        state.job.start("motion", scene.name, strip.name)
+        return True
+
+
+class ANGIE_OT_make_takes(_WorkerOperator, bpy.types.Operator):
+    """Sample alternative motions for the generated strip (no frames: seconds); pick one in
+    Takes to preview it in the live overlay, then Render Edited Motion"""
+    bl_idname = "angie.make_takes"
+    bl_label = "Make Takes"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def _start(self, context) -> bool:
+        scene, strip = _target(context)
+        if strip is None or not generated_props(strip):
+            self.report({"ERROR"}, "Select the generated strip to make takes of (it has region curves)")
+            return False
+        if strip.get("angie_driver") == "MOVIE":
+            self.report({"ERROR"}, f"'{strip.name}' is driven by a movie strip, which gives one motion; "
+                                   "takes sample the speech model: generate from a sound strip")
+            return False
+        inputs, reasons = _gather_for(context, scene, strip)
+        if reasons:
+            self.report({"ERROR"}, reasons[0])
+            return False
+        n = len(generated_props(strip))
+        frozen = [k for k, r in enumerate(strip.angie.regions) if r.frozen]
+        from ..addon import checks
+        opts = checks.worker_options(scene.angie, inputs.model, frozen)
+        try:
+            self._run = MotionRun(inputs, scene, strip, ["--frames", str(n), "--takes", str(scene.angie.takes),
+                                                         *_motion_options(opts)], _apply_takes)
+        except (RuntimeError, OSError) as e:
+            self.report({"ERROR"}, one_line(str(e)))
+            return False
+        state.job.start("motion", scene.name, strip.name)
+        return True
+
+
+class ANGIE_OT_choose_take(bpy.types.Operator):
+    """Key this take's motion on the strip (the live overlay previews it; Render Edited
+    Motion renders it); 0 is the generated motion"""
+    bl_idname = "angie.choose_take"
+    bl_label = "Choose Take"
+    bl_options = {"REGISTER", "UNDO"}
+
+    take: bpy.props.IntProperty(name="Take", default=1, min=0, max=16, options={"SKIP_SAVE"})
+
+    def execute(self, context):
+        scene, strip = _target(context)
+        props = take_props(strip, self.take) if strip is not None else []
+        if not props:
+            have = int(strip.get(TAG_TAKES, 0)) if strip is not None else 0
+            self.report({"ERROR"}, f"No take {self.take} on the selected strip (it has {have}); "
+                                   "use Make Takes first")
+            return {"CANCELLED"}
+        key_motion(scene, strip, props)
+        strip[TAG_CHOSEN] = self.take
+        for k, r in enumerate(strip.angie.regions):     # a frozen region stays frozen
+            if r.frozen and reference_pose(strip, k) is not None:
+                set_frozen(scene, strip, k, True)
+        self.report({"INFO"}, f"Take {self.take} keyed on '{strip.name}'" if self.take else
+                    f"The generated motion keyed on '{strip.name}'")
+        return {"FINISHED"}
+
+
+CLASSES = (ANGIE_OT_render_motion, ANGIE_OT_reset_motion, ANGIE_OT_freeze_region, ANGIE_OT_make_takes,
+           ANGIE_OT_choose_take)

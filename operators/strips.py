@@ -43,13 +43,18 @@ def sequence_files(folder: str, fmt: str) -> list[str]:
     return [n for _i, n in sorted(found)]
 
 
+def is_source(strip) -> bool:
+    """A strip a job can be driven by: a sound strip (speech) or a movie strip (a video)."""
+    return compat.is_sound(strip) or compat.is_movie(strip)
+
+
 def sound_id(ed, sound) -> str:
     """The sound strip's id (made on first use).  A duplicated sound strip carries its
     original's id: it gets a new one, the original keeps its own."""
     sid = sound.get(TAG_SOUND_ID)
     if sid:
         others = [s for s in compat.all_strips(ed)
-                  if s != sound and compat.is_sound(s) and s.get(TAG_SOUND_ID) == sid]
+                  if s != sound and is_source(s) and s.get(TAG_SOUND_ID) == sid]
         owns = any(g.get(TAG_SOURCE) == sid and g.get("angie_sound_name") == sound.name
                    for g in compat.all_strips(ed) if g.get(TAG_JOB) is not None)
         if not others or owns:
@@ -60,12 +65,13 @@ def sound_id(ed, sound) -> str:
 
 
 def find_sound(ed, name: str, sid: str = ""):
+    """The job's source strip (sound or movie) by name, else by its id (renamed)."""
     s = compat.get_strip(ed, name)
-    if compat.is_sound(s):
+    if is_source(s):
         return s
     if sid:
         for s in compat.all_strips(ed):
-            if compat.is_sound(s) and s.get(TAG_SOUND_ID) == sid:
+            if is_source(s) and s.get(TAG_SOUND_ID) == sid:
                 return s
     return None
 

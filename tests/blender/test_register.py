@@ -10,7 +10,9 @@ CLASS_NAMES = ("ANGIE_OT_generate", "ANGIE_OT_remove_generated", "ANGIE_OT_toggl
                "ANGIE_OT_open_output_folder", "ANGIE_OT_install_dependencies",
                "ANGIE_OT_check_dependencies", "SEQUENCER_PT_angie", "SEQUENCER_PT_angie_model",
                "SEQUENCER_PT_angie_output", "SEQUENCER_PT_angie_overlay", "ANGIE_PG_settings",
-               "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion")
+               "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion",
+               "ANGIE_OT_freeze_region", "ANGIE_OT_make_takes", "ANGIE_OT_choose_take",
+               "SEQUENCER_PT_angie_regions", "ANGIE_UL_regions", "ANGIE_PG_region", "ANGIE_PG_strip")
 
 
 def _registered_classes():
@@ -58,6 +60,8 @@ def test_register_unregister_register_is_clean(capfd):
     try:
         assert _registered_classes() == []
         assert not hasattr(bpy.types.Scene, "angie")
+        strip_cls = getattr(bpy.types, "Strip", None) or bpy.types.Sequence
+        assert not hasattr(strip_cls, "angie")          # the per-strip Regions list
         assert not _op_registered("angie.generate")
         assert _our_handlers() == []
         assert overlay._handle is None and cli._handle is None
