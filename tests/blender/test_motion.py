@@ -233,6 +233,28 @@ def test_takes_are_switched_with_the_overlay_alone_and_undo_restores(job):
     assert _strip(job)["angie_take"] == 0
 
 
+def test_regions_and_motion_panels_draw_the_list_and_the_takes(job):
+    from test_ui_draw import _draw_all
+    _strip(job).angie.active_index = REGION
+    log = []
+    _draw_all(log)
+    lists = [a for name, a, kw, e in log if name == "template_list"]
+    assert len(lists) == 1 and lists[0][0] == "ANGIE_UL_regions" and lists[0][3] == "regions"
+    assert [a[1] for name, a, kw, e in log if name == "prop" and a[1].startswith('["angie_r')] == \
+        [f'["angie_r{REGION}_{p}"]' for p in ("x", "y", "sx", "sy", "rot")]
+    takes = [kw.get("text") for name, a, kw, e in log if name == "operator" and a[0] == "angie.choose_take"]
+    assert takes == ["Generated", "Take 1", "Take 2"]
+    # a list row: the hide toggle and the freeze button
+    ul = addon_module("addon.panel").ANGIE_UL_regions
+    from test_ui_draw import Probe
+    row_log = []
+    strip = _strip(job)
+    ul.draw_item(None, bpy.context, Probe(row_log), strip.angie, strip.angie.regions[1], 0, strip.angie,
+                 "active_index", 1)
+    assert [a[1] for name, a, kw, e in row_log if name == "prop"] == ["hidden"]
+    assert [a[0] for name, a, kw, e in row_log if name == "operator"] == ["angie.freeze_region"]
+
+
 def _copy_paste(scene, strip, frame):
     """Blender's own Copy and Paste (Ctrl C, Ctrl V) in a sequencer area, as a user does
     (sequencer.duplicate crashes the bpy module)."""

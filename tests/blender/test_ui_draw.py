@@ -34,7 +34,10 @@ class Probe:
     def _check(self, name, args, kw):
         if name == "prop":
             data, prop = args[0], args[1]
-            assert prop in data.bl_rna.properties, f"{type(data).__name__} has no '{prop}'"
+            if prop.startswith('["') and prop.endswith('"]'):        # a custom property
+                assert prop[2:-2] in data.keys(), f"{type(data).__name__} has no custom '{prop}'"
+            else:
+                assert prop in data.bl_rna.properties, f"{type(data).__name__} has no '{prop}'"
         elif name == "prop_search":
             data, prop, sdata, sprop = args[:4]
             assert prop in data.bl_rna.properties and sprop in sdata.bl_rna.properties
