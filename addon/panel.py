@@ -54,7 +54,6 @@ class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         scene, settings = _settings(context)
-        ed = scene.sequence_editor
 
         _draw_driver(layout, scene, settings)
 

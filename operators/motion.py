@@ -485,9 +485,12 @@ class ANGIE_OT_freeze_region(_WorkerOperator, bpy.types.Operator):
 
     def _start(self, context) -> bool:
         scene, strip, k, why = self._region(context)
+        if why:
+            self.report({"ERROR"}, why)
+            return False
         inputs, reasons = _gather_for(context, scene, strip)
-        if why or reasons:
-            self.report({"ERROR"}, why or reasons[0])
+        if reasons:
+            self.report({"ERROR"}, reasons[0])
             return False
         try:
             self._run = MotionRun(inputs, scene, strip, ["--frames", "1", "--energy", "0",
