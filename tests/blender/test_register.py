@@ -13,7 +13,9 @@ CLASS_NAMES = ("ANGIE_OT_generate", "ANGIE_OT_remove_generated", "ANGIE_OT_toggl
                "ANGIE_OT_render_motion", "ANGIE_OT_reset_motion", "SEQUENCER_PT_angie_motion",
                "ANGIE_PG_train", "ANGIE_OT_train_speaker", "ANGIE_OT_pause_training",
                "ANGIE_OT_discard_training", "ANGIE_OT_use_model", "ANGIE_MT_models",
-               "SEQUENCER_PT_angie_train")
+               "SEQUENCER_PT_angie_train",
+               "ANGIE_OT_freeze_region", "ANGIE_OT_make_takes", "ANGIE_OT_choose_take",
+               "SEQUENCER_PT_angie_regions", "ANGIE_UL_regions", "ANGIE_PG_region", "ANGIE_PG_strip")
 
 
 def _registered_classes():
@@ -61,6 +63,8 @@ def test_register_unregister_register_is_clean(capfd):
     try:
         assert _registered_classes() == []
         assert not hasattr(bpy.types.Scene, "angie")
+        strip_cls = getattr(bpy.types, "Strip", None) or bpy.types.Sequence
+        assert not hasattr(strip_cls, "angie")          # the per-strip Regions list
         assert not _op_registered("angie.generate")
         assert _our_handlers() == []
         assert overlay._handle is None and cli._handle is None
