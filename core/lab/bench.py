@@ -857,7 +857,7 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
     `precision` (train.train_autocast), as the training loop runs it."""
     import torch
     from ..models.angie import Angie
-    from . import train as T
+    from ..training import train as T
     torch.manual_seed(0)
     model = Angie(cfg).to(device)
     B = TRAIN_BENCH_BATCH[stage]
