@@ -18,7 +18,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..config import ModelConfig, load_config
-from ..errors import AngieInputError
+from ..errors import AngieCancelled, AngieInputError
 
 STAGE_ORDER = ("motion", "vq", "gpt", "fgd")
 STAGE_ID = {s: i for i, s in enumerate(STAGE_ORDER)}
@@ -36,6 +36,15 @@ CKPT_FORMAT = "angie-train-ckpt"
 
 def _log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+class Paused(AngieCancelled):
+    """A stage stopped on request (StageRun's `cancel`) after writing its checkpoint at
+    `step`; running the same command again resumes there."""
+
+    def __init__(self, stage: str, step: int, steps: int):
+        super().__init__(f"paused at train {stage} step {step} of {steps}")
+        self.stage, self.step, self.steps = stage, int(step), int(steps)
 
 
 def _fmt_time(s: float) -> str:
@@ -548,23 +557,34 @@ class StageRun:
 
     stage = ""
     #: option keys a checkpoint must share with the run that resumes it
-    RESUME_KEYS = ("stage", "seed", "batch", "world_size", "config", "vgg19", "data")
+    RESUME_KEYS = ("stage", "seed", "batch", "world_size", "config", "vgg19", "data", "init_model")
 
     def __init__(self, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
                  lr: float | None, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
-                 init_from: str | None = None, log_every: float = 10.0, precision: str = "auto"):
+                 stages_from: str | None = None, log_every: float = 10.0, precision: str = "auto",
+                 init_model: str | None = None, on_step=None, cancel=None):
+        """`stages_from`: a model file holding the earlier stages (--from); `init_model`: a
+        model whose weights of this stage the training starts from (--init-from, fine-
+        tuning); `on_step(done, steps, loss, seconds, done_here)` is called after every step
+        (seconds and done_here: since this process started the stage);
+        `cancel` (a threading.Event): when set, the run writes its checkpoint at the next
+        step boundary and raises Paused."""
         self.precision = precision
         self.cfg, self.data, self.run = cfg, data, run
         self.steps, self.batch, self.seed = int(steps), int(batch), int(seed)
         self.lr = float(lr if lr is not None else self.default_lr(cfg))
         self.dist, self.ckpt_every, self.vgg19 = dist, int(ckpt_every), vgg19
-        self.init_from = init_from
+        self.stages_from = stages_from
+        self.init_model = init_model
+        self.on_step, self.cancel = on_step, cancel
         self.log_every = log_every
         self.stage_dir = os.path.join(run, self.stage)
         self.ckpt_path = os.path.join(self.stage_dir, "ckpt.safetensors")
         self.final_path = os.path.join(run, f"{self.stage}.safetensors")
         self.opts = {"stage": self.stage, "seed": self.seed, "batch": self.batch, "world_size": dist.world,
-                     "config": cfg.to_json(), "vgg19": bool(vgg19), "data": None}
+                     "config": cfg.to_json(), "vgg19": bool(vgg19), "data": None,
+                     "init_model": file_digest(init_model) if init_model else None,
+                     "init_name": os.path.basename(init_model) if init_model else None}
 
     # --- what a stage says ------------------------------------------------------------
     @staticmethod
@@ -606,14 +626,20 @@ class StageRun:
                 raise AngieInputError(f"'{path}' was trained with another config than "
                                       f"'{self.cfg.name}'; train every stage with the same --config")
             model.load_state_dict(m.stage_state([need]), strict=False)
+        if self.init_model:
+            # fine-tuning: this stage starts from the init model's weights (and buffers; the
+            # normalisation buffers are measured on this run's data again in setup)
+            check_init_model(self.init_model, self.cfg, [self.stage])
+            m = load_model(self.init_model, stages_required=[self.stage])
+            model.load_state_dict(m.stage_state([self.stage]), strict=False)
         return model.to(self.dist.device)
 
     def _stage_file(self, need: str) -> str:
-        if self.init_from:
+        if self.stages_from:
             from ..checkpoint import read_header, stages_of
-            meta, _ = read_header(self.init_from)
+            meta, _ = read_header(self.stages_from)
             if need in stages_of(meta):
-                return self.init_from
+                return self.stages_from
         path = os.path.join(self.run, f"{need}.safetensors")
         if not os.path.exists(path):
             raise AngieInputError(f"stage '{self.stage}' needs the trained '{need}' stage: "
@@ -657,6 +683,7 @@ class StageRun:
             return 0
         meta, tensors = load_train_ckpt(self.ckpt_path)
         old = json.loads(meta.get("options", "{}"))
+        refuse_other_init(self.ckpt_path, self.stage_dir, old, self.opts)
         if old.get("inputs") != self.opts.get("inputs"):
             if self.dist.main:
                 _log(f"train {self.stage}: {self.ckpt_path} was trained from other earlier-stage "
@@ -700,9 +727,18 @@ class StageRun:
                        extra={"trained_steps": str(self.steps), "seed": str(self.seed),
                               "batch": str(self.batch), "world_size": str(self.dist.world),
                               "final_loss": f"{self.last_loss:.6g}",
-                              "inputs": json.dumps(self.opts.get("inputs", {}), sort_keys=True)})
+                              "inputs": json.dumps(self.opts.get("inputs", {}), sort_keys=True),
+                              "init_model": self.opts["init_model"] or ""})
             _log(f"train {self.stage}: wrote {self.final_path}")
         self.dist.barrier()
+
+    def _pause(self, step: int, start: int) -> None:
+        """Stop at the boundary before `step`: the state is that of `step` finished steps
+        (BatchNorm and VQ buffers included: nothing of step + 1 has run), which the
+        checkpoint keeps (unless it already holds exactly that)."""
+        if step > start and step % self.ckpt_every != 0:
+            self._save_ckpt(step)
+        raise Paused(self.stage, step, self.steps)
 
     def _log_start(self, start: int) -> None:
         n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
@@ -738,6 +774,8 @@ class StageRun:
         last_log = t0
         history, parts_history = [], []
         for step in range(start, self.steps):
+            if self.cancel is not None and self.cancel.is_set():
+                self._pause(step, start)
             s = step_seed(self.seed, self.stage, step, self.dist.rank)
             torch.manual_seed(s)
             rng = np.random.default_rng(s)
@@ -767,6 +805,8 @@ class StageRun:
                                    or done == start + 1):
                 last_log = now
                 self._log_step(done, start, t0, lv, parts)
+            if self.on_step is not None:
+                self.on_step(done, self.steps, lv, now - t0, done - start)
         return {"steps": self.steps, "resumed_at": start, "history": history,
                 "parts": parts_history, "seconds": time.monotonic() - t0}
 
@@ -1055,8 +1095,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vgg19", default=None, help="VGG19 weights (safetensors, torchvision layout) "
                    "for MRAA's perceptual loss; default: the download-free fallback")
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint interval in steps (default 500)")
-    p.add_argument("--from", dest="init_from", default=None,
+    p.add_argument("--from", dest="stages_from", default=None,
                    help="model file holding the earlier stages (default RUN/<stage>.safetensors)")
+    p.add_argument("--init-from", dest="init_model", default=None, metavar="MODEL",
+                   help="fine-tune: every stage trained starts from MODEL's weights of that stage "
+                        "(a model file of the same config, e.g. RUN/model.safetensors of another run)")
     p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
     for s in STAGE_ORDER:
         p.add_argument(f"--steps-{s}", type=int, default=None)
@@ -1093,13 +1136,15 @@ def _stage_opts(a, stage: str, cfg: ModelConfig):
     return steps, batch, lr
 
 
-def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist) -> dict:
+def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist, **hooks) -> dict:
+    """One stage as the command line `a` asks; `hooks`: StageRun's on_step and cancel."""
     steps, batch, lr = _stage_opts(a, stage, cfg)
     if a.ckpt_every < 1 or a.vq_reset_every < 1:
         raise AngieInputError("--ckpt-every and --vq-reset-every must be at least 1")
     r = stage_run(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
-                  vgg19=a.vgg19, init_from=a.init_from, log_every=a.log_every,
-                  precision=a.precision, **RUNS[stage].options_from_args(a))
+                  vgg19=a.vgg19, stages_from=a.stages_from, log_every=a.log_every,
+                  precision=a.precision, init_model=a.init_model if stage != "fgd" else None,
+                  **hooks, **RUNS[stage].options_from_args(a))
     return r.execute()
 
 
@@ -1110,6 +1155,10 @@ def main(argv: list[str]) -> int:
         if a.threads < 1:
             raise AngieInputError("--threads must be at least 1")
         torch.set_num_threads(a.threads)
+    if a.init_model:
+        check_init_model(a.init_model, cfg, [s for s in (STAGE_ORDER if a.all else (a.stage,))
+                                             if s != "fgd"])
+        check_run_init(a.out, a.init_model)
     dist = Dist(a.device)
     try:
         if dist.main:
@@ -1127,7 +1176,7 @@ def main(argv: list[str]) -> int:
             t0 = time.monotonic()
             steps, _, _ = _stage_opts(a, st, cfg)
             final = os.path.join(a.out, f"{st}.safetensors")
-            if _stage_done(final, steps, st, a.out):
+            if _stage_done(final, steps, st, a.out, init_digest(a.init_model) if st != "fgd" else None):
                 if dist.main:
                     _log(f"train {st}: {final} is already trained ({steps} steps); skipped")
                 continue
@@ -1140,7 +1189,8 @@ def main(argv: list[str]) -> int:
             got = assemble(a.out, out, include_fgd="fgd" in stages,
                            extra={"trained_by": "python -m core train --all",
                                   "steps": json.dumps({s: _stage_opts(a, s, cfg)[0] for s in stages}),
-                                  "seed": str(a.seed)})
+                                  "seed": str(a.seed),
+                                  "init_from": os.path.basename(a.init_model) if a.init_model else ""})
             size = os.path.getsize(out) / 1e6
             _log(f"train: wrote {out} ({size:.1f} MB, stages {', '.join(got)})")
         dist.barrier()
@@ -1157,15 +1207,18 @@ def file_digest(path: str) -> str:
     return h.hexdigest()[:32]
 
 
-def _stage_done(final: str, steps: int, stage: str, run: str) -> bool:
-    """RUN/<stage>.safetensors exists, was trained for `steps` steps, and from the stage
-    files that are in RUN now (a retrained earlier stage makes it stale)."""
+def _stage_done(final: str, steps: int, stage: str, run: str, init: str | None = None) -> bool:
+    """RUN/<stage>.safetensors exists, was trained for `steps` steps, from the init model
+    of digest `init` (None: from scratch) and from the stage files that are in RUN now (a
+    retrained earlier stage makes it stale)."""
     if not os.path.exists(final):
         return False
     try:
         from ..checkpoint import read_header
         meta, _ = read_header(final)
         if int(meta.get("trained_steps", "-1")) != steps:
+            return False
+        if meta.get("init_model", "") != (init or ""):
             return False
         inputs = json.loads(meta.get("inputs", "{}"))
         for need in NEEDS[stage]:
@@ -1179,3 +1232,72 @@ def _stage_done(final: str, steps: int, stage: str, run: str) -> bool:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main(sys.argv[1:]))
+
+
+# ============================================================================ fine-tuning
+
+def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """The fields where two config dicts (ModelConfig.to_dict) differ, in field order:
+    ["region.num_regions 10 vs 4", ...]."""
+    out = []
+    for k in list(a) + [k for k in b if k not in a]:
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            show = (lambda v: json.dumps(list(v) if isinstance(v, tuple) else v))
+            out.append(f"{prefix}{k} {show(va)} vs {show(vb)}")
+    return out
+
+
+def check_init_model(path: str, cfg: ModelConfig, stages) -> None:
+    """--init-from MODEL: a readable model file of exactly the run's config that holds
+    `stages`; otherwise the one-line refusal naming the first differing fields."""
+    from ..checkpoint import peek
+    mcfg, have = peek(path)
+    if mcfg.to_json() != cfg.to_json():
+        diff = config_diff(mcfg.to_dict(), cfg.to_dict())
+        more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+        raise AngieInputError(f"--init-from '{path}' has another config than the run's "
+                              f"'{cfg.name}' (model vs run: {', '.join(diff[:3])}{more}); fine-tune "
+                              f"with the model's own config (--config '{mcfg.name}' or its JSON, "
+                              "`python -m core info MODEL` shows it) or choose a model of this config")
+    missing = [s for s in stages if s not in have]
+    if missing:
+        raise AngieInputError(f"--init-from '{path}' lacks the trained stage(s) {', '.join(missing)} "
+                              f"(it has: {', '.join(have) or 'none'}); choose a complete model")
+
+
+def init_digest(path: str | None) -> str | None:
+    return file_digest(path) if path else None
+
+
+def refuse_other_init(ckpt_path: str, stage_dir: str, old: dict, new: dict) -> None:
+    """A stage checkpoint started from another init model (or from scratch, or the other
+    way round) than this run: resuming would mix two runs."""
+    if old.get("init_model") == new.get("init_model"):
+        return
+
+    def what(o):
+        return (f"fine-tuned from '{o.get('init_name')}' ({o['init_model'][:12]})"
+                if o.get("init_model") else "trained from scratch")
+    raise AngieInputError(f"'{ckpt_path}' was {what(old)}, this run is {what(new)}; resume with "
+                          f"the same --init-from, or delete '{stage_dir}' (or choose another run "
+                          "folder) to start over")
+
+
+def check_run_init(run: str, init_model: str | None) -> None:
+    """Before any work: every stage checkpoint in RUN must come from the same init model
+    as this run (refuse_other_init)."""
+    new = {"init_model": init_digest(init_model),
+           "init_name": os.path.basename(init_model) if init_model else None}
+    for st in STAGE_ORDER:
+        ck = os.path.join(run, st, "ckpt.safetensors")
+        if not os.path.exists(ck):
+            continue
+        try:
+            from ..checkpoint import read_header
+            old = json.loads(read_header(ck)[0].get("options", "{}"))     # the header only
+        except (AngieInputError, ValueError):
+            continue                    # the stage itself says what is wrong with it
+        refuse_other_init(ck, os.path.join(run, st), old, new)
