@@ -278,6 +278,50 @@ def peek(path) -> tuple[ModelConfig, list]:
     return check_metadata(os.fspath(path), read_header(path)[0])
 
 
+def model_info(path) -> dict:
+    """What the add-on lists about a model file, from its header alone (standard library
+    only; raises the one-line AngieInputError of peek):
+    {"path", "name", "preset", "footage_seconds", "footage_files", "trained_at",
+    "init_from", "trained_by", "stages", "num_regions", "image_size", "steps"}.
+    Files not written by `train-speaker` (the sample model, `train --all`) give the file
+    name as name, the config's name as preset and None for what they do not record."""
+    path = os.fspath(path)
+    meta, _ = read_header(path)
+    cfg, stages = check_metadata(path, meta)
+
+    def number(key, kind):
+        try:
+            return kind(meta[key])
+        except (KeyError, ValueError, OverflowError):
+            return None
+    try:
+        steps = json.loads(meta.get("steps", "null"))
+    except ValueError:
+        steps = None
+    return {"path": path,
+            "name": meta.get("name") or os.path.splitext(os.path.basename(path))[0],
+            "preset": meta.get("preset") or cfg.name,
+            "footage_seconds": number("footage_seconds", float),
+            "footage_files": number("footage_files", int),
+            "trained_at": meta.get("trained_at") or None,
+            "init_from": meta.get("init_from", ""),
+            "trained_by": meta.get("trained_by", ""),
+            "stages": stages, "num_regions": cfg.num_regions, "image_size": cfg.image_size,
+            "steps": steps if isinstance(steps, dict) else None}
+
+
+def main(argv: list[str]) -> int:
+    """`python -m core info MODEL...`: model_info and the config of each file, as JSON."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: python -m core info MODEL.safetensors [...]: what a model file holds (JSON)")
+        return 0 if argv else 2
+    for path in argv:
+        info = model_info(path)
+        info["config"] = peek(path)[0].to_dict()
+        print(json.dumps(info, indent=1))
+    return 0
+
+
 def check_expected(path: str, entries: dict, expected: dict) -> None:
     """Names and shapes of the file's tensors against `expected` {name: shape}."""
     problems = []

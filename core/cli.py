@@ -1,4 +1,4 @@
-"""Command line: `python -m core {infer,synth,prepare,train,eval,bench,info,env,init-model,verify,stamp}`.
+"""Command line: `python -m core {infer,synth,prepare,train,train-speaker,eval,bench,info,env,init-model,verify,stamp}`.
 
 Each subcommand lives in its module as `main(argv) -> int`; this file only dispatches
 and turns errors into one line (exit 2 for bad input, 1 for an internal error, 130
@@ -20,6 +20,7 @@ COMMANDS = {
     "synth": ("core.lab.synth", "render the synthetic speaker benchmark"),
     "prepare": ("core.training.data", "prepare a dataset of talking-speaker videos"),
     "train": ("core.training.train", "train a stage (motion, vq, gpt) or --all"),
+    "train-speaker": ("core.training.speaker", "a speaker's model from footage in one resumable call"),
     "eval": ("core.lab.evaluate", "FGD, BC and Diversity of a model on a dataset"),
     "bench": ("core.lab.bench", "speed and memory benchmark"),
     "info": ("core.checkpoint", "show what a model file holds"),
@@ -32,7 +33,7 @@ COMMANDS = {
 
 def usage() -> str:
     lines = ["usage: python -m core COMMAND [options]", "", "commands:"]
-    lines += [f"  {name:<11} {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {name:<13} {help_}" for name, (_, help_) in COMMANDS.items()]
     lines += ["", "python -m core COMMAND --help for the options of one command"]
     return "\n".join(lines)
 
@@ -51,12 +52,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"angie: unknown command '{name}'\n\n{usage()}", file=sys.stderr)
         return 2
     as_json = _json_mode(rest)
-    if name in ("infer", "bench", "motion", "render"):
+    if name in ("infer", "bench", "motion", "render", "train-speaker"):
         # before torch (and its OpenMP) is loaded: idle OpenMP threads sleep instead of
         # spinning, so a machine busy with other work (Blender, another job) does not make
         # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    if name in ("infer", "motion", "render") and "--exit-with-parent" in rest:
+    if name in ("infer", "motion", "render", "train-speaker") and "--exit-with-parent" in rest:
         from .lifeline import arm_early
         arm_early()                 # before torch loads: a parent gone meanwhile is noticed
     try:

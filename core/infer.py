@@ -274,19 +274,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 def progress_printer(kind: str, as_json: bool, line=None):
     """progress(stage, done, total, elapsed) of a job: JSON events on stdout (--progress
-    json) or lines on stderr for a person; a closed pipe is a cancel through `line`."""
+    json) or lines on stderr for a person; a closed pipe is a cancel through `line`.
+
+    progress(stage, done, total, elapsed, loss=..., eta_s=...) (any keyword fields) is a
+    step of a named stage (training): `{"event": "progress", "stage": stage, "done",
+    "total", "eta_s", **fields}`.  progress.event(name, text, **fields) prints any other
+    event: `{"event": name, **fields}` as JSON, else `text` on stderr."""
     last = [0.0]
 
-    def progress(stage, done, total, elapsed=None):
-        try:
-            _progress(stage, done, total, elapsed)
-        except (OSError, ValueError):          # a closed pipe: nobody reads the progress
-            if line is None:
-                raise
-            line.closed_pipe()
-            raise AngieCancelled() from None
+    def guarded(fn):
+        def call(*args, **kw):
+            try:
+                fn(*args, **kw)
+            except (OSError, ValueError):          # a closed pipe: nobody reads the progress
+                if line is None:
+                    raise
+                line.closed_pipe()
+                raise AngieCancelled() from None
+        return call
 
-    def _progress(stage, done, total, elapsed=None):
+    def _progress(stage, done, total, elapsed=None, **fields):
         now = time.monotonic()
         if stage == "resume":
             if as_json:
@@ -294,6 +301,21 @@ def progress_printer(kind: str, as_json: bool, line=None):
                       flush=True)
             else:
                 print(f"{kind}: resume: {done} of {total} frames kept", file=sys.stderr, flush=True)
+            return
+        if fields:
+            eta = fields.pop("eta_s", None)
+            if eta is None and elapsed and done:
+                eta = elapsed / done * (total - done)
+            if as_json:
+                print(json.dumps({"event": "progress", "stage": stage, "done": done, "total": total,
+                                  "eta_s": None if eta is None else round(eta, 1), **fields}),
+                      flush=True)
+            elif now - last[0] > 1.0 or done == total:
+                last[0] = now
+                more = "".join(f" {k} {v:.5g}" if isinstance(v, float) else f" {k} {v}"
+                               for k, v in fields.items())
+                print(f"{kind}: {stage} step {done}/{total}{more}, ETA "
+                      f"{'?' if eta is None else f'{eta:.0f} s'}", file=sys.stderr, flush=True)
             return
         if as_json:
             if stage == "frames":
@@ -311,6 +333,15 @@ def progress_printer(kind: str, as_json: bool, line=None):
                       f"ETA {eta:.0f} s", file=sys.stderr, flush=True)
             else:
                 print(f"{kind}: {stage}", file=sys.stderr, flush=True)
+
+    def _event(event, text, /, **fields):
+        if as_json:
+            print(json.dumps({"event": event, **fields}), flush=True)
+        if text is not None and (not as_json or event == "skipped"):
+            print(text, file=sys.stderr, flush=True)
+
+    progress = guarded(_progress)
+    progress.event = guarded(_event)
     return progress
 
 

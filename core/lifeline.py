@@ -55,9 +55,14 @@ def set_parent_death_signal(sig: int = signal.SIGTERM) -> bool:
 
 
 class Lifeline:
-    def __init__(self, cancel: threading.Event, watch_parent: bool = False, as_json: bool = False):
+    def __init__(self, cancel: threading.Event, watch_parent: bool = False, as_json: bool = False,
+                 grace_s: float = GRACE_S, message: str = CANCELLED):
+        """`grace_s`: how long a cancel waits for the main thread before the forced exit
+        (training waits for the step under way: it writes a checkpoint); `message`: the
+        line of a forced exit."""
         self.cancel = cancel
         self.as_json = as_json
+        self.grace_s, self.message = float(grace_s), message
         self.job = None                 # the OutputDir once the job has entered it
         if watch_parent:
             arm_early()
@@ -106,11 +111,11 @@ class Lifeline:
                 self.cancel.set()
         if self.reason == "parent":
             self._silence()             # the pipes lead nowhere now
-        if self.finished.wait(GRACE_S):
+        if self.finished.wait(self.grace_s):
             return
         complete = self.job.abandon() if self.job is not None else False
         if not complete:
-            say(CANCELLED, "cancelled", self.as_json)
+            say(self.message, "cancelled", self.as_json)
         os._exit(0 if complete else 130)
 
 

@@ -143,3 +143,41 @@ def prepared_synth(tmp_path_factory):
         prepare(src, data, mini_cfg(), progress=False)
         _CACHE["synth"] = (src, data, cfg_path)
     return _CACHE["synth"]
+
+
+def write_video(path, frames, fps=25, audio=None, sr=16000) -> str:
+    """uint8 frames (T, H, W, 3) (H, W even) as an mp4 (MPEG-4 part 2) with, when `audio`
+    (float mono at `sr`) is given, an AAC sound track, encoded with PyAV."""
+    import av
+    frames = np.asarray(frames)
+    c = av.open(str(path), "w")
+    vs = c.add_stream("mpeg4", rate=int(fps))
+    vs.width, vs.height, vs.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+    vs.bit_rate = 2_000_000
+    ast = c.add_stream("aac", rate=sr, layout="mono") if audio is not None else None
+    for img in frames:
+        for p in vs.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
+            c.mux(p)
+    for p in vs.encode():
+        c.mux(p)
+    if ast is not None:
+        audio = np.asarray(audio, np.float32)
+        for k in range(0, len(audio), 1024):
+            af = av.AudioFrame.from_ndarray(audio[k:k + 1024][None], format="fltp", layout="mono")
+            af.sample_rate = sr
+            af.pts = k
+            for p in ast.encode(af):
+                c.mux(p)
+        for p in ast.encode():
+            c.mux(p)
+    c.close()
+    return str(path)
+
+
+def write_speaker_mp4(path, seconds=4.0, seed=0, style=0, size=32, sound=True) -> str:
+    """The synthetic speaker (core.lab.synth) as footage: an mp4 of its frames with its
+    speech as the sound track (or none with sound=False)."""
+    from core.lab import synth
+    audio, frames, _ = synth.render_clip(synth.speaker_style(style), seed=seed, seconds=seconds,
+                                         fps=25, size=size)
+    return write_video(path, frames, 25, audio if sound else None, 16000)

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..config import ModelConfig, load_config
 from ..framerate import NATIVE_FPS
-from ..errors import AngieInputError
+from ..errors import AngieCancelled, AngieInputError
 
 INDEX_FORMAT = "angie-dataset"
 INDEX_VERSION = 1
@@ -295,8 +295,9 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float) -> str:
 
 # ----------------------------------------------------------------------------- decoding
 
-def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float) -> dict:
-    """Decode, resample to fps_out and frame one video into `sink`; -> info dict."""
+def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, check=None) -> dict:
+    """Decode, resample to fps_out and frame one video into `sink`; -> info dict.
+    `check()` is called per frame (it raises to stop, e.g. AngieCancelled)."""
     import av
     try:
         container = av.open(path, mode="r")
@@ -322,6 +323,8 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float) 
         last_dt = 1.0 / rate if rate > 0 else 1.0 / 25
         try:
             for frame in container.decode(vs):
+                if check is not None:
+                    check()
                 t = frame.time
                 if t is None:
                     t = n_src / rate if rate > 0 else n_src / 25.0
@@ -343,7 +346,7 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float) 
                 n_src += 1
                 if sink.full():
                     break
-        except Skip:
+        except (Skip, AngieCancelled):
             raise
         except Exception as e:  # noqa: BLE001
             if prev is None:
@@ -415,7 +418,7 @@ def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
 
 
 def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: float,
-                min_frames: int) -> dict:
+                min_frames: int, check=None) -> dict:
     """Prepare one source into out_videos/<id>; -> its meta dict.  Raises Skip."""
     import soundfile as sf
 
@@ -447,7 +450,7 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         sink = _FrameSink(tmp, cfg.image_size)
         try:
             if s.kind == "video":
-                info = _decode_video(s.path, cfg.image_size, crop, sink, NATIVE_FPS)
+                info = _decode_video(s.path, cfg.image_size, crop, sink, NATIVE_FPS, check)
                 try:
                     wave = A.load_audio(s.path, cfg.audio.sample_rate)
                 except AngieInputError as e:
@@ -501,11 +504,17 @@ def _atomic_json(path: str, obj) -> None:
     os.replace(tmp, path)
 
 
-def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
-            frames_fps: float = 25.0, progress=True, test_fraction: float = TEST_FRACTION) -> dict:
-    """Prepare every source under `src` into `out`; -> the index dict."""
+def prepare(src: str | None, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
+            frames_fps: float = 25.0, progress=True, test_fraction: float = TEST_FRACTION,
+            sources: list[Source] | None = None, check=None, on_source=None) -> dict:
+    """Prepare every source under `src` (or the given `sources`) into `out`; -> the index
+    dict.  `check()` is called between sources and per decoded frame (it raises to stop);
+    `on_source(i, n, rel, meta or None, reason or None)` after each source."""
     log = _log if progress else (lambda m: None)
-    sources, skipped = find_sources(src)
+    if sources is None:
+        sources, skipped = find_sources(src)
+    else:
+        skipped = []
     if not sources and not skipped:
         raise AngieInputError(f"--src '{src}' holds no videos ({', '.join(VIDEO_EXTS)}) and no "
                               "frame folders (a folder with frames/ and an audio file)")
@@ -516,13 +525,19 @@ def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
     t_start = time.monotonic()
     for i, s in enumerate(sources):
         t0 = time.monotonic()
-        rel = os.path.relpath(s.path, os.path.abspath(src))
+        rel = os.path.relpath(s.path, os.path.abspath(src)) if src else s.path
+        if check is not None:
+            check()
         try:
-            meta = prepare_one(s, out_videos, cfg, crop, frames_fps, T)
+            meta = prepare_one(s, out_videos, cfg, crop, frames_fps, T, check)
         except Skip as e:
             skipped.append({"source": rel, "reason": str(e)})
             log(f"[{i + 1}/{len(sources)}] {rel}: skipped: {e}")
+            if on_source is not None:
+                on_source(i, len(sources), rel, None, str(e))
             continue
+        if on_source is not None:
+            on_source(i, len(sources), rel, meta, None)
         videos.append({"id": meta["id"], "speaker": meta["speaker"], "n_frames": meta["n_frames"],
                        "source": rel})
         dt = time.monotonic() - t0
@@ -545,7 +560,7 @@ def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
              "image_size": cfg.image_size, "clip_frames": T, "clip_stride": cfg.clip_stride,
              "audio": dict(cfg.audio.__dict__), "onset_dim": cfg.audio.onset_dim,
              "config": cfg.name, "seed": int(seed), "test_fraction": float(test_fraction),
-             "crop": list(crop) if crop else None, "src": os.path.abspath(src),
+             "crop": list(crop) if crop else None, "src": os.path.abspath(src) if src else None,
              "videos": videos, "skipped": skipped}
     _atomic_json(os.path.join(out, "index.json"), index)
     n_tr = sum(v["split"] == "train" for v in videos)
@@ -562,7 +577,7 @@ def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
     if reasons:
         log("  skipped by reason: " + ", ".join(f"{k}: {v}" for k, v in sorted(reasons.items())))
     if not videos:
-        raise AngieInputError(f"no usable video in '{src}' ({len(skipped)} skipped: "
+        raise AngieInputError(f"no usable video in '{src or ', '.join(s.path for s in sources)}' ({len(skipped)} skipped: "
                               + "; ".join(f"{k} x{v}" for k, v in sorted(reasons.items()))
                               + f"); each needs an audio track and at least {T} frames "
                               f"({T / NATIVE_FPS:.1f} s)")

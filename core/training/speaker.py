@@ -1,0 +1,416 @@
+"""`python -m core train-speaker`: a speaker's model from footage, in one resumable call.
+
+Details: docs/ARCHITECTURE.md, "core/training/speaker.py".
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import threading
+import time
+
+from ..errors import AngieCancelled, AngieInputError
+from ..framerate import NATIVE_FPS
+
+STAGES = ("motion", "vq", "gpt")
+#: the recipe of the shipped sample model (tools/make_sample_model.py) for the tiny preset;
+#: other presets take `python -m core train`'s defaults
+RECIPE = {"tiny": {"steps": {"motion": 1000, "vq": 3000, "gpt": 1500},
+                   "batch": {"motion": 4, "vq": 32, "gpt": 32},
+                   "refine_batch": 8, "vq_traj_weight": 1.0}}
+PROGRESS_EVERY_S = 0.25          # at most four progress events a second
+PAUSE_GRACE_S = 120.0            # a pause waits this long for the step under way to end
+MANIFEST = "footage.json"
+MANIFEST_VERSION = 1
+STILL_FORMATS = ("image2", "gif", "apng")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m core train-speaker",
+        description="Train a speaker's model from footage: vet the files, prepare the data, train "
+                    "the motion, vq and gpt stages (or fine-tune them from --init-from) and write "
+                    "one model file. Pausing (SIGTERM, Ctrl-C) writes a checkpoint; running the "
+                    "same command again resumes and gives the weights of an uninterrupted run.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--videos", nargs="+", metavar="VIDEO",
+                     help="footage files (mp4, mov, mkv, ... with the speech inside)")
+    src.add_argument("--src", metavar="FOLDER",
+                     help="a folder of footage (searched recursively; frame folders as for prepare)")
+    p.add_argument("--run", required=True, metavar="RUN_DIR",
+                   help="work folder: RUN/data (prepared), RUN/train (checkpoints, stage files)")
+    p.add_argument("--model-out", required=True, metavar="PATH.safetensors",
+                   help="the model file to write (atomically, at the end)")
+    p.add_argument("--name", default=None, help="the model's name (default: the file name)")
+    p.add_argument("--config", default=None, help="preset (tiny, paper) or config JSON; default "
+                   "tiny, or the --init-from model's own config")
+    p.add_argument("--init-from", default=None, metavar="MODEL",
+                   help="fine-tune every stage from this model (same config)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    for s in STAGES:
+        p.add_argument(f"--steps-{s}", type=int, default=None)
+        p.add_argument(f"--batch-{s}", type=int, default=None)
+    p.add_argument("--refine-batch", type=int, default=None,
+                   help="gpt stage: clips of each batch the refiner trains on")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=100,
+                   help="checkpoint interval in steps (a pause writes one anyway; default 100)")
+    p.add_argument("--progress", choices=("text", "json"), default="text")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="pause when the process that started this one dies (the add-on sets it)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    return p
+
+
+# ----------------------------------------------------------------------------- vetting
+
+def probe(path: str, clip_frames: int) -> float | None:
+    """Seconds of usable footage in a video file (None: the header does not say), or
+    data.Skip with the reason it cannot be used."""
+    from .data import Skip
+    need = clip_frames / NATIVE_FPS
+    if not os.path.exists(path):
+        raise Skip("does not exist")
+    if os.path.isdir(path):
+        raise Skip("is a folder, not a video file (use --src for a folder)")
+    if os.path.getsize(path) == 0:
+        raise Skip("is empty (0 bytes)")
+    import av
+    try:
+        c = av.open(path, mode="r")
+    except Exception as e:  # noqa: BLE001 - anything FFmpeg cannot open is unreadable
+        raise Skip(f"unreadable: not a video file FFmpeg can open ({type(e).__name__})") from None
+    try:
+        fmt = c.format.name or ""
+        if not c.streams.video:
+            raise Skip("not a video: it has sound only" if c.streams.audio else
+                       "not a video: it has no picture stream")
+        vs = c.streams.video[0]
+        if fmt in STILL_FORMATS or fmt.endswith("_pipe") or vs.frames == 1:
+            raise Skip("a still image, not a video")
+        if not c.streams.audio:
+            raise Skip("no audio stream; the speech must be inside the file")
+
+        def seconds(st):
+            if st.duration is not None and st.time_base:
+                return float(st.duration * st.time_base)
+            return None
+        known = [d for d in (seconds(vs), seconds(c.streams.audio[0])) if d is not None]
+        if not known and c.duration is not None:
+            known = [c.duration / 1e6]
+        d = min(known) if known else None
+        if d is not None and d < need:
+            raise Skip(f"too short: {d:.1f} s, shorter than one training clip ({clip_frames} "
+                       f"frames = {need:.2f} s at {NATIVE_FPS} fps)")
+        return d
+    finally:
+        c.close()
+
+
+def gather(a, cfg, emit) -> list:
+    """The usable footage as prepare's Sources; each unusable file is reported (emit)."""
+    from . import data as D
+    sources, skipped = [], []
+    if a.videos:
+        seen = {}
+        for v in a.videos:
+            path = os.path.abspath(v)
+            vid = D._safe_id(os.path.splitext(os.path.basename(path))[0])
+            if vid in seen:
+                seen[vid] += 1
+                vid = f"{vid}_{seen[vid]}"
+            else:
+                seen[vid] = 0
+            sources.append(D.Source("video", path, vid, "speaker"))
+        shown = {s.path: v for s, v in zip(sources, a.videos)}
+    else:
+        if not os.path.isdir(a.src):
+            raise AngieInputError(f"--src '{a.src}' is not a folder; give the folder that holds the "
+                                  "footage, or the files with --videos")
+        sources, skipped = D.find_sources(a.src)
+        shown = {s.path: s.path for s in sources}
+        for sk in skipped:
+            emit_skip(emit, os.path.join(a.src, sk["source"]), sk["reason"])
+    usable = []
+    for s in sources:
+        if s.kind == "video":
+            try:
+                probe(s.path, cfg.clip_frames)
+            except D.Skip as e:
+                emit_skip(emit, shown[s.path], str(e))
+                continue
+        usable.append(s)
+    return usable
+
+
+def emit_skip(emit, path: str, reason: str) -> None:
+    emit.event("skipped", f"angie: skipped {path}: {reason}", file=path, reason=reason)
+
+
+# ----------------------------------------------------------------------------- preparing
+
+def _manifest(sources, cfg, seed: int) -> dict:
+    from . import data as D
+    return {"version": MANIFEST_VERSION, "config": cfg.to_json(), "seed": int(seed),
+            "sources": sorted([s.vid, s.path, D._signature(s, cfg, None, 25.0)] for s in sources)}
+
+
+def prepare_data(sources, data_dir: str, cfg, seed: int, emit, check) -> dict:
+    """RUN/data from `sources`, skipped when it was prepared from the same files (sizes and
+    modification times, RUN/data/footage.json); -> the dataset index."""
+    from . import data as D
+    man = _manifest(sources, cfg, seed)
+    mpath = os.path.join(data_dir, MANIFEST)
+    try:
+        with open(mpath, encoding="utf-8") as f:
+            same = json.load(f) == man
+        idx = D.load_index(data_dir) if same else None
+    except (OSError, ValueError, AngieInputError):
+        idx = None
+    if idx is not None:
+        _say(emit, f"train-speaker: {data_dir} was prepared from the same files; skipped")
+        return idx
+    os.makedirs(data_dir, exist_ok=True)
+    if os.path.exists(mpath):
+        os.remove(mpath)              # an interrupted prepare must not look complete
+
+    def on_source(i, n, rel, meta, reason):
+        if reason is not None:
+            emit_skip(emit, rel, reason)
+        else:
+            emit("prepare", i + 1, n, None, file=os.path.basename(rel))
+    idx = D.prepare(None, data_dir, cfg, seed=seed, progress=not emit.as_json, test_fraction=0.0,
+                    sources=sources, check=check, on_source=on_source)
+    D._atomic_json(mpath, man)
+    return idx
+
+
+# ----------------------------------------------------------------------------- the run
+
+def trained_at() -> str:
+    """ISO 8601 UTC time of now, or of $SOURCE_DATE_EPOCH (reproducible builds; the tests)."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    try:
+        t = datetime.datetime.fromtimestamp(int(epoch), datetime.timezone.utc) if epoch else None
+    except (ValueError, OverflowError, OSError):
+        t = None
+    t = t or datetime.datetime.now(datetime.timezone.utc)
+    return t.replace(microsecond=0).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _train_args(a, cfg_path: str, data: str, out: str, cfg):
+    """The `python -m core train --all` options of this run (one parser for both)."""
+    from . import train as T
+    rec = RECIPE.get(cfg.name, {})
+    argv = ["--all", "--no-fgd", "--config", cfg_path, "--data", data, "--out", out,
+            "--seed", str(a.seed), "--device", a.device, "--ckpt-every", str(a.ckpt_every),
+            "--log-every", "1e9"]
+    for s in STAGES:
+        steps = getattr(a, f"steps_{s}") or rec.get("steps", {}).get(s)
+        batch = getattr(a, f"batch_{s}") or rec.get("batch", {}).get(s)
+        if steps is not None:
+            argv += [f"--steps-{s}", str(steps)]
+        if batch is not None:
+            argv += [f"--batch-{s}", str(batch)]
+    rb = a.refine_batch or rec.get("refine_batch")
+    if rb is not None:
+        argv += ["--refine-batch", str(rb)]
+    if rec.get("vq_traj_weight"):
+        argv += ["--vq-traj-weight", str(rec["vq_traj_weight"])]
+    if a.init_from:
+        argv += ["--init-from", a.init_from]
+    return T._parser().parse_args(argv)
+
+
+def _say(emit, text: str) -> None:
+    if not emit.as_json:
+        emit.event("log", text)
+
+
+def _check_out(path: str) -> None:
+    if not path.lower().endswith(".safetensors"):
+        raise AngieInputError(f"--model-out '{path}' must be a .safetensors file path")
+    if os.path.isdir(path):
+        raise AngieInputError(f"--model-out '{path}' is a folder; give the model file's path, "
+                              "e.g. FOLDER/speaker.safetensors")
+    parent = os.path.dirname(os.path.abspath(path))
+    p = parent
+    while not os.path.exists(p):
+        p = os.path.dirname(p)
+    if not os.path.isdir(p) or not os.access(p, os.W_OK):
+        raise AngieInputError(f"--model-out '{path}': the folder '{parent}' cannot be created or "
+                              "written; choose a writable folder")
+
+
+def run(a, emit, cancel: threading.Event) -> dict:
+    import torch
+
+    from ..config import load_config
+    from . import train as T
+    t_start = time.monotonic()
+    # ---- everything checked before any work
+    if a.init_from:
+        from ..checkpoint import peek
+        init_cfg = peek(a.init_from)[0]
+    cfg = load_config(a.config) if a.config else (init_cfg if a.init_from else load_config("tiny"))
+    if a.init_from:
+        T.check_init_model(a.init_from, cfg, list(STAGES))
+    for s in STAGES:
+        for kind in ("steps", "batch"):
+            v = getattr(a, f"{kind}_{s}")
+            if v is not None and v < 1:
+                raise AngieInputError(f"--{kind}-{s} {v} must be at least 1")
+    if a.ckpt_every < 1:
+        raise AngieInputError("--ckpt-every must be at least 1")
+    if a.threads is not None and a.threads < 1:
+        raise AngieInputError("--threads must be at least 1")
+    _check_out(a.model_out)
+    if os.path.exists(a.run) and not os.path.isdir(a.run):
+        raise AngieInputError(f"--run '{a.run}' is a file; give a folder for the run")
+    train_dir = os.path.join(a.run, "train")
+    T.check_run_init(train_dir, a.init_from)
+    from ..runtime import resolve_device
+    device = resolve_device(a.device)
+    sources = gather(a, cfg, emit)
+    if not sources:
+        what = "the given files" if a.videos else f"'{a.src}'"
+        raise AngieInputError(f"no usable footage in {what}: each file needs a picture, an audio "
+                              f"stream and at least one training clip ({cfg.clip_frames} frames = "
+                              f"{cfg.clip_frames / NATIVE_FPS:.2f} s); see the skipped lines above")
+    if a.threads is not None:
+        torch.set_num_threads(a.threads)
+
+    def check():
+        if cancel.is_set():
+            raise AngieCancelled()
+
+    # ---- prepare
+    os.makedirs(a.run, exist_ok=True)
+    cfg_path = os.path.join(a.run, "config.json")
+    T_json = cfg.to_json()
+    if not os.path.exists(cfg_path) or open(cfg_path, encoding="utf-8").read() != T_json:
+        tmp = f"{cfg_path}.tmp-{os.getpid()}"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(T_json)
+        os.replace(tmp, cfg_path)
+    emit("prepare", None, None)
+    data_dir = os.path.join(a.run, "data")
+    t0 = time.monotonic()
+    try:
+        idx = prepare_data(sources, data_dir, cfg, a.seed, emit, check)
+    except AngieCancelled:
+        raise _PausedIn("prepare") from None
+    times = {"prepare": time.monotonic() - t0}
+    videos = idx["videos"]
+    footage_s = sum(v["n_frames"] for v in videos) / NATIVE_FPS
+    # ---- the stages
+    targs = _train_args(a, cfg_path, data_dir, train_dir, cfg)
+    dist = T.Dist(a.device)
+    init = T.init_digest(a.init_from)
+    os.makedirs(train_dir, exist_ok=True)
+    steps_of = {}
+    for st in STAGES:
+        check_or_pause(cancel, st)
+        steps, _, _ = T._stage_opts(targs, st, cfg)
+        steps_of[st] = steps
+        name = f"train {st}"
+        emit(name, None, None)
+        final = os.path.join(train_dir, f"{st}.safetensors")
+        if T._stage_done(final, steps, st, train_dir, init):
+            _say(emit, f"train-speaker: {name}: already trained ({steps} steps); skipped")
+            continue
+        t0 = time.monotonic()
+        last = [0.0]
+
+        def on_step(done, total, loss, seconds, done_here, name=name):
+            now = time.monotonic()
+            if now - last[0] < PROGRESS_EVERY_S and done != total:
+                return
+            last[0] = now
+            eta = seconds / max(done_here, 1) * (total - done)
+            emit(name, done, total, seconds, loss=round(float(loss), 6), eta_s=eta)
+        T.run_stage(targs, st, cfg, dist, on_step=on_step, cancel=cancel)
+        times[st] = time.monotonic() - t0
+    # ---- the model
+    check_or_pause(cancel, "assemble")
+    emit("assemble", None, None)
+    out = os.path.abspath(a.model_out)
+    name = a.name or os.path.splitext(os.path.basename(out))[0]
+    extra = {"trained_by": "python -m core train-speaker", "steps": json.dumps(steps_of),
+             "seed": str(a.seed), "name": name, "preset": cfg.name,
+             "footage_seconds": f"{footage_s:.2f}", "footage_files": str(len(videos)),
+             "trained_at": trained_at(),
+             "init_from": os.path.basename(a.init_from) if a.init_from else ""}
+    T.assemble(train_dir, out, include_fgd=False, extra=extra)
+    return {"out": out, "name": name, "footage_seconds": footage_s, "footage_files": len(videos),
+            "seconds": time.monotonic() - t_start, "times": times, "device": str(device)}
+
+
+class Emitter:
+    """infer.progress_printer's events for this command.  A closed pipe sets the cancel
+    (through the lifeline) and is otherwise ignored here: the run pauses at its next step
+    boundary with a checkpoint instead of stopping inside the print."""
+
+    def __init__(self, printer, as_json: bool):
+        self.printer, self.as_json = printer, as_json
+
+    def __call__(self, stage, done, total, elapsed=None, **fields):
+        try:
+            self.printer(stage, done, total, elapsed, **fields)
+        except AngieCancelled:
+            pass
+
+    def event(self, event, text, /, **fields):
+        try:
+            self.printer.event(event, text, **fields)
+        except AngieCancelled:
+            pass
+
+
+class _PausedIn(AngieCancelled):
+    """Paused outside a stage's steps (preparing, between stages)."""
+
+    def __init__(self, where: str):
+        super().__init__(f"paused in {where}")
+
+
+def check_or_pause(cancel: threading.Event, where: str) -> None:
+    if cancel.is_set():
+        raise _PausedIn(where if where in ("prepare", "assemble") else f"train {where}")
+
+
+def main(argv: list[str]) -> int:
+    from ..infer import progress_printer
+    from ..lifeline import Lifeline
+    from . import train as T
+    a = _parser().parse_args(argv)
+    as_json = a.progress == "json"
+    cancel = threading.Event()
+    line = Lifeline(cancel, watch_parent=a.exit_with_parent, as_json=as_json, grace_s=PAUSE_GRACE_S,
+                    message="paused; run the same command to resume")
+    emit = Emitter(progress_printer("train-speaker", as_json, line), as_json)
+    try:
+        try:
+            r = run(a, emit, cancel)
+        except (T.Paused, _PausedIn) as p:
+            msg = f"{p}; run the same command to resume"
+            fields = {"stage": f"train {p.stage}", "step": p.step, "total": p.steps} \
+                if isinstance(p, T.Paused) else {"stage": str(p)[len("paused in "):]}
+            emit.event("paused", f"angie: {msg}", message=msg, **fields)
+            return 130
+        fs, el = r["footage_seconds"], r["seconds"]
+        msg = (f"wrote {r['out']} ({r['name']}: {r['footage_files']} file(s), "
+               f"{f'{fs / 60:.1f} min' if fs >= 120 else f'{fs:.1f} s'} of footage) in "
+               f"{f'{el / 60:.1f} min' if el >= 120 else f'{el:.0f} s'}")
+        emit.event("done", f"train-speaker: {msg}", out=r["out"], message=msg, name=r["name"],
+                   footage_seconds=round(r["footage_seconds"], 2), footage_files=r["footage_files"])
+        return 0
+    finally:
+        line.finished.set()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main(sys.argv[1:]))
