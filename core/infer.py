@@ -279,7 +279,8 @@ def progress_printer(kind: str, as_json: bool, line=None):
     progress(stage, done, total, elapsed, loss=..., eta_s=...) (any keyword fields) is a
     step of a named stage (training): `{"event": "progress", "stage": stage, "done",
     "total", "eta_s", **fields}`.  progress.event(name, text, **fields) prints any other
-    event: `{"event": name, **fields}` as JSON, else `text` on stderr."""
+    event: `{"event": name, **fields}` as JSON, else `text` on stderr (a "skipped" or
+    "paused" line goes to stderr in both modes: the one line of a file left out or a stop)."""
     last = [0.0]
 
     def guarded(fn):
@@ -337,7 +338,7 @@ def progress_printer(kind: str, as_json: bool, line=None):
     def _event(event, text, /, **fields):
         if as_json:
             print(json.dumps({"event": event, **fields}), flush=True)
-        if text is not None and (not as_json or event == "skipped"):
+        if text is not None and (not as_json or event in ("skipped", "paused")):
             print(text, file=sys.stderr, flush=True)
 
     progress = guarded(_progress)

@@ -1240,7 +1240,8 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     """The fields where two config dicts (ModelConfig.to_dict) differ, in field order:
     ["region.num_regions 10 vs 4", ...]."""
     out = []
-    for k in list(a) + [k for k in b if k not in a]:
+    keys = list(a) + [k for k in b if k not in a]
+    for k in sorted(keys, key=lambda k: k == "name"):      # a name says least: last
         va, vb = a.get(k), b.get(k)
         if isinstance(va, dict) and isinstance(vb, dict):
             out += config_diff(va, vb, f"{prefix}{k}.")
