@@ -177,11 +177,13 @@ def prepare_data(sources, data_dir: str, cfg, seed: int, emit, check) -> dict:
     if os.path.exists(mpath):
         os.remove(mpath)              # an interrupted prepare must not look complete
 
+    t0 = time.monotonic()
+
     def on_source(i, n, rel, meta, reason):
         if reason is not None:
             emit_skip(emit, rel, reason)
         else:
-            emit("prepare", i + 1, n, None, file=os.path.basename(rel))
+            emit("prepare", i + 1, n, time.monotonic() - t0, file=os.path.basename(rel))
     idx = D.prepare(None, data_dir, cfg, seed=seed, progress=not emit.as_json, test_fraction=0.0,
                     sources=sources, check=check, on_source=on_source)
     D._atomic_json(mpath, man)
@@ -304,6 +306,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
     except AngieCancelled:
         raise _PausedIn("prepare") from None
     times = {"prepare": time.monotonic() - t0}
+    _say(emit, f"train-speaker: prepare took {times['prepare']:.1f} s")
     videos = idx["videos"]
     footage_s = sum(v["n_frames"] for v in videos) / NATIVE_FPS
     # ---- the stages
@@ -334,6 +337,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
             emit(name, done, total, seconds, loss=round(float(loss), 6), eta_s=eta)
         T.run_stage(targs, st, cfg, dist, on_step=on_step, cancel=cancel)
         times[st] = time.monotonic() - t0
+        _say(emit, f"train-speaker: {name} took {times[st]:.1f} s")
     # ---- the model
     check_or_pause(cancel, "assemble")
     emit("assemble", None, None)
