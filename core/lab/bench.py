@@ -816,7 +816,8 @@ def main(argv: list[str]) -> int:
     p.add_argument("--rss-fps", type=float, default=25.0,
                    help="frame rate of the memory jobs (default 25; features and GPT cover the speech anyway)")
     p.add_argument("--train", action="store_true",
-                   help="training throughput instead: steps/s of the motion and vq stages, fp32 and bf16")
+                   help="training throughput instead: steps/s of the motion, vq and gpt stages, fp32 and bf16")
+    p.add_argument("--train-stages", default="motion,vq,gpt", help="--train: the stages timed")
     p.add_argument("--image-size", type=int, default=None, help="--train: override the presets' image size")
     p.add_argument("--reps", type=int, default=None, help="--train: timed steps per precision")
     p.add_argument("--json", default=None, help="write the results here")
@@ -829,7 +830,11 @@ def main(argv: list[str]) -> int:
     if a.train:
         given = "--config" in " ".join(argv)
         configs = tuple(x for x in (a.config if given else "tiny,paper").split(",") if x)
-        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps, log=log)
+        stages = tuple(x for x in a.train_stages.split(",") if x)
+        if not stages or any(x not in TRAIN_BENCH_BATCH for x in stages):
+            raise AngieInputError(f"--train-stages '{a.train_stages}': choose from motion, vq, gpt")
+        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps,
+                        log=log, stages=stages)
         keys = ("train_steps_per_s", "train_speedup_bf16", "train_utilisation")
         print(json.dumps({k: r[k] for k in keys}, indent=1, default=float))
         bad = [v for c in r["train_steps_per_s"].values() for st in c.values() for v in st.values()
@@ -849,7 +854,10 @@ def main(argv: list[str]) -> int:
 # --------------------------------------------------------------------------- training
 #: frame pairs (motion) and clips (vq) per timed step: small enough that the paper preset's
 #: motion step takes seconds, not minutes, on a 2-core CPU
-TRAIN_BENCH_BATCH = {"motion": 4, "vq": 32}
+TRAIN_BENCH_BATCH = {"motion": 4, "vq": 32, "gpt": 32}
+#: gpt stage: the refiner trains on this many whole clips of each batch (train-speaker's
+#: recipe for tiny, the sample model's)
+TRAIN_BENCH_REFINE = 8
 
 
 def _train_step_fn(stage: str, cfg, device, precision: str):
@@ -874,7 +882,7 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
         def batch():
             return T.autocast_batch((src, drv, T.RandomTPS(B, device, torch.Generator().manual_seed(1), **T.TPS)),
                                     ctx)
-    else:
+    elif stage == "vq":
         net = T.VQStage(model).to(device).train()
         K, L = cfg.num_regions, cfg.clip_frames
         d_mu = (0.02 * torch.randn(B, 2 * K, L, generator=g)).to(device)
@@ -882,6 +890,22 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
 
         def batch():
             return d_mu, d_L
+    else:                       # gpt: the GPT on codes + the refiner on TRAIN_BENCH_REFINE clips
+        model.vq.eval()
+        for p_ in model.vq.parameters():
+            p_.requires_grad_(False)
+        net = T.GPTStage(model).to(device).train()
+        K, L, n = cfg.num_regions, cfg.clip_frames, cfg.codes_per_clip
+        M, nb = cfg.vq.codebook_size, min(TRAIN_BENCH_REFINE, B)
+        codes_mu = torch.randint(0, M, (B, n), generator=g).to(device)
+        codes_L = torch.randint(0, M, (B, n), generator=g).to(device)
+        onset = torch.rand(B, n, cfg.audio.onset_dim, generator=g).to(device)
+        ref = (0.1 * torch.randn(B, K, 5, generator=g)).to(device)
+        mfcc = torch.randn(nb, L, cfg.audio.mfcc_window, cfg.audio.n_mfcc, generator=g).to(device)
+        residual = (0.01 * torch.randn(nb, L, K, 5, generator=g)).to(device)
+
+        def batch():
+            return codes_mu, codes_L, onset, ref, mfcc, residual
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=1e-5)
 
@@ -897,7 +921,7 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
 
 
 def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="auto", threads=None,
-                image_size=None, reps=None, log=print) -> dict:
+                image_size=None, reps=None, log=print, stages=("motion", "vq", "gpt")) -> dict:
     """Training throughput: optimizer steps per second of the convolutional stages (motion,
     vq) per preset and precision, interleaved (fp32 step, bf16 step, ...; median), the
     FLOPs of a step (forward + backward, FlopCounterMode) and the utilisation against the
@@ -917,7 +941,7 @@ def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="
         if image_size:
             cfg = dataclasses.replace(cfg, image_size=int(image_size))
         key = f"{cfg.name}@{cfg.image_size}"
-        for stage in ("motion", "vq"):
+        for stage in stages:
             steps = {p: _train_step_fn(stage, cfg, dev, p) for p in precisions}
             losses = {p: fn() for p, fn in steps.items()}    # warm-up, on the same fresh weights
             flops = count_flops(steps[precisions[0]])
