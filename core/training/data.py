@@ -577,7 +577,8 @@ def prepare(src: str | None, out: str, cfg: ModelConfig, crop=None, seed: int = 
     if reasons:
         log("  skipped by reason: " + ", ".join(f"{k}: {v}" for k, v in sorted(reasons.items())))
     if not videos:
-        raise AngieInputError(f"no usable video in '{src or ', '.join(s.path for s in sources)}' ({len(skipped)} skipped: "
+        where = src or ", ".join(s.path for s in sources)
+        raise AngieInputError(f"no usable video in '{where}' ({len(skipped)} skipped: "
                               + "; ".join(f"{k} x{v}" for k, v in sorted(reasons.items()))
                               + f"); each needs an audio track and at least {T} frames "
                               f"({T / NATIVE_FPS:.1f} s)")

@@ -292,11 +292,16 @@ def run(a, emit, cancel: threading.Event) -> dict:
     # ---- prepare
     os.makedirs(a.run, exist_ok=True)
     cfg_path = os.path.join(a.run, "config.json")
-    T_json = cfg.to_json()
-    if not os.path.exists(cfg_path) or open(cfg_path, encoding="utf-8").read() != T_json:
+    cfg_json = cfg.to_json()
+    try:
+        with open(cfg_path, encoding="utf-8") as f:
+            same = f.read() == cfg_json
+    except OSError:
+        same = False
+    if not same:                       # the config train's parser reads (atomically written)
         tmp = f"{cfg_path}.tmp-{os.getpid()}"
         with open(tmp, "w", encoding="utf-8") as f:
-            f.write(T_json)
+            f.write(cfg_json)
         os.replace(tmp, cfg_path)
     emit("prepare", None, None)
     data_dir = os.path.join(a.run, "data")
@@ -328,7 +333,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
         t0 = time.monotonic()
         last = [0.0]
 
-        def on_step(done, total, loss, seconds, done_here, name=name):
+        def on_step(done, total, loss, seconds, done_here, name=name, last=last):
             now = time.monotonic()
             if now - last[0] < PROGRESS_EVERY_S and done != total:
                 return
