@@ -146,41 +146,53 @@ def prepared_synth(tmp_path_factory):
 
 
 # --------------------------------------------------------------------------- footage
-_VIDEO_SCRIPT = r"""
-import sys, av, numpy as np
-from core.lab.synth import render_clip
-out, seconds, size, audio, speaker, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4] == "1", int(sys.argv[5]), int(sys.argv[6])
-wave, frames, _ = render_clip(speaker, seed=seed, seconds=seconds, fps=25, size=size)
-with av.open(out, "w") as c:
-    v = c.add_stream("libx264", rate=25)
-    v.width, v.height, v.pix_fmt = size, size, "yuv420p"
-    v.options = {"crf": "12"}
-    a = c.add_stream("aac", rate=16000, layout="mono") if audio else None
-    for f in frames:
-        for p in v.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")):
+def write_video(path, frames, fps=25, audio=None, sr=16000) -> str:
+    """uint8 frames (T, H, W, 3) (H, W even) as an mp4 (MPEG-4 part 2) with, when `audio`
+    (float mono at `sr`) is given, an AAC sound track, encoded with PyAV."""
+    import av
+    frames = np.asarray(frames)
+    c = av.open(str(path), "w")
+    vs = c.add_stream("mpeg4", rate=int(fps))
+    vs.width, vs.height, vs.pix_fmt = frames.shape[2], frames.shape[1], "yuv420p"
+    vs.bit_rate = 2_000_000
+    ast = c.add_stream("aac", rate=sr, layout="mono") if audio is not None else None
+    for img in frames:
+        for p in vs.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")):
             c.mux(p)
-    for p in v.encode():
+    for p in vs.encode():
         c.mux(p)
-    if a is not None:
-        x = wave.astype(np.float32)
-        for i in range(0, len(x), 1024):
-            fr = av.AudioFrame.from_ndarray(np.ascontiguousarray(x[None, i:i + 1024]), format="fltp", layout="mono")
-            fr.sample_rate = 16000
-            for p in a.encode(fr):
+    if ast is not None:
+        audio = np.asarray(audio, np.float32)
+        for k in range(0, len(audio), 1024):
+            af = av.AudioFrame.from_ndarray(audio[k:k + 1024][None], format="fltp", layout="mono")
+            af.sample_rate = sr
+            af.pts = k
+            for p in ast.encode(af):
                 c.mux(p)
-        for p in a.encode(None):
+        for p in ast.encode():
             c.mux(p)
-"""
+    c.close()
+    return str(path)
+
+
+def write_speaker_mp4(path, seconds=4.0, seed=0, style=0, size=32, sound=True) -> str:
+    """The synthetic speaker (core.lab.synth) as footage: an mp4 of its frames with its
+    speech as the sound track (or none with sound=False)."""
+    from core.lab import synth
+    audio, frames, _ = synth.render_clip(synth.speaker_style(style), seed=seed, seconds=seconds,
+                                         fps=25, size=size)
+    return write_video(path, frames, 25, audio if sound else None, 16000)
 
 
 def write_speaker_video(path, seconds=6.0, size=64, audio=True, speaker=0, seed=1, python=None) -> str:
-    """An mp4 (H.264, with AAC speech unless audio=False) of the synthetic speaker: the
-    footage an editor trains from.  Runs in a subprocess of `python` (torch, PyAV), so
-    Blender-side tests can make it too."""
+    """write_speaker_mp4 in a subprocess of `python` (torch, PyAV), for the Blender-side
+    tests, whose Python has neither."""
     env = dict(os.environ)
-    env["PYTHONPATH"] = ROOT + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.run([python or sys.executable, "-c", _VIDEO_SCRIPT, str(path), str(seconds), str(size),
-                           "1" if audio else "0", str(speaker), str(seed)],
+    env["PYTHONPATH"] = os.pathsep.join((ROOT, os.path.join(ROOT, "tests"), env.get("PYTHONPATH", "")))
+    code = ("import sys, helpers; helpers.write_speaker_mp4(sys.argv[1], float(sys.argv[2]), "
+            "int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6] == '1')")
+    proc = subprocess.run([python or sys.executable, "-c", code, str(path), str(seconds), str(seed),
+                           str(speaker), str(size), "1" if audio else "0"],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     if proc.returncode != 0:
         raise RuntimeError(f"writing {path} failed: {proc.stderr[-2000:]}")
