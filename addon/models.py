@@ -12,7 +12,7 @@ import json
 import os
 from dataclasses import dataclass
 
-from ..core.checkpoint import read_header
+from ..core.checkpoint import model_info
 from ..core.errors import AngieInputError
 from . import env
 
@@ -50,16 +50,6 @@ def models_dir(given: str = "", create: bool = False) -> str:
     return path
 
 
-def _preset_of(meta: dict) -> str:
-    if meta.get("preset"):
-        return str(meta["preset"])
-    try:
-        cfg = json.loads(meta.get("config", "{}"))
-        return str(cfg.get("name", "")) or "custom"
-    except (ValueError, AttributeError):
-        return "custom"
-
-
 _cache: dict = {}
 
 
@@ -79,16 +69,12 @@ def info(path: str, sample: bool = False) -> ModelInfo | None:
 
 def _read_info(path: str, sample: bool) -> ModelInfo | None:
     try:
-        meta, _ = read_header(path)
+        m = model_info(path)
     except (AngieInputError, OSError):
         return None
-    try:
-        seconds = float(meta.get("footage_seconds", 0) or 0)
-    except ValueError:
-        seconds = 0.0
-    name = str(meta.get("name", "")) or os.path.splitext(os.path.basename(path))[0]
-    return ModelInfo(path=path, name=name, preset=_preset_of(meta), footage_seconds=seconds,
-                     trained_at=str(meta.get("trained_at", "")), sample=sample)
+    return ModelInfo(path=path, name=str(m["name"]), preset=str(m["preset"]),
+                     footage_seconds=float(m["footage_seconds"] or 0.0),
+                     trained_at=str(m["trained_at"] or ""), sample=sample)
 
 
 def available(extra_dir: str = "") -> list[ModelInfo]:

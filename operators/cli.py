@@ -5,7 +5,7 @@
         [--render preview.mp4] [--no-watermark] [--worker-python /path/to/python]
     blender -c angie generate --blend edit.blend --strip "Dialogue" --save edit.blend
     blender -c angie train --videos a.mp4 b.mov --name anna [--preset tiny] \\
-        [--from sample|scratch|M.safetensors] [--steps 2000] [--models-dir D] [--resume]
+        [--from sample|scratch|M.safetensors] [--steps N] [--models-dir D] [--resume]
     blender -c angie env [--worker-python PY]
 
 ``generate`` makes a new scene (or opens ``--blend``), adds the audio as a sound strip,
@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
     t.add_argument("--from", dest="start", default="sample",
                    help="sample (fine-tune the sample model, default), scratch, or a model file")
-    t.add_argument("--steps", type=int, default=2000, help="steps of each stage (0: the preset's defaults)")
+    t.add_argument("--steps", type=int, default=0,
+                   help="steps of each stage (default 0: the preset's schedule; tiny: the sample model's)")
     t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     t.add_argument("--models-dir", default="", help="where the model goes (default: the add-on's user folder)")
     t.add_argument("--resume", action="store_true", help="continue the paused training of this name")

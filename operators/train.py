@@ -114,7 +114,7 @@ def plan(scene) -> tuple[dict | None, list[str]]:
             "--config", t.preset, "--device", t.device.lower()]
     if init:
         args += ["--init-from", init]
-    if t.steps > 0:
+    if t.steps > 0:         # else the preset's schedule (tiny: the sample model's recipe)
         for stage in ("motion", "vq", "gpt"):
             args += [f"--steps-{stage}", str(t.steps)]
     return {"name": name, "run_dir": run_dir, "model_out": model_out, "args": args,
@@ -131,8 +131,10 @@ class TrainRun:
         self.argv = [python, "-s", "-m", "core", "train-speaker", *job["args"],
                      "--progress", "json", "--exit-with-parent"]
         _write_job(job["run_dir"], job)       # first: a crash from here on leaves a resumable run
+        # a pause finishes the step under way before the checkpoint: give it time (the
+        # worker forces its own exit after 120 s)
         self.worker = Worker(self.argv, cwd=env.ADDON_DIR, env=env.worker_environ(),
-                             name="ANGIE training")
+                             name="ANGIE training", kill_after_s=150.0)
         self.pause_requested = False
 
     def message(self, result) -> tuple[bool, str]:
@@ -148,9 +150,10 @@ class TrainRun:
             what = info.label() if info else job["name"]
             return True, one_line(f"Trained {what}: {job['model_out']}{skipped}")
         if result.status == "cancelled" or result.returncode == 130:
-            last = one_line(worker.tail[-1]) if worker.tail else ""
-            where = last.split("angie: ", 1)[-1] if "paused" in last else "paused"
-            return False, one_line(f"Training '{job['name']}' {where}; Resume continues it")
+            ev = worker.paused_event or {}
+            where = (f" at {ev['stage']} step {ev['step']} of {ev['total']}" if ev.get("step")
+                     else f" in {ev['stage']}" if ev.get("stage") else "")
+            return False, one_line(f"Training '{job['name']}' paused{where}; Resume continues it")
         msg = result.message
         if result.returncode == 2:
             # nothing trained and nothing to resume: a refusal before any work

@@ -42,8 +42,9 @@ class Result:
 
 class Worker:
     def __init__(self, argv: list[str], cwd: str | None = None, env: dict | None = None,
-                 name: str = "worker"):
+                 name: str = "worker", kill_after_s: float = KILL_AFTER_S):
         self.argv = list(argv)
+        self.kill_after_s = kill_after_s
         self.name = name
         self.queue: queue.Queue = queue.Queue()
         self.tail: collections.deque = collections.deque(maxlen=TAIL_LINES)
@@ -54,6 +55,7 @@ class Worker:
         self.done_event: dict | None = None
         self.loss = None                # training progress carries the loss
         self.skipped: list = []         # footage the training left out: (file, reason)
+        self.paused_event: dict | None = None
         self.error_message = ""
         self.returncode: int | None = None
         self.cancel_requested = False
@@ -148,6 +150,8 @@ class Worker:
             self.eta_s = ev.get("eta_s")
             self.loss = ev.get("loss")
             self.stage = str(ev.get("stage") or "frames")
+        elif kind == "paused":
+            self.paused_event = ev
         elif kind == "skipped":
             self.skipped.append((str(ev.get("file", "")), one_line(str(ev.get("reason", "")))))
         elif kind == "done":
@@ -188,7 +192,7 @@ class Worker:
             self.proc.terminate()
         except OSError:
             return
-        self._kill_timer = threading.Timer(KILL_AFTER_S, self._kill)
+        self._kill_timer = threading.Timer(self.kill_after_s, self._kill)
         self._kill_timer.daemon = True
         self._kill_timer.start()
 
