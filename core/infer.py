@@ -66,18 +66,22 @@ def _peek_config(model_path):
 
 def prepare_audio(audio_path, cfg, opts: GenerateOptions):
     """Decode the speech and compute its features -> (n_out, mfcc, onset_codes)."""
-    wave = audio_mod.load_audio(audio_path, cfg.audio.sample_rate, max_seconds=opts.max_seconds)
-    duration = audio_mod.audio_duration(wave, cfg.audio.sample_rate)
-    n_out = output_frames(duration, opts.fps, opts.frames)
-    if n_out < 1:
-        raise AngieInputError(f"--frames {opts.frames} must be at least 1")
-    if n_out / opts.fps > opts.max_seconds:
-        raise AngieInputError(f"{n_out} frames at {opts.fps:g} fps is longer than the limit of "
-                              f"{opts.max_seconds:g} s; split the audio")
-    n_native = audio_frames_needed(n_out, opts.fps)
-    wave = audio_mod.pad_to_cover(wave, n_native, cfg)      # rebound: the unpadded copy is freed
-    mfcc, onset_codes = audio_mod.motion_inputs(wave, n_native, cfg)
-    del wave
+    # long audio is read block by block (audio.open_audio): memory flat in its length
+    src = audio_mod.open_audio(audio_path, cfg.audio.sample_rate, max_seconds=opts.max_seconds)
+    try:
+        duration = src.n / float(cfg.audio.sample_rate)
+        n_out = output_frames(duration, opts.fps, opts.frames)
+        if n_out < 1:
+            raise AngieInputError(f"--frames {opts.frames} must be at least 1")
+        if n_out / opts.fps > opts.max_seconds:
+            raise AngieInputError(f"{n_out} frames at {opts.fps:g} fps is longer than the limit of "
+                                  f"{opts.max_seconds:g} s; split the audio")
+        n_native = audio_frames_needed(n_out, opts.fps)
+        mfcc, onset_codes = audio_mod.motion_inputs(src, n_native, cfg)
+    finally:
+        if hasattr(src, "close"):
+            src.close()
+    del src
     release_memory()
     return n_out, mfcc, onset_codes
 

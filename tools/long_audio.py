@@ -22,7 +22,7 @@ import threading
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path[:0] = [ROOT, os.path.join(ROOT, "tests", "core")]
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]
 
 
 def rss_mb() -> float:
@@ -37,7 +37,7 @@ def peak_mb() -> float:
 def write_speech(path: str, seconds: float, sr: int = 16000) -> str:
     import numpy as np
     import soundfile as sf
-    from conftest import speechlike
+    from helpers import speechlike
     with sf.SoundFile(path, "w", sr, 1, "PCM_16") as f:
         left = seconds
         i = 0

@@ -334,3 +334,101 @@ def test_onset_codes_in_blocks_equal_pooling_the_whole_matrix(monkeypatch):
     assert np.array_equal(A.onset_codes(w, n, FPS, CFG, 8, _analysis=an), ref)
     monkeypatch.setattr(A, "_CODE_BLOCK_FRAMES", 20)      # blocks of 16 frames: 2 codes
     assert np.array_equal(A.onset_codes(w, n, FPS, CFG, 8, _analysis=an), ref)
+
+
+def _small_blocks(monkeypatch):
+    """Every block of the streamed feature path far smaller than its default, so that
+    seconds of audio cross many block boundaries."""
+    monkeypatch.setattr(A, "_DECODE_BLOCK", 5000)
+    monkeypatch.setattr(A, "_BLOCK_FRAMES", 256)
+    monkeypatch.setattr(A, "_ENV_CACHE_FRAMES", 64)         # the second pass recomputes
+    monkeypatch.setattr(A, "_TEMPO_WHOLE_FRAMES", 64)       # the tempo mean summed by blocks
+    monkeypatch.setattr(A, "_CODE_BLOCK_FRAMES", 64)
+    monkeypatch.setattr(A, "_CHROMA_BLOCK_S", 4.0)
+
+
+@pytest.mark.parametrize("rate,channels,fmt", [(16000, 1, "WAV"), (48000, 2, "WAV"), (22050, 1, "OGG"),
+                                               (16000, 2, "FLAC")])
+def test_block_reader_reads_the_samples_of_load_audio(tmp_path, monkeypatch, rate, channels, fmt):
+    """Issue 19: open_audio's block reader (in place for a WAV/FLAC at 16 kHz, else
+    decoded, averaged, resampled by soxr's stream into a temporary file) gives
+    load_audio's samples exactly, read in any segments, with zeros past the end."""
+    from helpers import speechlike
+    y = speechlike(7.0, rate)
+    data = np.stack([y, 0.5 * y[::-1]], 1)[:, :channels]
+    data[100, 0] = np.nan if fmt == "WAV" and channels == 2 else data[100, 0]
+    p = str(tmp_path / f"a.{fmt.lower()}")
+    sf.write(p, data, rate, format=fmt, subtype="FLOAT" if fmt == "WAV" and channels == 2 else None)
+    monkeypatch.setattr(A, "_DECODE_BLOCK", 5000)
+    whole = A.load_audio(p, SR, max_seconds=60)
+    with A.open_audio(p, SR, max_seconds=60, whole_seconds=0) as r:
+        assert isinstance(r, A.AudioReader) and r.n == whole.size
+        assert (r._sf is not None) == (rate == SR and fmt != "OGG")
+        assert np.array_equal(r.samples(0, r.n), whole)
+        for lo, hi in [(-7, 33), (4999, 15001), (r.n - 10, r.n + 20)]:
+            ref = np.concatenate([np.zeros(max(0, -lo), np.float32), whole[max(lo, 0):hi],
+                                  np.zeros(max(0, hi - r.n), np.float32)])
+            assert np.array_equal(r.samples(lo, hi), ref), (lo, hi)
+    short = A.open_audio(p, SR, max_seconds=60)              # 7 s: decoded whole
+    assert isinstance(short, A.ArrayWave) and np.array_equal(short.wave, whole)
+    with pytest.raises(AngieInputError, match="limit of 5.0 s"):
+        A.open_audio(p, SR, max_seconds=5, whole_seconds=0)
+
+
+def test_streamed_features_agree_with_the_whole_file(tmp_path, monkeypatch):
+    """Issue 19: motion_inputs on the block reader, with every block small (the
+    spectrograms, the envelope's two passes, the tempogram, the tempo's mean, the
+    chroma, the codes), against the whole-file features of the same audio: the MFCC
+    windows equal, the onset codes within the chroma's 1e-4 (and equal in every channel
+    but the chroma's); with one block (the defaults), the same bytes."""
+    from core.config import tiny
+    from helpers import speechlike, write_wav
+    cfg = tiny()
+    p = write_wav(tmp_path / "s.wav", speechlike(24.0))
+    n = 24 * FPS + 2
+    whole = A.load_audio(p, SR)
+    ref_m, ref_on = A.features_for(whole, n, cfg)
+    ref = A.pool_to_codes(ref_on, cfg.vq.downsample)
+    m, codes = A.motion_inputs(A.open_audio(p, SR, whole_seconds=0), n, cfg)
+    assert np.array_equal(np.asarray(m), ref_m) and np.array_equal(codes, ref)
+    _small_blocks(monkeypatch)
+    with A.open_audio(p, SR, whole_seconds=0) as r:
+        m, codes = A.motion_inputs(r, n, cfg)
+    assert isinstance(m, A.MfccWindows) and m.shape == ref_m.shape
+    assert np.allclose(np.asarray(m), ref_m, rtol=0, atol=1e-4)
+    assert np.array_equal(m.rows(100, 300), np.asarray(m)[100:300])
+    assert codes.shape == ref.shape
+    c = cfg.audio.n_chroma
+    assert np.abs(codes - ref).max() < 1e-4
+    assert np.allclose(codes[:, c:], ref[:, c:], rtol=0, atol=1e-6)
+
+
+def test_streamed_feature_memory_does_not_grow_with_the_length(tmp_path, monkeypatch):
+    """Issue 19: the feature stage on the block reader allocates (tracemalloc) the same
+    peak for 16 s as for 48 s of audio, apart from its per-frame outputs (MFCC frames,
+    onset codes, the onset-rate vectors); the whole-file computation's wave, tempogram
+    and spectrogram add 1.2 MB per 10 s."""
+    import tracemalloc
+
+    from core.config import tiny
+    from helpers import speechlike, write_wav
+    cfg = tiny()
+    _small_blocks(monkeypatch)
+    warm = write_wav(tmp_path / "warm.wav", speechlike(3.0))       # librosa's caches, numba
+    A.motion_inputs(A.open_audio(warm, SR, whole_seconds=0), 3 * FPS, cfg)
+    peaks = {}
+    for sec in (16, 48):
+        p = write_wav(tmp_path / f"s{sec}.wav", speechlike(float(sec)))
+        n = sec * FPS + 2
+        tracemalloc.start()
+        with A.open_audio(p, SR, whole_seconds=0) as r:
+            m, codes = A.motion_inputs(r, n, cfg)
+        peaks[sec] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        out = m.frames.nbytes + codes.nbytes
+        # the onset-rate vectors kept to the end: envelope, strength, chroma, tempo (13 + 14 B)
+        L = 1 + r.n // cfg.audio.onset_hop
+        peaks[sec] -= out + L * (4 * (2 + cfg.audio.n_chroma) + 13)
+        del m, codes
+    grow = peaks[48] - peaks[16]
+    assert grow < 0.5 * 2**20, peaks           # the whole-file path: 3.8 MB more
