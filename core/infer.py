@@ -86,18 +86,16 @@ def prepare_audio(audio_path, cfg, opts: GenerateOptions):
     return n_out, mfcc, onset_codes
 
 
-def resume_key(audio_path, image_path, model_path, opts: GenerateOptions, device) -> str:
-    """What a resumable job's frames depend on: the bytes of its three input files and
-    every setting but the batch size (which never changes frames on the CPU) and the
-    length limit."""
+def resume_key(audio_path, image_path, model_path, opts: GenerateOptions, device,
+               hashes: dict | None = None) -> str:
+    """What a resumable job's frames depend on: the bytes of its three input files (their
+    sha256, `hashes` from provenance.input_hashes when given) and every setting but the
+    batch size (which never changes frames on the CPU) and the length limit."""
+    from .provenance import input_hashes
+    hashes = hashes or input_hashes(audio_path, image_path, model_path)
     h = hashlib.sha256()
-    for path in (audio_path, image_path, model_path):
-        try:
-            with open(path, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-        except OSError:
-            h.update(b"?")          # unreadable: the loader says so in a moment
+    for name in ("audio", "image", "model"):
+        h.update((hashes.get(f"{name}_sha256") or "?").encode())    # ?: the loader says why
         h.update(b"\0")
     settings = {k: v for k, v in dataclasses.asdict(opts).items() if k not in ("batch_size", "max_seconds")}
     h.update(json.dumps([settings, str(device), torch.__version__], sort_keys=True, default=str).encode())
@@ -161,7 +159,11 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
 
     # the output folder first: one that cannot be written (a file in the way, no
     # permission, a foreign folder) fails before the model, the features and the GPT run
-    key = resume_key(audio_path, image_path, model_path, opts, device) if resume else None
+    hashes = None
+    if resume:      # the key and the record share one read of each input
+        from .provenance import input_hashes
+        hashes = input_hashes(audio_path, image_path, model_path)
+    key = resume_key(audio_path, image_path, model_path, opts, device, hashes) if resume else None
     with OutputDir(out_dir, resume_key=key) as job:
         if lifeline is not None:
             lifeline.job = job
@@ -203,7 +205,8 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         if first:
             report("resume", first, n_out)
 
-        record = record_for_job(audio_path, image_path, model_path, opts, n_out)   # inputs are valid here
+        record = record_for_job(audio_path, image_path, model_path, opts, n_out,   # inputs are valid here
+                                hashes=hashes)
         stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, provenance=record,
                               first=first)
         with job._swap:                             # a cancel after the last frame still wins

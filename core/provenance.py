@@ -47,6 +47,19 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
+def input_hashes(audio_path, image_path, model_path) -> dict:
+    """{audio,image,model}_sha256 of a job's three input files, each read once (the
+    resume key and the provenance record share them); None for one that cannot be read
+    (its loader says why)."""
+    out = {}
+    for name, path in (("audio", audio_path), ("image", image_path), ("model", model_path)):
+        try:
+            out[f"{name}_sha256"] = file_sha256(path)
+        except AngieInputError:
+            out[f"{name}_sha256"] = None
+    return out
+
+
 def _created() -> str:
     epoch = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
     t = int(epoch) if epoch.isdigit() else time.time()

@@ -20,6 +20,8 @@ class RegionsFile:
     An OSError (disk full, ...) becomes the writer's one-line AngieInputError."""
 
     def __init__(self, path, fps, n_frames, width, height, num_regions, extra: dict | None = None):
+        import numpy      # here, not at import time: Blender reads these files
+        self._round = numpy.round
         self.path = os.fspath(path)
         self.f = self._io(open, self.path, "w", encoding="utf-8")
         head = {"format": FORMAT, "version": VERSION, "fps": fps, "n_frames": n_frames,
@@ -39,8 +41,7 @@ class RegionsFile:
     def add(self, mu_px, cov_px, exact: str | None = None) -> None:
         """One frame: mu_px (K, 2) and cov_px (K, 2, 2) numpy arrays in pixels; `exact`
         the frame's lossless network values (motion_file.encode_exact), if any."""
-        import numpy as np      # here, not at import time: Blender reads these files
-        rec = {"mu": np.round(mu_px, 4).tolist(), "cov": np.round(cov_px, 4).tolist()}
+        rec = {"mu": self._round(mu_px, 4).tolist(), "cov": self._round(cov_px, 4).tolist()}
         if exact is not None:
             rec["z"] = exact
         self._io(self.f.write, ("" if self.n == 0 else ",\n") + json.dumps(rec))

@@ -260,3 +260,42 @@ def test_another_drift_anchor_only_without_refinement(tiny_model):
     plain = predict_motion(model, mfcc, onset, mu0, Lp0, GenerateOptions(anchor_s=0.0, refine=False))
     assert torch.equal(same.mu, own.mu)
     assert not torch.equal(plain.mu, own.mu)
+
+
+def test_motion_in_blocks_agrees_with_the_whole_sequence(monkeypatch, one_thread):
+    """Issue 19: beyond one block the motion stage runs block by block with margins.
+    On the shipped model: without refinement (VQ decoder with code margins, the drift
+    anchor's sum carried from block to block, also the plain sum of anchor 0) every
+    frame within float error of the whole sequence; the refinement's BiLSTM reads
+    REFINE_MARGIN frames beyond each block, and its error shrinks as the margin grows
+    (the default margin's error on 10 minutes is in the README); resampling in blocks
+    gives the same numbers."""
+    from core import audio as audio_mod
+    from core import motion as M
+    from core.images import load_reference
+    from core.models.angie import load_model
+    from helpers import speechlike
+    model = load_model(os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors"))
+    r = FrameRenderer(model, load_reference(os.path.join(ROOT, "samples", "speaker.png"),
+                                            model.cfg.image_size)[0])
+    n = 320
+    mfcc, codes = audio_mod.motion_inputs(speechlike(n / 25 + 0.5), n, model.cfg)
+    monkeypatch.setattr(M, "REFINE_MARGIN", 96)
+
+    def run(opts, block=None):
+        return M.predict_motion(model, mfcc, codes, r.mu0, r.Lp0, opts, block=block)
+    for opts in (GenerateOptions(refine=False), GenerateOptions(refine=False, anchor_s=0.0)):
+        whole, blocked = run(opts), run(opts, block=40)
+        assert torch.equal(whole.codes_mu, blocked.codes_mu)
+        assert (whole.mu - blocked.mu).abs().max() < 1e-5 and (whole.Lp - blocked.Lp).abs().max() < 1e-5
+    ref = run(GenerateOptions())
+    errs = []
+    for margin in (16, 96):
+        monkeypatch.setattr(M, "REFINE_MARGIN", margin)
+        got = run(GenerateOptions(), block=80)
+        errs.append(max(float((got.mu - ref.mu).abs().max()), float((got.Lp - ref.Lp).abs().max())))
+    assert errs[1] < 5e-3 and errs[1] < 0.6 * errs[0], errs
+    mu, Lp = resample_motion(ref, 1500, 37.5)
+    monkeypatch.setattr(M, "_RESAMPLE_BLOCK", 97)
+    mu2, Lp2 = resample_motion(ref, 1500, 37.5)
+    assert torch.equal(mu, mu2) and torch.equal(Lp, Lp2)
