@@ -158,8 +158,9 @@ def _av_blocks(path: str, max_seconds: Optional[float] = None, too_long=None):
 def _decode_av(path: str, max_seconds: Optional[float] = None, too_long=None):
     """(mono samples (n,) float32, rate) of the whole file through PyAV (_av_blocks)."""
     chunks, rate = [], 0
-    for a, rate in _av_blocks(path, max_seconds, too_long):
+    for a, r in _av_blocks(path, max_seconds, too_long):
         chunks.append(a)
+        rate = r
     if not chunks:
         return np.zeros(0, np.float32), int(rate)
     return np.concatenate(chunks).astype(np.float32, copy=False), int(rate)
