@@ -433,7 +433,7 @@ def phase_motion(c) -> None:
     c.gpt_cpu10, c.gpt_cpu120 = (_median([t for _, t in runs[k]]) for k in (10, 120))
     c.log(f"bench: GPT {c.gpt10:.2f} s for 10 s, {c.gpt120:.2f} s for 120 s ({c.gpt120 / c.gpt10:.1f}x; "
           f"CPU time {c.gpt_cpu120 / c.gpt_cpu10:.1f}x)")
-    m10 = torch.from_numpy(c.mfcc10).float().to(dev)[None]
+    m10 = torch.from_numpy(np.asarray(c.mfcc10)).float().to(dev)[None]
     with torch.inference_mode():
         model.refine(m10[:, :8])
         c.t_refine = _median([_timed(lambda: model.refine(m10), dev)[0] for _ in range(3)])
