@@ -328,10 +328,158 @@ def _row_metrics(ae, real_f, all_rows: dict, beats, seed: int) -> dict:
     return results
 
 
+# ------------------------------------------------------------------ frame space
+
+POSE_ROWS_EXTRA = "GT rendered"        # the GT motion through the generator (diagnostic)
+POSE_KEYS = ("FGD_pose", "BC_pose", "Diversity_pose", "Diversity_pose_std", "amplitude_pose")
+
+
+def pose_subset(n: int, limit: int) -> list[int]:
+    """Indices of the clips the frame-space metrics render: all (limit 0), or `limit`
+    spread evenly over the n clips."""
+    if limit <= 0 or limit >= n:
+        return list(range(n))
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, limit)})
+
+
+@torch.no_grad()
+def render_joints(model, pose_net, source: np.ndarray, motions: dict, dev, precision: str = "auto",
+                  batch: int = 32) -> dict:
+    """One clip: the generator renders each motion (T, K, 5) of `motions` against the
+    clip's first real frame `source` (S, S, 3) uint8, at the model's size; the pose
+    extractor reads the frames -> {name: joints (T, J, 2)}."""
+    from ..render import FrameRenderer
+    from ..training.data import frames_to_tensor
+    r = FrameRenderer(model, frames_to_tensor(source[None], dev), precision=precision)
+    out = {}
+    for name, m in motions.items():
+        m = torch.from_numpy(np.ascontiguousarray(m, np.float32)).to(dev)
+        js = []
+        for a in range(0, m.shape[0], batch):
+            frames = r.render(m[a:a + batch, :, :2], m[a:a + batch, :, 2:])
+            js.append(pose_net(frames.float()).cpu().numpy())
+        out[name] = np.concatenate(js)
+    return out
+
+
+def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: int, dev,
+                 precision: str = "auto") -> tuple[dict, dict]:
+    """FGD_pose, BC_pose, Diversity_pose and amplitude_pose of every row (clips `idx`),
+    on the extractor's joints of the rendered frames against those of the real frames.
+    -> (results by row, info)."""
+    names = pose_net.names
+    gen_rows = [n for n in ROWS if n != "GT"]
+    joints = {n: [] for n in gen_rows + [POSE_ROWS_EXTRA]}
+    real = []
+    t0 = time.monotonic()
+    for c, i in enumerate(idx):
+        clip = ds[i]
+        real.append(pose_net.extract(np.asarray(clip.frames), device=dev))
+        ms = {n: rows[n][i] for n in gen_rows if np.isfinite(rows[n][i]).all()}
+        ms[POSE_ROWS_EXTRA] = rows["GT"][i]
+        got = render_joints(model, pose_net, np.asarray(clip.frames[0]), ms, dev, precision)
+        for n in joints:
+            joints[n].append(got.get(n))
+        if (c + 1) % 10 == 0 or c + 1 == len(idx):
+            _log(f"frame space: rendered {c + 1}/{len(idx)} clips x {len(ms)} rows "
+                 f"({time.monotonic() - t0:.1f} s)")
+    real = np.stack(real)
+    real_f = Mx.pose_features(real, names)
+    scale = Mx.pose_feature_scale(real_f)
+    real_fs = real_f / scale
+    cb = [beats[i] for i in idx]
+    out = {}
+    for n in ["GT"] + gen_rows + [POSE_ROWS_EXTRA]:
+        if n == "GT":
+            x = real
+        elif any(j is None for j in joints[n]):
+            out[n] = {k: float("nan") for k in POSE_KEYS}
+            continue
+        else:
+            x = np.stack(joints[n])
+        f = Mx.pose_features(x, names) / scale
+        dm, dsd = Mx.diversity_of_features(f, 400, 5, seed)
+        out[n] = {"FGD_pose": 0.0 if n == "GT" else Mx.frechet_distance(real_fs, f),
+                  "BC_pose": Mx.mean_bc(cb, list(x), NATIVE_FPS),
+                  "Diversity_pose": dm, "Diversity_pose_std": dsd,
+                  "amplitude_pose": Mx.amplitude_ratio(x, real, names)}
+    halves = Mx.frechet_distance(real_fs[0::2], real_fs[1::2]) if len(real_fs) >= 4 else None
+    info = {"clips": len(idx), "frames_per_row": int(sum(len(real[k]) for k in range(len(real)))),
+            "precision": precision, "feature": f"pose_features: windows of {Mx.POSE_WINDOW} "
+            f"frames every {Mx.POSE_STRIDE}, {real_f.shape[1]} dims, scaled by the real "
+            f"frames' std", "windows": int(len(real_f)),
+            "real_fgd_halves": _finite(halves) if halves is not None else None,
+            "wrist_speed_real": Mx.wrist_speed(real, names),
+            "seconds": round(time.monotonic() - t0, 1)}
+    return out, info
+
+
+def _video_joints(ds, motion: dict, part: tuple = (0.0, 1.0)):
+    """Regions (n, K, 5) and joints (n, J, 2) of the frames from fraction part[0] to
+    part[1] of each of ds's videos that have joints; (None, None) when none has."""
+    R, Y = [], []
+    for vi, v in enumerate(ds.videos):
+        j = ds.joints(vi)
+        if j is None or v["id"] not in motion:
+            continue
+        m = motion[v["id"]]
+        n = min(len(m), len(j))
+        a, b = int(part[0] * n), int(part[1] * n)
+        R.append(np.asarray(m[a:b]))
+        Y.append(np.asarray(j[a:b], np.float32))
+    if not R:
+        return None, None
+    return np.concatenate(R), np.concatenate(Y)
+
+
+def keypoint_metrics(data: str, cfg, motion: dict, unseen=None) -> dict:
+    """motion.keypoint_error (a linear map from regions to the 2D joints fitted on the
+    frames of DATA's train videos, measured on its test videos; without test videos the
+    last quarter of every video is held out) and keypoint_error_unseen_looks (the same map
+    on every frame of the `unseen` dataset, (ClipDataset, its motion)); None where the
+    footage has no joints."""
+    from ..training.data import ClipDataset
+    out = {"keypoint_error": None, "keypoint_error_unseen_looks": None, "keypoint_frames": None}
+    Rtr, Ytr = _video_joints(ClipDataset(data, "train", cfg), motion)
+    Rte, Yte = _video_joints(ClipDataset(data, "test", cfg), motion)
+    how = "train videos -> test videos"
+    if Rtr is None or Rte is None:
+        al = ClipDataset(data, "all", cfg)
+        Rtr, Ytr = _video_joints(al, motion, (0.0, 0.75))
+        Rte, Yte = _video_joints(al, motion, (0.75, 1.0))
+        how = "first 3/4 of every video -> last 1/4"
+    if Rtr is None or Rte is None:
+        return out
+    reg = Mx.KeypointRegression().fit(Rtr, Ytr)
+    out["keypoint_error"] = reg.error(Rte, Yte)
+    out["keypoint_frames"] = {"fit": int(len(Rtr)), "held_out": int(len(Rte)), "split": how}
+    if unseen is not None:
+        Ru, Yu = _video_joints(*unseen)
+        if Ru is not None and Yu.shape[1:] == Ytr.shape[1:]:
+            out["keypoint_error_unseen_looks"] = reg.error(Ru, Yu)
+            out["keypoint_frames"]["unseen_looks"] = int(len(Ru))
+    return out
+
+
+def pose_table(rows: dict) -> str:
+    lines = ["| method (frame space) | FGD_pose | BC_pose | Diversity_pose | wrist speed / real |",
+             "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        if r.get("FGD_pose") is None and r.get("BC_pose") is None:
+            continue
+        div = _fmt(r.get("Diversity_pose"), 3)
+        if r.get("Diversity_pose_std") is not None:
+            div += f" ± {r['Diversity_pose_std']:.3f}"
+        lines.append(f"| {name} | {_fmt(r.get('FGD_pose'))} | {_fmt(r.get('BC_pose'))} | {div} | "
+                     f"{_fmt(r.get('amplitude_pose'))} |")
+    return "\n".join(lines)
+
+
 def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              train_fgd_ae: bool = False, fgd_ae_path: str | None = None,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
-             pairs: int = STAGE1_PAIRS, device: str = "auto") -> dict:
+             pairs: int = STAGE1_PAIRS, device: str = "auto", pose_path: str | None = None,
+             unseen_data: str | None = None, pose_clips: int = 0) -> dict:
     from ..audio import pool_to_codes
     from ..training.data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
@@ -406,10 +554,43 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     stage1 = Mx.stage1_metrics(model, batches())
     stage1["image_size"] = cfg.image_size
 
+    # --- frame space: the extractor's joints of rendered and real frames ------------------
+    pose_net, pose_info = None, {"extractor": None}
+    if pose_path:
+        from .pose import load_pose
+        pose_net = load_pose(pose_path, dev)
+        pose_info["extractor"] = os.path.abspath(pose_path)
+    all_rows = {"GT": gt, **{k: np.stack(v) for k, v in rows_motion.items()}}
+    for r in results.values():
+        r.update({k: None for k in POSE_KEYS})
+    if pose_net is not None:
+        idx = pose_subset(len(ds), pose_clips)
+        _log(f"frame space: rendering {len(idx)} clips x {len(ROWS)} rows and reading their joints")
+        fs, info = _frame_space(model, pose_net, ds, idx, all_rows, beats, seed, dev)
+        for n in ROWS:
+            results[n].update(fs[n])
+        pose_info.update(info)
+        pose_info["GT rendered"] = {k: _finite(v) for k, v in fs[POSE_ROWS_EXTRA].items()}
+
+    # --- keypoint error of the regions, the extractor's own error ---------------------
+    unseen = None
+    if unseen_data:
+        uds = ClipDataset(unseen_data, "all", cfg)
+        unseen = (uds, _motion_of(uds, model, dev, "unseen looks"))
+    kp = keypoint_metrics(data, cfg, motion, unseen)
+    stage1.update(kp)
+    stage1["amplitude_ratio"] = results["ANGIE"].get("amplitude_pose")
+    if pose_net is not None:
+        from .pose import dataset_error
+        stage1["pose_error"] = dataset_error(pose_net, ds)["error"]
+        stage1["pose_error_unseen_looks"] = (dataset_error(pose_net, unseen[0])["error"]
+                                             if unseen is not None else None)
+
     n_beats = sum(int(((b >= 0) & (b < T / NATIVE_FPS)).sum()) for b in beats)
     out = {
         "rows": {k: {kk: _finite(vv) for kk, vv in r.items()} for k, r in results.items()},
         "motion": {k: (_finite(v) if isinstance(v, float) else v) for k, v in stage1.items()},
+        "pose": pose_info,
         "split": split, "clips": len(ds), "videos": len(ds.videos), "clip_frames": T,
         "fgd_ae": ae_src, "gt_fgd_halves": _finite(halves) if halves is not None else None,
         "noquant": f"ContinuousRegressor trained here on {len(train_ds.videos)} "
@@ -443,6 +624,13 @@ def main(argv: list[str]) -> int:
                    help=f"steps of the w/o-quantization regressor (default {NOQUANT_STEPS})")
     p.add_argument("--pairs", type=int, default=STAGE1_PAIRS,
                    help=f"frame pairs of the stage-1 metrics (default {STAGE1_PAIRS})")
+    p.add_argument("--pose", default=None, help="pose extractor (RUN/pose.safetensors from "
+                   "`train --stage pose`): adds the frame-space metrics FGD_pose, BC_pose, "
+                   "Diversity_pose and motion.amplitude_ratio")
+    p.add_argument("--unseen-data", default=None, help="a prepared dataset of looks never used "
+                   "in training (synth --looks unseen): motion.keypoint_error_unseen_looks")
+    p.add_argument("--pose-clips", type=int, default=0, help="render this many clips, spread "
+                   "over the split, for the frame-space metrics (default 0: all)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads of torch (default: torch's choice; 1 is often fastest "
@@ -455,13 +643,24 @@ def main(argv: list[str]) -> int:
     for name in ("fgd_steps", "noquant_steps", "pairs"):
         if getattr(a, name) < 1:
             raise AngieInputError(f"--{name.replace('_', '-')} must be at least 1")
+    if a.pose_clips < 0:
+        raise AngieInputError("--pose-clips must be 0 (all) or more")
     res = evaluate(a.model, a.data, a.split, a.seed, a.train_fgd_ae, a.fgd_ae, a.fgd_steps,
-                   a.noquant_steps, a.pairs, a.device)
+                   a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips)
     print(f"{res['clips']} {res['split']} clips ({res['videos']} videos) of {res['clip_frames']} "
           f"frames; FGD autoencoder: {res['fgd_ae']}\n")
     print(markdown_table(res["rows"]))
     print()
     print(stage1_table(res["motion"]))
+    if res["pose"]["extractor"]:
+        print()
+        print(pose_table(res["rows"]))
+    m = res["motion"]
+    print()
+    print(f"keypoint error (regions -> joints, fraction of the side): {_fmt(m.get('keypoint_error'), 4)}; "
+          f"unseen looks: {_fmt(m.get('keypoint_error_unseen_looks'), 4)}; amplitude ratio: "
+          f"{_fmt(m.get('amplitude_ratio'))}; pose extractor error: {_fmt(m.get('pose_error'), 4)}"
+          f" (unseen looks {_fmt(m.get('pose_error_unseen_looks'), 4)})")
     if a.json:
         tmp = f"{a.json}.tmp-{os.getpid()}"
         folder = os.path.dirname(os.path.abspath(a.json))

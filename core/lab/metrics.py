@@ -302,3 +302,109 @@ def reconstruction_l1(model, pairs) -> float:
 def region_distance(model, pairs) -> float:
     """Mean distance between region means of driving and reconstructed frames (grid units)."""
     return stage1_metrics(model, pairs)["region_distance"]
+
+
+# ------------------------------------------------------------- frame space (2D joints)
+#: frames per window of the pose features (1.28 s at 25 fps) and the step between windows
+POSE_WINDOW = 32
+POSE_STRIDE = 16
+#: floor of a pose feature's standard deviation (features are in fractions of the side)
+POSE_SCALE_FLOOR = 1e-4
+
+
+def _joint_clips(clips) -> np.ndarray:
+    x = np.asarray(clips, np.float64)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4 or x.shape[-1] != 2:
+        raise ValueError(f"joint clips must be (N, T, J, 2); got {x.shape}")
+    return x
+
+
+def pose_features(clips, names, window: int = POSE_WINDOW, stride: int = POSE_STRIDE) -> np.ndarray:
+    """Fixed kinematic and geometric features of 2D joint clips (N, T, J, 2) (fractions of
+    the side), one row per window of `window` frames every `stride` (one window over the
+    whole clip when it is shorter): per joint its mean position relative to the neck
+    (where the arms are held, 2J), its mean speed and its mean acceleration magnitude
+    (per frame, 2 x J): (N * windows, 4J), clips window-major within each clip."""
+    x = _joint_clips(clips)
+    N, T, J, _ = x.shape
+    names = list(names)
+    window = min(window, T)
+    starts = list(range(0, T - window + 1, max(1, stride)))
+    feats = []
+    for s in starts:
+        w = x[:, s:s + window]
+        ref = w[:, :, names.index("neck")][:, :, None] if "neck" in names else w.mean(2, keepdims=True)
+        pos = (w - ref).mean(1).reshape(N, -1)
+        v = np.diff(w, axis=1)
+        speed = np.linalg.norm(v, axis=-1).mean(1) if window > 1 else np.zeros((N, J))
+        acc = (np.linalg.norm(np.diff(v, axis=1), axis=-1).mean(1) if window > 2
+               else np.zeros((N, J)))
+        feats.append(np.concatenate([pos, speed, acc], 1))
+    return np.stack(feats, 1).reshape(N * len(starts), -1)
+
+
+def pose_feature_scale(reference: np.ndarray) -> np.ndarray:
+    """Per-feature standard deviation of the reference (real) features, floored: the unit
+    each feature is measured in for FGD_pose and Diversity_pose."""
+    return np.maximum(np.asarray(reference, np.float64).std(axis=0), POSE_SCALE_FLOOR)
+
+
+def wrist_speed(clips, names) -> float:
+    """Mean speed of the two wrists (fraction of the side per frame) over frames and clips
+    of joint clips (N, T, J, 2)."""
+    x = _joint_clips(clips)
+    names = list(names)
+    idx = [names.index(n) for n in ("r_wrist", "l_wrist") if n in names]
+    if not idx:
+        raise ValueError("wrist_speed needs joints named r_wrist / l_wrist")
+    if x.shape[1] < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(x[:, :, idx], axis=1), axis=-1).mean())
+
+
+def amplitude_ratio(generated, real, names) -> float:
+    """Gesture amplitude: mean wrist speed of the generated joint clips over that of the
+    real ones (1: as lively; 0: still); NaN when the real wrists never move."""
+    r = wrist_speed(real, names)
+    return wrist_speed(generated, names) / r if r > 0 else float("nan")
+
+
+class KeypointRegression:
+    """MRAA's measure of how well regions capture parts: a linear map (least squares with
+    a small ridge on standardised inputs) from a frame's region means and L factors
+    (K x 5 numbers) to its 2D joints (J x 2)."""
+
+    def __init__(self, ridge: float = 1e-3):
+        self.ridge = float(ridge)
+
+    @staticmethod
+    def _x(regions) -> np.ndarray:
+        r = np.asarray(regions, np.float64)
+        return r.reshape(r.shape[0], -1)
+
+    def fit(self, regions, joints) -> "KeypointRegression":
+        """regions (N, K, 5), joints (N, J, 2)."""
+        X, Y = self._x(regions), np.asarray(joints, np.float64)
+        if X.shape[0] != Y.shape[0] or X.shape[0] < 2:
+            raise ValueError(f"keypoint regression needs matching frames; got {X.shape[0]} "
+                             f"regions and {Y.shape[0]} joints")
+        self.shape = Y.shape[1:]
+        Y = Y.reshape(len(Y), -1)
+        self.mean, self.std = X.mean(0), np.maximum(X.std(0), 1e-8)
+        Z = np.concatenate([(X - self.mean) / self.std, np.ones((len(X), 1))], 1)
+        reg = self.ridge * len(X) * np.eye(Z.shape[1])
+        reg[-1, -1] = 0.0                                   # the bias is not shrunk
+        self.W = np.linalg.solve(Z.T @ Z + reg, Z.T @ Y)
+        return self
+
+    def predict(self, regions) -> np.ndarray:
+        X = self._x(regions)
+        Z = np.concatenate([(X - self.mean) / self.std, np.ones((len(X), 1))], 1)
+        return (Z @ self.W).reshape(len(X), *self.shape)
+
+    def error(self, regions, joints) -> float:
+        """Mean Euclidean joint error, in the joints' units (fractions of the side)."""
+        d = np.linalg.norm(self.predict(regions) - np.asarray(joints, np.float64), axis=-1)
+        return float(d.mean())

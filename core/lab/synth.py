@@ -648,6 +648,24 @@ class _Renderer:
             sk[side] = (sh, el, wr, hd)
         return sk
 
+    def points(self, J) -> np.ndarray:
+        """(T, len(synth_draw.POINTS), 2) float64 pixel positions, the convention of
+        version 3's `Renderer.points` (x right, y down, pixel k spanning [k, k + 1)).
+        Version 2 draws no nose and no hips: the nose is the face's centre line between
+        the eyes and the mouth, the hips lie on the torso 0.95 below the shoulder line at
+        0.57 of its half width (version 3's proportions; often below the frame)."""
+        b = self.style["body"]
+        sk = self.skeleton(J)
+        hh = sk["hh"]
+        pts = [self._head_point(sk, 0.0, -hh), self._head_point(sk, 0.0, 0.20 * hh),
+               np.stack([sk["xc"], sk["sy"]], 1)]
+        for part in (0, 1, 2):                      # shoulders, elbows, wrists
+            pts += [sk["r"][part], sk["l"][part]]
+        pts += [sk[s][2] + 2.2 * b["hand_r"] * sk[s][3] for s in ("r", "l")]  # the hand's far end
+        for s in (-1.0, 1.0):
+            pts.append(np.stack([sk["xc"] + s * 0.57 * b["torso_w"], sk["sy"] + 0.95], 1))
+        return (np.stack(pts, 1) + 1.0) * self.size / 2.0
+
     def _head_point(self, sk, lx, ly):
         """Point at (lx, ly) in the head's rotated frame, (T, 2)."""
         c, s = np.cos(sk["roll"]), np.sin(sk["roll"])
@@ -788,12 +806,12 @@ def _renderer(style: dict, meta: dict, size: int):
 
 
 def _add_points(meta: dict, r) -> None:
-    """meta["joints_2d"]: (T, len(POINTS), 2) pixel positions (version 3)."""
-    if meta["version"] >= 3:
-        meta["joints_2d_names"] = list(POINTS)
-        meta["joints_2d_units"] = ("pixels, x right and y down from the image's top left "
-                                   "corner, pixel k spanning [k, k + 1); may lie outside it")
-        meta["joints_2d"] = r.points(meta["joints"])
+    """meta["joints_2d"]: (T, len(POINTS), 2) pixel positions (version 2 too, from its
+    own skeleton: the pixels of version 2 are unchanged)."""
+    meta["joints_2d_names"] = list(POINTS)
+    meta["joints_2d_units"] = ("pixels, x right and y down from the image's top left "
+                               "corner, pixel k spanning [k, k + 1); may lie outside it")
+    meta["joints_2d"] = r.points(meta["joints"])
 
 
 def _meta_json(meta: dict) -> dict:

@@ -290,6 +290,12 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float) -> str:
         meta = os.path.join(s.path, "meta.json")
         if os.path.exists(meta):
             parts["files"].append(stat(meta))
+            try:
+                with open(meta, encoding="utf-8") as f:
+                    if '"joints_2d"' in f.read():
+                        parts["joints"] = 1         # prepared with joints.npy
+            except OSError:
+                pass
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 
@@ -411,7 +417,50 @@ def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
         j += rep
     sink.flush()
     return {"src_fps": fps_in, "src_w": src_w, "src_h": src_h, "src_frames": len(names),
-            "video_start": 0.0, "audio_start": 0.0, "n_video": sink.n, "box": list(box or [])}
+            "video_start": 0.0, "audio_start": 0.0, "n_video": sink.n, "box": list(box or []),
+            "src_index": src_idx[:sink.n]}
+
+
+def source_joints(s: Source, info: dict, n: int):
+    """The 2D joints of a frame folder's meta.json (`joints_2d`, source pixels per source
+    frame, as `synth` writes them) for the n prepared frames, in the prepared square's
+    frame normalised to [0, 1] of its side: (n, J, 2) float32 and the joint names, or
+    None when the meta has no joints (any other footage) or they do not fit the frames."""
+    if s.kind != "frames":
+        return None
+    path = os.path.join(s.path, "meta.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+        if '"joints_2d"' not in text:
+            return None
+        m = json.loads(text)
+        pts = np.asarray(m["joints_2d"], np.float64)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    idx = np.asarray(info.get("src_index", []), np.int64)[:n]
+    box = info.get("box") or []
+    if (pts.ndim != 3 or pts.shape[-1] != 2 or len(idx) < n or len(box) != 3
+            or pts.shape[0] < info.get("src_frames", 0) or not np.isfinite(pts).all()):
+        return None
+    x0, y0, side = (float(v) for v in box)
+    out = (pts[idx] - np.array([x0, y0])) / side
+    names = m.get("joints_2d_names") or [f"joint_{k}" for k in range(pts.shape[1])]
+    return out.astype(np.float32), [str(x) for x in names]
+
+
+def _source_look(s: Source) -> dict:
+    """{"look", "look_split"} of a synthetic clip's meta.json (version 3), else {}."""
+    if s.kind != "frames":
+        return {}
+    try:
+        with open(os.path.join(s.path, "meta.json"), encoding="utf-8") as f:
+            m = json.load(f)
+        lk = m.get("look")
+        return {"look": str(lk["name"]), "look_split": str(m.get("look_split", ""))} \
+            if isinstance(lk, dict) and "name" in lk else {}
+    except (OSError, ValueError, TypeError):
+        return {}
 
 
 def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: float,
@@ -477,12 +526,23 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         np.save(os.path.join(tmp, "mfcc.npy"), mf.astype(np.float32))
         np.save(os.path.join(tmp, "onset.npy"), on.astype(np.float32))
         sf.write(os.path.join(tmp, "audio.wav"), wave, cfg.audio.sample_rate, subtype="FLOAT")
+        joints = source_joints(s, info, n)
+        extra = {}
+        if joints is not None:
+            np.save(os.path.join(tmp, "joints.npy"), joints[0])
+            extra = {"joints_2d_names": joints[1],
+                     "joints_2d_units": "x right, y down, fraction of the prepared square's "
+                                        "side from its top left corner (may lie outside 0..1)"}
+        look = _source_look(s)
+        if look:
+            extra.update(look)
         meta = {"id": s.vid, "speaker": s.speaker, "kind": s.kind,
                 "source": s.path, "audio_source": s.audio or s.path,
                 "fps": NATIVE_FPS, "n_frames": int(n), "image_size": cfg.image_size,
                 "duration_s": n / NATIVE_FPS, "crop": list(crop) if crop else None,
                 "framing": "centre square" if crop is None else "crop", "signature": sig,
-                **{k: v for k, v in info.items() if k != "n_video"}}
+                **{k: v for k, v in info.items() if k not in ("n_video", "src_index")},
+                **extra}
         with open(os.path.join(tmp, "meta.json"), "w", encoding="utf-8") as f:
             json.dump(meta, f, indent=1)
         if os.path.exists(final):
@@ -524,7 +584,9 @@ def prepare(src: str, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
             log(f"[{i + 1}/{len(sources)}] {rel}: skipped: {e}")
             continue
         videos.append({"id": meta["id"], "speaker": meta["speaker"], "n_frames": meta["n_frames"],
-                       "source": rel})
+                       "source": rel,
+                       **({"joints": True} if meta.get("joints_2d_names") else {}),
+                       **({k: meta[k] for k in ("look", "look_split") if meta.get(k)})})
         dt = time.monotonic() - t0
         el = time.monotonic() - t_start
         eta = el / (i + 1) * (len(sources) - i - 1)
@@ -657,6 +719,25 @@ class ClipDataset:
                                       "prepare the data again") from None
             self._arrays[vi] = a
         return a
+
+    def joints(self, vi: int):
+        """The 2D joints (n_frames, J, 2) float32 of video vi (fraction of the side; from a
+        synthetic clip's meta.json), or None where the footage has none."""
+        if not self.videos[vi].get("joints"):
+            return None
+        path = os.path.join(self.video_dir(vi), "joints.npy")
+        try:
+            return np.load(path, mmap_mode="r")
+        except (OSError, ValueError) as e:
+            raise AngieInputError(f"dataset video '{path}' is damaged or missing ({e}); "
+                                  "prepare the data again") from None
+
+    def joint_names(self, vi: int):
+        try:
+            with open(os.path.join(self.video_dir(vi), "meta.json"), encoding="utf-8") as f:
+                return json.load(f).get("joints_2d_names")
+        except (OSError, ValueError):
+            return None
 
     def __getitem__(self, i: int) -> Clip:
         vi, s = self.clips[i]

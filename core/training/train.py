@@ -20,11 +20,11 @@ import torch.nn.functional as F
 from ..config import ModelConfig, load_config
 from ..errors import AngieInputError
 
-STAGE_ORDER = ("motion", "vq", "gpt", "fgd")
+STAGE_ORDER = ("motion", "vq", "gpt", "fgd", "pose")
 STAGE_ID = {s: i for i, s in enumerate(STAGE_ORDER)}
-NEEDS = {"motion": (), "vq": ("motion",), "gpt": ("motion", "vq"), "fgd": ("motion",)}
-DEFAULT_STEPS = {"motion": 20000, "vq": 20000, "gpt": 20000, "fgd": 2000}
-DEFAULT_BATCH = {"motion": 8, "vq": 32, "gpt": 32, "fgd": 32}
+NEEDS = {"motion": (), "vq": ("motion",), "gpt": ("motion", "vq"), "fgd": ("motion",), "pose": ()}
+DEFAULT_STEPS = {"motion": 20000, "vq": 20000, "gpt": 20000, "fgd": 2000, "pose": 1500}
+DEFAULT_BATCH = {"motion": 8, "vq": 32, "gpt": 32, "fgd": 32, "pose": 32}
 PYRAMID_SCALES = (1.0, 0.5, 0.25, 0.125)
 PERCEPTUAL_WEIGHT = 10.0
 EQUIVARIANCE_WEIGHT = 10.0
@@ -991,7 +991,62 @@ class FGDRun(_OnMotionRun):
         return {"steps": self.steps}
 
 
-RUNS = {r.stage: r for r in (MotionRun, VQRun, GPTRun, FGDRun)}
+class PoseRun(StageRun):
+    """The evaluation's pose extractor (core/lab/pose.py) on the frames and 2D joints of
+    the training videos; RUN/pose.safetensors, beside the model.  Not part of --all."""
+
+    stage = "pose"
+
+    @staticmethod
+    def default_lr(cfg: ModelConfig) -> float:
+        return 2e-3
+
+    def execute(self) -> dict:
+        from .data import ClipDataset
+        try:
+            from ..lab import pose as P
+        except ModuleNotFoundError as e:
+            if e.name not in ("core.lab", "core.lab.pose"):
+                raise
+            raise AngieInputError("the pose stage trains the evaluation's pose extractor, which "
+                                  "belongs to the lab the extension does not ship; train it from "
+                                  "a source checkout of the project") from None
+        ds = ClipDataset(self.data, "train")
+        got = P.dataset_joints(ds)
+        if not got:
+            raise AngieInputError(f"dataset '{self.data}' has no training video with 2D joints; "
+                                  "prepare synthetic footage (python -m core synth) for the pose "
+                                  "extractor")
+        names = ds.joint_names(got[0][0])
+        if self.dist.main:
+            t0 = time.monotonic()
+            last = [t0]
+
+            def progress(step, steps, loss):
+                now = time.monotonic()
+                if now - last[0] >= self.log_every or step == steps or step == 1:
+                    last[0] = now
+                    ips = step / max(now - t0, 1e-9)
+                    _log(f"train pose: step {step}/{steps} loss {loss:.5g} {ips:.2f} it/s "
+                         f"ETA {_fmt_time((steps - step) / max(ips, 1e-9))}")
+            _log(f"train pose: {len(got)} videos, {sum(len(f) for _, f, _ in got)} frames, "
+                 f"{len(names)} joints, steps {self.steps}, batch {self.batch}, lr {self.lr:g}")
+            net = P.train_pose([f for _, f, _ in got], [j for _, _, j in got], names, self.steps,
+                               self.seed, self.batch, self.lr, progress, self.dist.device)
+            test = P.dataset_error(net.cpu(), ClipDataset(self.data, "test"))
+            if test["error"] is not None:
+                _log(f"train pose: mean joint error on the {test['frames']} test frames "
+                     f"{test['error']:.4f} of the side (mean pose {test['mean_pose_error']:.4f})")
+            P.save_pose(self.final_path, net, self.cfg,
+                        {"trained_steps": str(self.steps), "seed": str(self.seed),
+                         "final_loss": f"{net.loss_history[-1]:.6g}",
+                         "test_error": "" if test["error"] is None else f"{test['error']:.6g}"})
+            _log(f"train pose: wrote {self.final_path}")
+        self.dist.barrier()
+        return {"steps": self.steps}
+
+
+RUNS = {r.stage: r for r in (MotionRun, VQRun, GPTRun, FGDRun, PoseRun)}
 
 
 def default_lr(stage: str, cfg: ModelConfig) -> float:
@@ -1121,7 +1176,7 @@ def main(argv: list[str]) -> int:
             if dist.main:
                 _log(f"train {a.stage}: done in {_fmt_time(time.monotonic() - t0)}")
             return 0
-        stages = [s for s in STAGE_ORDER if s != "fgd" or not a.no_fgd]
+        stages = [s for s in STAGE_ORDER if s != "pose" and (s != "fgd" or not a.no_fgd)]
         times = {}
         for st in stages:
             t0 = time.monotonic()

@@ -172,3 +172,40 @@ def test_prepare_nothing_usable_exits_2(tmp_path):
     write_mp4(str(src / "mute.mp4"), 40, 25, 32, 32, None)
     assert main(["prepare", "--src", str(src), "--out", str(tmp_path / "d"),
                  "--config", write_config(tmp_path)]) == 2
+
+
+def test_prepare_carries_the_2d_joints_into_the_square(tmp_path):
+    """A frame folder whose meta.json has joints_2d (synth's layout) gets joints.npy: per
+    prepared frame (resampled 50 -> 25 fps: source frame 2n), in the centre square of the
+    40 x 32 pictures (x from 4), as fractions of its side; a folder without joints gets none."""
+    from helpers import speechlike, write_image, write_wav
+    src = tmp_path / "src"
+    n_src = 66
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(0, 40, (n_src, 3, 2))
+    pts[:, 0] = [[4 + 0.25 * i, 3.0] for i in range(n_src)]        # joint 0 tells the frame
+    for name, joints in (("with", True), ("without", False)):
+        d = src / "spk" / name
+        (d / "frames").mkdir(parents=True)
+        for i in range(n_src):
+            write_image(str(d / "frames" / f"{i + 1:06d}.png"), np.full((32, 40, 3), i % 200, np.uint8))
+        write_wav(str(d / "audio.wav"), speechlike(n_src / 50.0))
+        meta = {"fps": 50.0}
+        if joints:
+            meta.update({"joints_2d": pts.tolist(), "joints_2d_names": ["a", "b", "c"]})
+        with open(d / "meta.json", "w") as f:
+            json.dump(meta, f)
+    data = str(tmp_path / "data")
+    idx = prepare(str(src), data, mini_cfg(), progress=False, test_fraction=0.0)
+    by_id = {v["id"]: v for v in idx["videos"]}
+    assert by_id["spk__with"].get("joints") is True and "joints" not in by_id["spk__without"]
+    ds = ClipDataset(data, "all", mini_cfg())
+    vi = [v["id"] for v in ds.videos].index("spk__with")
+    j = np.asarray(ds.joints(vi))
+    n = ds.videos[vi]["n_frames"]
+    assert j.shape == (n, 3, 2) and j.dtype == np.float32 and n == 33
+    want = (pts[2 * np.arange(n)] - np.array([4.0, 0.0])) / 32.0
+    np.testing.assert_allclose(j, want, atol=1e-6)
+    assert ds.joint_names(vi) == ["a", "b", "c"]
+    assert ds.joints([v["id"] for v in ds.videos].index("spk__without")) is None
+    assert not os.path.exists(os.path.join(data, "videos", "spk__without", "joints.npy"))

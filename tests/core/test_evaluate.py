@@ -10,6 +10,7 @@ import torch
 from helpers import speechlike, write_image, write_wav
 from core.lab import evaluate as E
 from core.lab.evaluate import ROWS
+from core.lab.synth_draw import POINTS
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -32,8 +33,12 @@ def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
         env = np.array([np.abs(wave[i * hop:(i + 1) * hop]).mean() for i in range(n)])
         env = env / (env.max() + 1e-9)
         yy, xx = np.mgrid[0:size, 0:size]
+        joints = []
         for i in range(n):
             cy, cx = 40 - 16 * env[i], 28 + 6 * v
+            # 13 "joints" around the blob (the synth's meta.json layout, pixels)
+            joints.append([[cx + 0.5 + dx, cy + 0.5 + dy] for dx, dy in
+                           zip(np.linspace(-6, 6, 13), np.linspace(-3, 3, 13))])
             img = np.zeros((size, size, 3), np.uint8)
             img[..., 0] = 40 + 20 * v
             img[..., 2] = (xx * 3) % 255
@@ -41,7 +46,7 @@ def _make_sources(root, n_videos=3, seconds=9.0, size=64, fps=25):
             img[blob] = (230, 190, 150)
             write_image(os.path.join(d, "frames", f"{i + 1:06d}.png"), img)
         with open(os.path.join(d, "meta.json"), "w") as f:
-            json.dump({"fps": fps}, f)
+            json.dump({"fps": fps, "joints_2d": joints, "joints_2d_names": POINTS}, f)
 
 
 @pytest.fixture(scope="module")
@@ -71,9 +76,15 @@ def test_derangement_never_overlaps():
 
 
 def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
+    from core.config import tiny
+    from core.lab.pose import PoseNet, save_pose
+    torch.manual_seed(2)
+    pose = str(tmp_path / "pose.safetensors")
+    save_pose(pose, PoseNet(POINTS, 32, 8, 8).eval(), tiny())     # untrained: the keys, not the values
     out = str(tmp_path / "eval.json")
     args = ["--model", tiny_model, "--data", dataset, "--json", out, "--seed", "1",
-            "--fgd-steps", "15", "--noquant-steps", "10", "--pairs", "4", "--device", "cpu"]
+            "--fgd-steps", "15", "--noquant-steps", "10", "--pairs", "4", "--device", "cpu",
+            "--pose", pose, "--pose-clips", "2", "--unseen-data", dataset]
     assert E.main(args) == 0
     printed = capsys.readouterr().out
     assert "| method | FGD | BC | Diversity | BC per motion beat |" in printed
@@ -89,11 +100,23 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
         assert r["BC_motion"] is None or 0 <= r["BC_motion"] <= 1
         assert r["FGD"] >= 0 and 0 <= r["BC"] <= 1 and r["Diversity"] >= 0
         assert f"| {name} |" in printed
+        for key in ("FGD_pose", "BC_pose", "Diversity_pose", "amplitude_pose"):
+            assert r[key] is not None and math.isfinite(r[key]), (name, key, r)
+        assert r["FGD_pose"] >= 0 and 0 <= r["BC_pose"] <= 1
     assert res["rows"]["GT"]["FGD"] == 0.0
+    assert res["rows"]["GT"]["FGD_pose"] == 0.0 and res["rows"]["GT"]["amplitude_pose"] == 1.0
+    assert "| method (frame space) | FGD_pose |" in printed
+    assert res["pose"]["clips"] == 2 and res["pose"]["GT rendered"]["FGD_pose"] >= 0
     assert res["split"] == "test" and res["clips"] >= 2
     assert res["fgd_ae"].startswith("trained on DATA's train split")
     m = res["motion"]
     assert m["frames"] == 4 and math.isfinite(m["L1"]) and math.isfinite(m["region_distance"])
+    # the joints ride on the blob the regions see; 2 train videos -> the test video
+    for key in ("keypoint_error", "keypoint_error_unseen_looks", "amplitude_ratio", "pose_error",
+                "pose_error_unseen_looks"):
+        assert m[key] is not None and m[key] >= 0, key
+    assert m["amplitude_ratio"] == res["rows"]["ANGIE"]["amplitude_pose"]
+    assert m["keypoint_frames"]["split"] == "train videos -> test videos"
 
     # an autoencoder from a file (train.py's RUN/fgd.safetensors); the motion rows are
     # generated again with the same seed, so BC (which does not use the autoencoder)
@@ -110,7 +133,9 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
     for name in ROWS:
         assert again["rows"][name]["BC"] == res["rows"][name]["BC"], name
         assert math.isfinite(again["rows"][name]["FGD"])
-    assert again["motion"] == res["motion"]
+    for k in ("L1", "region_distance", "keypoint_error"):
+        assert again["motion"][k] == res["motion"][k]
+    assert again["rows"]["ANGIE"]["FGD_pose"] is None and again["pose"]["extractor"] is None
 
 
 def test_eval_refuses_bad_split_sizes(tiny_model, dataset):

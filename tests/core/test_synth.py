@@ -242,7 +242,15 @@ def test_version_2_footage_is_unchanged():
     assert m2["version"] == 2 and m3["version"] == synth.VERSION == 3
     assert a3.tobytes() == a2.tobytes()
     assert np.array_equal(m3["joints"][:, :len(synth.JOINTS)], m2["joints"])
-    assert m3["joint_names"] == list(synth.JOINTS_V3) and "joints_2d" not in m2
+    assert m3["joint_names"] == list(synth.JOINTS_V3)
+    # version 2's 2D joints come from its own skeleton: on the drawn body, hands on skin
+    p2 = np.asarray(m2["joints_2d"])
+    assert p2.shape == (25, len(synth.POINTS), 2) and m2["joints_2d_names"] == list(synth.POINTS)
+    skin = np.asarray(synth.speaker_style(0)["appearance"]["skin"]) * 255
+    for k in range(0, 25, 6):
+        for name in ("r_wrist", "l_wrist", "nose"):
+            x, y = p2[k, synth.POINTS.index(name)]
+            assert np.abs(f2[k, int(y), int(x)] - skin).max() < 40, (k, name)
 
 
 @pytest.fixture(scope="module")
