@@ -1,4 +1,4 @@
-"""The paper's metrics, measured on region trajectories (no bpy; torch and numpy).
+"""The paper's metrics, on region trajectories and on 2D joints (no bpy; torch and numpy).
 
 Details: docs/ARCHITECTURE.md, "core/lab/metrics.py".
 """

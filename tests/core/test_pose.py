@@ -99,3 +99,37 @@ def test_amplitude_ratio_and_pose_features():
     scale = Mx.pose_feature_scale(f)
     assert Mx.frechet_distance(f / scale, f / scale) == 0.0
     assert Mx.frechet_distance(f / scale, Mx.pose_features(still, names) / scale) > 1.0
+
+
+def test_train_stage_pose_writes_the_extractor_and_refuses_footage_without_joints(
+        tmp_path, synth_data):
+    import json
+    import os
+
+    from helpers import mini_cfg, write_config, write_image
+    import soundfile as sf
+    from core.errors import AngieInputError
+    from core.training import train as TR
+    from core.training.data import prepare
+    src = tmp_path / "src"
+    for i in range(2):
+        audio, frames, meta = synth.render_clip(i, 40 + i, 1.5, 25, 32)
+        d = src / f"speaker_{i}" / "clip_0"
+        (d / "frames").mkdir(parents=True)
+        for k, img in enumerate(frames):
+            write_image(str(d / "frames" / f"{k + 1:06d}.png"), img)
+        sf.write(str(d / "audio.wav"), audio, 16000, subtype="PCM_16")
+        with open(d / "meta.json", "w") as f:
+            json.dump({"fps": 25.0, "joints_2d": np.asarray(meta["joints_2d"]).tolist(),
+                       "joints_2d_names": meta["joints_2d_names"]}, f)
+    data, run = str(tmp_path / "data"), str(tmp_path / "run")
+    prepare(str(src), data, mini_cfg(), progress=False)
+    cfg = write_config(tmp_path)
+    assert TR.main(["--stage", "pose", "--config", cfg, "--data", data, "--out", run,
+                    "--steps", "2", "--batch", "4", "--device", "cpu"]) == 0
+    net = P.load_pose(os.path.join(run, "pose.safetensors"))
+    assert net.names == list(synth.POINTS) and net.extra["trained_steps"] == "2"
+    assert net.extract(np.zeros((3, 32, 32, 3), np.uint8)).shape == (3, 13, 2)
+    with pytest.raises(AngieInputError, match="no training video with 2D joints"):
+        TR.main(["--stage", "pose", "--config", cfg, "--data", synth_data[1],
+                 "--out", str(tmp_path / "run2"), "--steps", "2"])
