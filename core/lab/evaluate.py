@@ -363,12 +363,12 @@ def render_joints(model, pose_net, source: np.ndarray, motions: dict, dev, preci
 
 
 def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: int, dev,
-                 precision: str = "auto") -> tuple[dict, dict]:
-    """FGD_pose, BC_pose, Diversity_pose and amplitude_pose of every row (clips `idx`),
-    on the extractor's joints of the rendered frames against those of the real frames.
-    -> (results by row, info)."""
+                 precision: str = "auto", only=None) -> tuple[dict, dict]:
+    """FGD_pose, BC_pose, Diversity_pose and amplitude_pose of every row (or of the rows
+    named in `only`; the others get None), clips `idx`, on the extractor's joints of the
+    rendered frames against those of the real frames.  -> (results by row, info)."""
     names = pose_net.names
-    gen_rows = [n for n in ROWS if n != "GT"]
+    gen_rows = [n for n in ROWS if n != "GT" and (only is None or n in only)]
     joints = {n: [] for n in gen_rows + [POSE_ROWS_EXTRA]}
     real = []
     t0 = time.monotonic()
@@ -388,7 +388,7 @@ def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: 
     scale = Mx.pose_feature_scale(real_f)
     real_fs = real_f / scale
     cb = [beats[i] for i in idx]
-    out = {}
+    out = {n: {k: None for k in POSE_KEYS} for n in ROWS}
     for n in ["GT"] + gen_rows + [POSE_ROWS_EXTRA]:
         if n == "GT":
             x = real
@@ -479,7 +479,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              train_fgd_ae: bool = False, fgd_ae_path: str | None = None,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
              pairs: int = STAGE1_PAIRS, device: str = "auto", pose_path: str | None = None,
-             unseen_data: str | None = None, pose_clips: int = 0) -> dict:
+             unseen_data: str | None = None, pose_clips: int = 0, pose_rows=None) -> dict:
     from ..audio import pool_to_codes
     from ..training.data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
@@ -565,8 +565,9 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
         r.update({k: None for k in POSE_KEYS})
     if pose_net is not None:
         idx = pose_subset(len(ds), pose_clips)
-        _log(f"frame space: rendering {len(idx)} clips x {len(ROWS)} rows and reading their joints")
-        fs, info = _frame_space(model, pose_net, ds, idx, all_rows, beats, seed, dev)
+        _log(f"frame space: rendering {len(idx)} clips and reading their joints")
+        fs, info = _frame_space(model, pose_net, ds, idx, all_rows, beats, seed, dev,
+                                only=pose_rows)
         for n in ROWS:
             results[n].update(fs[n])
         pose_info.update(info)
@@ -631,6 +632,8 @@ def main(argv: list[str]) -> int:
                    "in training (synth --looks unseen): motion.keypoint_error_unseen_looks")
     p.add_argument("--pose-clips", type=int, default=0, help="render this many clips, spread "
                    "over the split, for the frame-space metrics (default 0: all)")
+    p.add_argument("--pose-rows", default=None, help="comma-separated rows to render for the "
+                   "frame-space metrics (default: every row; GT is always measured)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads of torch (default: torch's choice; 1 is often fastest "
@@ -645,8 +648,14 @@ def main(argv: list[str]) -> int:
             raise AngieInputError(f"--{name.replace('_', '-')} must be at least 1")
     if a.pose_clips < 0:
         raise AngieInputError("--pose-clips must be 0 (all) or more")
+    only = None
+    if a.pose_rows:
+        only = [r.strip() for r in a.pose_rows.split(",") if r.strip()]
+        bad = [r for r in only if r not in ROWS]
+        if bad:
+            raise AngieInputError(f"--pose-rows: unknown row '{bad[0]}'; rows: {', '.join(ROWS)}")
     res = evaluate(a.model, a.data, a.split, a.seed, a.train_fgd_ae, a.fgd_ae, a.fgd_steps,
-                   a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips)
+                   a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips, only)
     print(f"{res['clips']} {res['split']} clips ({res['videos']} videos) of {res['clip_frames']} "
           f"frames; FGD autoencoder: {res['fgd_ae']}\n")
     print(markdown_table(res["rows"]))

@@ -30,7 +30,7 @@ SIZE = 64
 PAD = 8
 WIDTH = 16
 STRIDE = 4                        # heatmap cell = STRIDE input pixels
-DEFAULT_STEPS = 1500
+DEFAULT_STEPS = 600
 DEFAULT_BATCH = 32
 DEFAULT_LR = 2e-3
 

@@ -23,7 +23,7 @@ from ..errors import AngieInputError
 STAGE_ORDER = ("motion", "vq", "gpt", "fgd", "pose")
 STAGE_ID = {s: i for i, s in enumerate(STAGE_ORDER)}
 NEEDS = {"motion": (), "vq": ("motion",), "gpt": ("motion", "vq"), "fgd": ("motion",), "pose": ()}
-DEFAULT_STEPS = {"motion": 20000, "vq": 20000, "gpt": 20000, "fgd": 2000, "pose": 1500}
+DEFAULT_STEPS = {"motion": 20000, "vq": 20000, "gpt": 20000, "fgd": 2000, "pose": 600}
 DEFAULT_BATCH = {"motion": 8, "vq": 32, "gpt": 32, "fgd": 32, "pose": 32}
 PYRAMID_SCALES = (1.0, 0.5, 0.25, 0.125)
 PERCEPTUAL_WEIGHT = 10.0
