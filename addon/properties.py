@@ -59,6 +59,7 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
     preset: EnumProperty(
         name="Preset",
         items=[("tiny", "Tiny", "64 x 64 px, 10 regions: trains in minutes on a CPU"),
+               ("small", "Small", "128 x 128 px, 10 regions: trains in hours on a CPU"),
                ("paper", "Paper", "256 x 256 px, the paper's sizes: wants a GPU")],
         default="tiny")
     start: EnumProperty(

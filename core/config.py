@@ -1,9 +1,11 @@
-"""Configuration of every ANGIE network: one dataclass per model, two presets.
+"""Configuration of every ANGIE network: one dataclass per model, three presets.
 
 `paper` holds every number the paper and its supplement give (256 x 256, 25 fps,
 K = 20 regions, codebooks of M = 512 entries of dimension l = 512, clips of T = 96
-frames, GPT 12 layers x 768 wide x 12 heads).  `tiny` is small enough to train on a
-2-core CPU and is the preset of the shipped sample model.
+frames, GPT 12 layers x 768 wide x 12 heads).  `tiny` (64 x 64) is small enough to train on a
+2-core CPU and is the preset of the shipped sample model.  `small` (128 x 128) has the
+widths chosen by measurement on such a CPU (README, "Performance": inference well above
+real time, stage 1 fast enough for thousands of steps in a two-hour `make sample-model`).
 
 No torch here: the Blender side reads configs too.
 """
@@ -257,7 +259,30 @@ def tiny() -> ModelConfig:
     )
 
 
-PRESETS = {"paper": paper, "tiny": tiny}
+def small() -> ModelConfig:
+    """128 x 128 px, 10 regions (MRAA's TED config), the supplement's MFCC ("psf") like
+    `paper`.  Region and flow hourglasses see the frame at half size (64 x 64, the
+    heatmap size of the paper at 256 px); the generator is twice tiny's width (32 channels
+    at 128 px, 64 at 64, 128 in the six bottleneck blocks at 32); VQ and GPT between tiny
+    and paper.  About 6.9 M parameters with the FGD autoencoder: fp32 safetensors of
+    about 27.5 MB, under samples/' 30 MB.  Widths measured against wider and narrower
+    candidates in README "Performance"."""
+    return ModelConfig(
+        name="small",
+        image_size=128,
+        audio=AudioConfig(mfcc="psf"),
+        region=RegionPredictorConfig(num_regions=10, block_expansion=16, max_features=128,
+                                     scale_factor=0.5),
+        flow=FlowConfig(block_expansion=16, max_features=128, scale_factor=0.5),
+        generator=GeneratorConfig(block_expansion=32, max_features=256),
+        vq=VQConfig(codebook_size=256, code_dim=128, hidden=128),
+        gpt=GPTConfig(n_layer=6, n_embd=128, n_head=4, dropout=0.1),
+        refine=RefineConfig(conv_channels=(16, 32, 64, 64, 64), fc_dims=(256, 128, 128),
+                            lstm_hidden=64),
+    )
+
+
+PRESETS = {"paper": paper, "small": small, "tiny": tiny}
 
 
 def preset(name: str) -> ModelConfig:

@@ -4,7 +4,7 @@
         [--model M.safetensors] [--fps 25] [--format png|exr] [--save job.blend] \\
         [--render preview.mp4] [--no-watermark] [--worker-python /path/to/python]
     blender -c angie generate --blend edit.blend --strip "Dialogue" --save edit.blend
-    blender -c angie train --videos a.mp4 b.mov --name anna [--preset tiny] \\
+    blender -c angie train --videos a.mp4 b.mov --name anna [--preset tiny|small|paper] \\
         [--from sample|scratch|M.safetensors] [--steps 2000] [--models-dir D] [--resume]
     blender -c angie env [--worker-python PY]
 
@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--videos", nargs="+", help="videos of the speaker with sound (mp4, mov, mkv, ...)")
     src.add_argument("--folder", help="a folder of such videos")
     t.add_argument("--name", required=True, help="name of the model (its file name too)")
-    t.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    t.add_argument("--preset", choices=("tiny", "small", "paper"), default="tiny")
     t.add_argument("--from", dest="start", default="sample",
                    help="sample (fine-tune the sample model, default), scratch, or a model file")
     t.add_argument("--steps", type=int, default=2000, help="steps of each stage (0: the preset's defaults)")

@@ -1,10 +1,10 @@
 """`python -m core bench`: the speed and memory of inference, all measured in one run on
 the same weights.
 
-    python -m core bench [--config tiny|paper|FILE.json] [--model FILE] [--frames N]
+    python -m core bench [--config tiny|small|paper|FILE.json] [--model FILE] [--frames N]
                          [--device auto|cpu|cuda] [--precision auto|fp32|bf16|fp16]
                          [--batch-size B] [--threads T] [--rss-fps F] [--json OUT]
-    python -m core bench --train [--config tiny,paper] [--image-size S] [--reps N] [--json OUT]
+    python -m core bench --train [--config tiny,small,paper] [--image-size S] [--reps N] [--json OUT]
 
 Random weights of the preset (seed 0) unless --model is given.  Inputs are synthetic: the
 speech of `synth`'s first speaker (10 s and 120 s) and that speaker's picture as the
@@ -803,7 +803,7 @@ def table(r: dict) -> str:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m core bench", description="Speed and memory of inference "
                                 "(--train: training throughput).")
-    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON (default tiny); "
+    p.add_argument("--config", default="tiny", help="preset (tiny, small, paper) or config JSON (default tiny); "
                    "with --train a comma-separated list (default tiny,paper)")
     p.add_argument("--model", default=None, help="a model file instead of random weights of --config")
     p.add_argument("--frames", type=int, default=None,

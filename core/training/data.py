@@ -697,7 +697,7 @@ def main(argv: list[str]) -> int:
                                             "(see core/lab/data.py for the rules).")
     p.add_argument("--src", required=True, help="folder of videos and/or frame folders")
     p.add_argument("--out", required=True, help="dataset folder to write (DATA)")
-    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON; "
+    p.add_argument("--config", default="tiny", help="preset (tiny, small, paper) or config JSON; "
                    "sets the resolution, audio features and clip length (default tiny)")
     p.add_argument("--fps", type=float, default=25.0, help="model frame rate; must be 25 (native)")
     p.add_argument("--crop", default=None, help="x,y,w,h in source pixels: frame the square "

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from core.config import ModelConfig, load_config, paper, preset, tiny
+from core.config import PRESETS, ModelConfig, load_config, paper, preset, small, tiny
 from core.errors import AngieInputError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -25,7 +25,7 @@ def test_paper_preset_numbers():
     assert c.refine.conv_channels == (64, 128, 256, 256, 512) and c.refine.fc_dims == (2048, 256, 128)
 
 
-@pytest.mark.parametrize("make", [paper, tiny])
+@pytest.mark.parametrize("make", [paper, small, tiny])
 def test_json_round_trip(make):
     c = make()
     assert ModelConfig.from_json(c.to_json()) == c
@@ -99,3 +99,46 @@ def test_mfcc_variant_is_recorded_and_old_configs_keep_theirs():
     d["audio"]["mfcc"] = "htk"
     with pytest.raises(AngieInputError, match="audio.mfcc"):
         ModelConfig.from_dict(d)
+
+
+def test_small_preset_is_the_128_px_model_between_tiny_and_paper():
+    """`small`: 128 x 128 px, 10 regions, the supplement's MFCC like `paper`; listed as a
+    preset; widths between tiny's and the paper's (README "Performance" has why)."""
+    c = small()
+    assert preset("small") == load_config("small") == c and "small" in PRESETS
+    assert c.name == "small" and c.image_size == 128 and c.num_regions == 10
+    assert c.audio.mfcc == paper().audio.mfcc == "psf"
+    assert c.clip_frames == 96 and c.codes_per_clip == 12         # the paper's clips
+    t, p = tiny(), paper()
+    widths = lambda x: (x.generator.block_expansion, x.vq.codebook_size, x.vq.code_dim,   # noqa: E731
+                        x.gpt.n_layer, x.gpt.n_embd)
+    assert all(a <= b <= d for a, b, d in zip(widths(t), widths(c), widths(p))), widths(c)
+    assert c.generator.block_expansion > t.generator.block_expansion
+    c.validate()
+
+
+def test_small_preset_builds_saves_and_renders_at_128_px(tmp_path):
+    """The preset builds, its parameters fit the shipped-model budget (fp32 under the
+    30 MB of samples/), its config survives a model file's header, and one frame renders
+    at 128 x 128 from random weights."""
+    import torch
+    from core.checkpoint import peek
+    from core.models.angie import ALL_STAGES, Angie, load_model, save_model
+    from core.render import FrameRenderer
+    torch.manual_seed(0)
+    model = Angie(small()).eval()
+    n = sum(p.numel() for p in model.parameters())
+    assert 5e6 < n < 7.3e6, n                     # 4 bytes each + sample audio < 30 MB
+    path = tmp_path / "small.safetensors"
+    save_model(model, path, stages=ALL_STAGES + ("fgd",))
+    assert os.path.getsize(path) < 29.5e6
+    cfg, stages = peek(path)
+    assert cfg == small() and set(stages) == {"motion", "vq", "gpt", "fgd"}
+    loaded = load_model(path)
+    assert loaded.cfg == small()
+    source = torch.rand(1, 3, 128, 128, generator=torch.Generator().manual_seed(1))
+    r = FrameRenderer(loaded, source, "fp32")
+    assert r.mu0.shape == (10, 2) and r.Lp0.shape == (10, 3)
+    frame = r.render(r.mu0[None], r.Lp0[None])
+    assert frame.shape == (1, 3, 128, 128) and torch.isfinite(frame).all()
+    assert 0 <= float(frame.min()) and float(frame.max()) <= 1
