@@ -262,11 +262,12 @@ def tiny() -> ModelConfig:
 def small() -> ModelConfig:
     """128 x 128 px, 10 regions (MRAA's TED config), the supplement's MFCC ("psf") like
     `paper`.  Region and flow hourglasses see the frame at half size (64 x 64, the
-    heatmap size of the paper at 256 px); the generator is twice tiny's width (32 channels
-    at 128 px, 64 at 64, 128 in the six bottleneck blocks at 32); VQ and GPT between tiny
-    and paper.  About 6.9 M parameters with the FGD autoencoder: fp32 safetensors of
-    about 27.5 MB, under samples/' 30 MB.  Widths measured against wider and narrower
-    candidates in README "Performance"."""
+    heatmap size of the paper at 256 px) with tiny's widths; the generator is 1.5x tiny's
+    width (24 channels at 128 px, 48 at 64, 96 in the six bottleneck blocks at 32); VQ
+    (256 codes of 128) and GPT (6 layers x 128) between tiny and paper.  6.0 M parameters
+    with the FGD autoencoder: an fp32 model file of 24 MB, under samples/' 30 MB.  Chosen
+    by measurement against tiny's generator width and twice it (README "Performance"):
+    twice tiny's width cost 1.3x the stage-1 step time of this one."""
     return ModelConfig(
         name="small",
         image_size=128,
@@ -274,7 +275,7 @@ def small() -> ModelConfig:
         region=RegionPredictorConfig(num_regions=10, block_expansion=16, max_features=128,
                                      scale_factor=0.5),
         flow=FlowConfig(block_expansion=16, max_features=128, scale_factor=0.5),
-        generator=GeneratorConfig(block_expansion=32, max_features=256),
+        generator=GeneratorConfig(block_expansion=24, max_features=192),
         vq=VQConfig(codebook_size=256, code_dim=128, hidden=128),
         gpt=GPTConfig(n_layer=6, n_embd=128, n_head=4, dropout=0.1),
         refine=RefineConfig(conv_channels=(16, 32, 64, 64, 64), fc_dims=(256, 128, 128),

@@ -4,7 +4,8 @@ the same weights.
     python -m core bench [--config tiny|small|paper|FILE.json] [--model FILE] [--frames N]
                          [--device auto|cpu|cuda] [--precision auto|fp32|bf16|fp16]
                          [--batch-size B] [--threads T] [--rss-fps F] [--json OUT]
-    python -m core bench --train [--config tiny,small,paper] [--image-size S] [--reps N] [--json OUT]
+    python -m core bench --train [--config tiny,small,paper] [--image-size S] [--reps N]
+                         [--train-stages motion,vq,gpt] [--json OUT]
 
 Random weights of the preset (seed 0) unless --model is given.  Inputs are synthetic: the
 speech of `synth`'s first speaker (10 s and 120 s) and that speaker's picture as the
@@ -819,6 +820,8 @@ def main(argv: list[str]) -> int:
                    help="training throughput instead: steps/s of the motion and vq stages, fp32 and bf16")
     p.add_argument("--image-size", type=int, default=None, help="--train: override the presets' image size")
     p.add_argument("--reps", type=int, default=None, help="--train: timed steps per precision")
+    p.add_argument("--train-stages", default="motion,vq",
+                   help=f"--train: comma-separated stages to time, of {','.join(TRAIN_STAGES)} (default motion,vq)")
     p.add_argument("--json", default=None, help="write the results here")
     a = p.parse_args(argv)
     if a.frames is not None and a.frames < 1:
@@ -829,7 +832,12 @@ def main(argv: list[str]) -> int:
     if a.train:
         given = "--config" in " ".join(argv)
         configs = tuple(x for x in (a.config if given else "tiny,paper").split(",") if x)
-        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps, log=log)
+        stages = tuple(x for x in a.train_stages.split(",") if x)
+        bad_stage = [x for x in stages if x not in TRAIN_STAGES]
+        if bad_stage or not stages:
+            raise AngieInputError(f"--train-stages {a.train_stages!r}: choose from {', '.join(TRAIN_STAGES)}")
+        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps,
+                        log=log, stages=stages)
         keys = ("train_steps_per_s", "train_speedup_bf16", "train_utilisation")
         print(json.dumps({k: r[k] for k in keys}, indent=1, default=float))
         bad = [v for c in r["train_steps_per_s"].values() for st in c.values() for v in st.values()
@@ -847,9 +855,12 @@ def main(argv: list[str]) -> int:
 
 
 # --------------------------------------------------------------------------- training
-#: frame pairs (motion) and clips (vq) per timed step: small enough that the paper preset's
-#: motion step takes seconds, not minutes, on a 2-core CPU
-TRAIN_BENCH_BATCH = {"motion": 4, "vq": 32}
+#: frame pairs (motion) and clips (vq, gpt) per timed step: small enough that the paper
+#: preset's motion step takes seconds, not minutes, on a 2-core CPU; those of
+#: tools/make_sample_model.py, whose gpt stage trains the refiner on 8 whole 96-frame clips
+TRAIN_BENCH_BATCH = {"motion": 4, "vq": 32, "gpt": 32}
+TRAIN_BENCH_REFINE_CLIPS = 8
+TRAIN_STAGES = ("motion", "vq", "gpt")
 
 
 def _train_step_fn(stage: str, cfg, device, precision: str):
@@ -874,7 +885,7 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
         def batch():
             return T.autocast_batch((src, drv, T.RandomTPS(B, device, torch.Generator().manual_seed(1), **T.TPS)),
                                     ctx)
-    else:
+    elif stage == "vq":
         net = T.VQStage(model).to(device).train()
         K, L = cfg.num_regions, cfg.clip_frames
         d_mu = (0.02 * torch.randn(B, 2 * K, L, generator=g)).to(device)
@@ -882,6 +893,20 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
 
         def batch():
             return d_mu, d_L
+    else:
+        # the Co-Speech GPT on a clip's codes with the refiner on whole clips, as GPTRun
+        # trains them (the frozen VQ's encoding of the batch is not timed)
+        net = T.GPTStage(model).to(device).train()
+        K, Tc, M, nb = cfg.num_regions, cfg.codes_per_clip, cfg.vq.codebook_size, TRAIN_BENCH_REFINE_CLIPS
+        a = cfg.audio
+        codes = [torch.randint(0, M, (B, Tc), generator=g).to(device) for _ in range(2)]
+        onset = torch.randn(B, Tc, a.onset_dim, generator=g).to(device)
+        ref = (0.3 * torch.randn(B, K, 5, generator=g)).to(device)
+        mfcc = torch.randn(nb, cfg.clip_frames, a.mfcc_window, a.n_mfcc, generator=g).to(device)
+        residual = (0.01 * torch.randn(nb, cfg.clip_frames, K, 5, generator=g)).to(device)
+
+        def batch():
+            return (*codes, onset, ref, mfcc, residual)
     params = [p for p in net.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=1e-5)
 
@@ -897,7 +922,7 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
 
 
 def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="auto", threads=None,
-                image_size=None, reps=None, log=print) -> dict:
+                image_size=None, reps=None, log=print, stages=("motion", "vq")) -> dict:
     """Training throughput: optimizer steps per second of the convolutional stages (motion,
     vq) per preset and precision, interleaved (fp32 step, bf16 step, ...; median), the
     FLOPs of a step (forward + backward, FlopCounterMode) and the utilisation against the
@@ -917,7 +942,7 @@ def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="
         if image_size:
             cfg = dataclasses.replace(cfg, image_size=int(image_size))
         key = f"{cfg.name}@{cfg.image_size}"
-        for stage in ("motion", "vq"):
+        for stage in stages:
             steps = {p: _train_step_fn(stage, cfg, dev, p) for p in precisions}
             losses = {p: fn() for p, fn in steps.items()}    # warm-up, on the same fresh weights
             flops = count_flops(steps[precisions[0]])

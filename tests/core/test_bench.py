@@ -5,8 +5,10 @@ within the quality contract.  No bound on absolute speed: the machine varies."""
 import json
 import math
 
+import pytest
 import torch
 
+from core.errors import AngieInputError
 from core.lab import bench
 from core.render import resolve_precision
 
@@ -65,3 +67,18 @@ def test_train_bench_reports_steps_per_second_per_stage_and_precision(tmp_path):
         assert abs(la - lb) <= 0.05 * abs(la) + 1e-6
         assert r["train_gflop_per_step"]["tiny@64"][stage] > 0
     assert r["train_speedup_bf16"]["tiny@64"]["motion"] > 0
+
+
+def test_train_bench_times_the_gpt_stage_when_asked(tmp_path):
+    """--train-stages gpt: the Co-Speech GPT with the refiner on whole clips (the stage
+    that took most of the tiny sample model's training time); a stage name is checked."""
+    out = tmp_path / "train.json"
+    assert bench.main(["--train", "--config", "tiny", "--reps", "1", "--device", "cpu",
+                       "--train-stages", "gpt", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert set(r["train_steps_per_s"]["tiny@64"]) == {"gpt"}
+    assert all(v > 0 for v in r["train_steps_per_s"]["tiny@64"]["gpt"].values())
+    la = r["loss_first_step"]["tiny@64"]["gpt"]["fp32"]
+    assert 2 < la < 20                          # about 2 log M of the cross-entropy + the L1
+    with pytest.raises(AngieInputError, match="train-stages"):
+        bench.main(["--train", "--config", "tiny", "--train-stages", "motion,gtp"])
