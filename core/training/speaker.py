@@ -45,7 +45,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--model-out", required=True, metavar="PATH.safetensors",
                    help="the model file to write (atomically, at the end)")
     p.add_argument("--name", default=None, help="the model's name (default: the file name)")
-    p.add_argument("--config", default=None, help="preset (tiny, paper) or config JSON; default "
+    p.add_argument("--config", default=None, help="preset (tiny, small, paper) or config JSON; default "
                    "tiny, or the --init-from model's own config")
     p.add_argument("--init-from", default=None, metavar="MODEL",
                    help="fine-tune every stage from this model (same config)")

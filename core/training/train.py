@@ -1139,7 +1139,7 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--stage", choices=STAGE_ORDER)
     g.add_argument("--all", action="store_true", help="motion, vq, gpt, fgd in order, then "
                    "RUN/model.safetensors")
-    p.add_argument("--config", default="tiny", help="preset (tiny, paper) or config JSON (default tiny)")
+    p.add_argument("--config", default="tiny", help="preset (tiny, small, paper) or config JSON (default tiny)")
     p.add_argument("--data", required=True, help="dataset folder written by `python -m core prepare`")
     p.add_argument("--out", required=True, help="run folder (checkpoints, stage files, model)")
     p.add_argument("--steps", type=int, default=None, help="total steps of the stage")
