@@ -13,7 +13,7 @@ import os
 
 import bpy
 
-from ..addon import compat, state
+from ..addon import checks, compat, state
 from ..core.errors import AngieInputError
 from ..core.motion_file import PROPS, frames_to_props, props_to_frame, same_frame
 from ..core.regions_file import read_regions
@@ -243,6 +243,11 @@ class RenderRun(JobRun):
         self.scene_name = scene.name
         job_dir = bpy.path.abspath(strip.get(TAG_DIR, ""))
         self.job_dir = os.path.abspath(job_dir)
+        # a pasted copy shares its original's folder: its edit renders into a folder of its
+        # own (the unchanged frames copied from the shared one), so the original keeps its frames
+        self.out_dir = self.job_dir
+        if _shares_folder(scene, strip, self.job_dir):
+            self.out_dir = _unique_sibling(self.job_dir, checks.safe_name(strip.name))
         import tempfile
         self.tmp = tempfile.mkdtemp(prefix="angie-edit-")
         motion = os.path.join(self.tmp, "edited.json")
@@ -254,7 +259,7 @@ class RenderRun(JobRun):
         fmt = str(strip.get(TAG_FORMAT, "png"))
         keep = [] if render_all else ["--keep-from", self.job_dir]
         self.argv = [inputs.python, "-s", "-m", "core", "render", "--exit-with-parent", "--motion", motion,
-                     "--image", inputs.image, "--model", inputs.model, "--out", self.job_dir,
+                     "--image", inputs.image, "--model", inputs.model, "--out", self.out_dir,
                      "--format", fmt, *keep, *_render_options(inputs.options), "--progress", "json"]
         from ..addon import env
         self.worker = Worker(self.argv, cwd=env.ADDON_DIR, env=env.worker_environ(), name="ANGIE worker")
@@ -263,11 +268,39 @@ class RenderRun(JobRun):
         scene = bpy.data.scenes.get(self.scene_name)
         if scene is None or scene.sequence_editor is None:
             return False, f"The scene '{self.scene_name}' is gone; the frames are in {self.job_dir}"
+        if self.out_dir != self.job_dir:
+            strip = compat.get_strip(scene.sequence_editor, self.strip_name)
+            if strip is None:
+                return False, f"The strip '{self.strip_name}' is gone; the frames are in {self.out_dir}"
+            given = str(strip.get(TAG_DIR, ""))
+            rel = given.startswith("//") and bpy.data.filepath
+            strip[TAG_DIR] = bpy.path.relpath(self.out_dir) if rel else self.out_dir
+            strip.directory = os.path.join(bpy.path.relpath(self.out_dir) if rel else self.out_dir, "frames") + os.sep
+            compat.invalidate_strip_cache(strip)
+            return True, (f"Rendered the edited motion of '{self.strip_name}' into a folder of its own "
+                          f"(its original keeps the shared one): {self.out_dir}")
         for s in generated_strips(scene):
             if bpy.path.abspath(s.get(TAG_DIR, "")) and \
                     os.path.abspath(bpy.path.abspath(s.get(TAG_DIR, ""))) == self.job_dir:
                 compat.invalidate_strip_cache(s)
         return True, f"Rendered the edited motion: {len(self.changed)} frames changed, in {self.job_dir}"
+
+
+def _shares_folder(scene, strip, job_dir: str) -> bool:
+    """Another frames strip (a pasted copy, or the original of one) shows this job folder."""
+    for s in generated_strips(scene, role="frames"):
+        if s.name != strip.name and s.get(TAG_DIR) and \
+                os.path.abspath(bpy.path.abspath(s.get(TAG_DIR, ""))) == job_dir:
+            return True
+    return False
+
+
+def _unique_sibling(job_dir: str, name: str) -> str:
+    base = f"{job_dir.rstrip(os.sep)}-{name}"
+    out, n = base, 2
+    while os.path.exists(out):
+        out, n = f"{base}-{n}", n + 1
+    return out
 
 
 #: infer's worker options (addon/checks.worker_options) that take a value, and those of

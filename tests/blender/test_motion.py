@@ -298,6 +298,22 @@ def test_a_copied_and_renamed_strip_keeps_its_motion(job):
     again = dict(ov.strip_regions(copy, 212))
     assert again[REGION] == pytest.approx(lines[REGION])
     assert len(m.strip_curves(scene, strip)) == 50               # the original keeps its own
+    # an edit of the copy renders into a folder of its own: the original's frames stay
+    before = _digests(job["out"])
+    fc = m.strip_curves(scene, copy)[(REGION, "y")]
+    for i in range(5, 9):
+        fc.keyframe_points[i].co[1] += 6.0
+    fc.update()
+    scene.sequence_editor.active_strip = copy
+    assert bpy.ops.angie.render_motion("EXEC_DEFAULT", True) == {"FINISHED"}
+    assert _digests(job["out"]) == before
+    own = bpy.path.abspath(copy["angie_dir"])
+    assert os.path.abspath(own) != os.path.abspath(job["out"]) and os.path.isdir(os.path.join(own, "frames"))
+    assert os.path.abspath(bpy.path.abspath(copy.directory)) == os.path.join(os.path.abspath(own), "frames")
+    assert _digests(own).keys() == before.keys()                # a whole job folder
+    mine = addon_module("core.regions_file").read_regions(os.path.join(own, "regions.json"))["frames"]
+    for i in range(5, 9):                                         # the worker rendered the edit
+        assert abs(mine[i]["mu"][REGION][1] - fc.keyframe_points[i].co[1]) < 1e-2
     scene.sequence_editor.active_strip = strip
     addon_module("addon.compat").parent_collection(scene.sequence_editor, copy).remove(copy)
     strip.angie.regions[3].hidden = False
