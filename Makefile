@@ -24,7 +24,7 @@ FORMAT ?= png
 RENDER ?= 0
 BLENDER ?=
 
-.PHONY: all env demo test test-core test-blender test-fuzz extension generate sample-model bench lint clean
+.PHONY: all env demo test test-core test-blender test-fuzz soak extension generate sample-model bench lint clean
 
 all: test
 
@@ -60,11 +60,16 @@ test-core: $(CORE)/.stamp
 	$(CORE)/bin/python -m pytest -q tests/core
 
 test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
+	# the soak: 30 jobs on 5.0 and 10 on 4.5 LTS keep the suite near 15 minutes; `make soak`
+	# runs the issue's 50 on 5.0 (about 4 s a job: the worker's start)
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
-	  $(BPY50)/bin/python -m pytest -q tests/blender
-	# the 50-job soak runs on 5.0; on 4.5 LTS 10 jobs check the same leaks in less time
+	  ANGIE_SOAK_JOBS=30 $(BPY50)/bin/python -m pytest -q tests/blender
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
 	  ANGIE_SOAK_JOBS=10 $(BPY45)/bin/python -m pytest -q tests/blender
+
+soak: $(EXT_ZIP) $(CORE)/.stamp
+	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
+	  ANGIE_SOAK_JOBS=50 $(BPY50)/bin/python -m pytest -q tests/blender/test_soak.py
 
 test-fuzz: $(CORE)/.stamp
 	@if [ -d tests/fuzz ]; then $(CORE)/bin/python tests/fuzz/run_all.py --seconds 20; fi
