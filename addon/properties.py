@@ -77,7 +77,8 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
         default="AUTO")
     steps: IntProperty(name="Steps per Stage",
                        description="Training steps of each stage; 0: the preset's schedule (Tiny: the sample "
-                                   "model's, motion 1000, vq 3000, gpt 1500: about 45 min on a 2-core CPU)",
+                                   "model's, motion 1000, vq 3000, gpt 1500: about 40 min for 10 min of footage "
+                                   "on a 2-core CPU)",
                        default=0, min=0, max=1000000)
     models_dir: StringProperty(name="Models Folder",
                                description="Where the model goes (empty: the add-on's user folder)",
