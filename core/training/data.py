@@ -791,7 +791,7 @@ def pool_onset(onset: np.ndarray, frames_per_code: int) -> np.ndarray:
 def main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m core prepare",
                                 description="Prepare a dataset of talking-speaker videos "
-                                            "(see core/lab/data.py for the rules).")
+                                            "(see core/training/data.py for the rules).")
     p.add_argument("--src", required=True, help="folder of videos and/or frame folders")
     p.add_argument("--out", required=True, help="dataset folder to write (DATA)")
     p.add_argument("--config", default="tiny", help="preset (tiny, small, paper) or config JSON; "

@@ -985,6 +985,20 @@ class GPTRun(_OnMotionRun):
         return (codes_mu, codes_L, onset, ref, mfcc, residual)
 
 
+def _lab_module(name: str, what: str, fix: str):
+    """core.lab.<name>, or the one-line refusal of a stage the extension zip cannot run
+    (it ships training, not the lab's evaluation networks)."""
+    import importlib
+    lab = __package__.rsplit(".", 1)[0] + ".lab"
+    try:
+        return importlib.import_module(f"{lab}.{name}")
+    except ModuleNotFoundError as e:
+        if e.name not in (lab, f"{lab}.{name}"):
+            raise
+        raise AngieInputError(f"{what}, which belongs to the lab the extension does not ship; "
+                              f"{fix}") from None
+
+
 class FGDRun(_OnMotionRun):
     """The motion autoencoder of the FGD / Diversity metrics, on the cached trajectories."""
 
@@ -992,15 +1006,9 @@ class FGDRun(_OnMotionRun):
 
     def execute(self) -> dict:
         from .data import ClipDataset
-        try:
-            from ..lab.metrics import train_motion_ae
-        except ModuleNotFoundError as e:
-            if e.name not in ("core.lab", "core.lab.metrics"):
-                raise
-            # the extension zip ships training, not the evaluation's feature autoencoder
-            raise AngieInputError("the fgd stage trains the evaluation's feature autoencoder, which "
-                                  "belongs to the lab the extension does not ship; train with "
-                                  "--no-fgd, or from a source checkout of the project") from None
+        train_motion_ae = _lab_module("metrics", "the fgd stage trains the evaluation's feature "
+                                      "autoencoder", "train with --no-fgd, or from a source "
+                                      "checkout of the project").train_motion_ae
         self.ds = ClipDataset(self.data, "train", self.cfg)
         model = self.build_model()
         self.model = model
@@ -1043,14 +1051,8 @@ class PoseRun(StageRun):
 
     def execute(self) -> dict:
         from .data import ClipDataset
-        try:
-            from ..lab import pose as P
-        except ModuleNotFoundError as e:
-            if e.name not in ("core.lab", "core.lab.pose"):
-                raise
-            raise AngieInputError("the pose stage trains the evaluation's pose extractor, which "
-                                  "belongs to the lab the extension does not ship; train it from "
-                                  "a source checkout of the project") from None
+        P = _lab_module("pose", "the pose stage trains the evaluation's pose extractor",
+                        "train it from a source checkout of the project")
         ds = ClipDataset(self.data, "train")
         got = P.dataset_joints(ds)
         if not got:
