@@ -45,51 +45,39 @@ def settings_of(scene):
 
 
 # --------------------------------------------------------------------------- sound
-def find_sound_strip(scene, name: str = ""):
-    """The sound strip to use: the named one, else the active strip when it is a sound
-    strip (or a strip generated from one), else the only sound strip of the scene."""
+def _find_strip(scene, name: str, chosen: str, is_kind):
+    """The named strip when it is of the kind, else the active strip when it is (or was
+    generated from one), else the only strip of the kind in the scene."""
     ed = scene.sequence_editor if scene else None
     if ed is None:
         return None
     settings = settings_of(scene)
-    name = name or (settings.sound_strip if settings else "")
+    name = name or (getattr(settings, chosen) if settings else "")
     if name:
         s = compat.get_strip(ed, name)
-        return s if compat.is_sound(s) else None
+        return s if is_kind(s) else None
     act = ed.active_strip
-    if compat.is_sound(act):
+    if is_kind(act):
         return act
     if act is not None and act.get(TAG_JOB) is not None:
         src = act.get(TAG_SOURCE)
         for s in compat.all_strips(ed):
-            if compat.is_sound(s) and s.get(TAG_SOUND_ID) == src:
+            if is_kind(s) and s.get(TAG_SOUND_ID) == src:
                 return s
-    sounds = [s for s in compat.all_strips(ed) if compat.is_sound(s)]
-    if len(sounds) == 1:
-        return sounds[0]
-    return None
+    found = [s for s in compat.all_strips(ed) if is_kind(s)]
+    return found[0] if len(found) == 1 else None
+
+
+def find_sound_strip(scene, name: str = ""):
+    """The sound strip to use: the named one, else the active strip when it is a sound
+    strip (or a strip generated from one), else the only sound strip of the scene."""
+    return _find_strip(scene, name, "sound_strip", compat.is_sound)
 
 
 def find_movie_strip(scene, name: str = ""):
     """The movie strip that drives a job: the named one, else the active strip when it is a
     movie strip (or a strip generated from one), else the only movie strip of the scene."""
-    ed = scene.sequence_editor if scene else None
-    if ed is None:
-        return None
-    settings = settings_of(scene)
-    name = name or (settings.movie_strip if settings else "")
-    if name:
-        s = compat.get_strip(ed, name)
-        return s if compat.is_movie(s) else None
-    act = ed.active_strip
-    if compat.is_movie(act):
-        return act
-    if act is not None and act.get(TAG_JOB) is not None:
-        for s in compat.all_strips(ed):
-            if compat.is_movie(s) and s.get(TAG_SOUND_ID) == act.get(TAG_SOURCE):
-                return s
-    movies = [s for s in compat.all_strips(ed) if compat.is_movie(s)]
-    return movies[0] if len(movies) == 1 else None
+    return _find_strip(scene, name, "movie_strip", compat.is_movie)
 
 
 def find_source(scene, name: str = ""):
