@@ -14,6 +14,16 @@ def _settings(context):
     return scene, (getattr(scene, "angie", None) if scene else None)
 
 
+def _progress_box(layout, job):
+    """A box with the job's progress bar (a label where UILayout.progress is missing)."""
+    box = layout.box()
+    if hasattr(box, "progress"):
+        box.progress(factor=job.fraction(), type="BAR", text=job.status_text())
+    else:
+        box.label(text=job.status_text(), icon="TIME")
+    return box
+
+
 class _Base:
     bl_space_type = "SEQUENCE_EDITOR"
     bl_region_type = "UI"
@@ -70,11 +80,7 @@ class SEQUENCER_PT_angie(_Base, bpy.types.Panel):
         # the button, greyed out with the reasons when it cannot run
         layout.separator()
         if state.job.running and state.job.kind == "generate":
-            box = layout.box()
-            if hasattr(box, "progress"):
-                box.progress(factor=state.job.fraction(), type="BAR", text=state.job.status_text())
-            else:
-                box.label(text=state.job.status_text(), icon="TIME")
+            box = _progress_box(layout, state.job)
             box.label(text="Esc cancels; the previous result stays", icon="INFO")
             return
         reasons = checks.blockers(context)
@@ -253,11 +259,7 @@ class SEQUENCER_PT_angie_train(_Base, bpy.types.Panel):
         t = s.train
         st = state.train
         if st.running:
-            box = layout.box()
-            if hasattr(box, "progress"):
-                box.progress(factor=st.fraction(), type="BAR", text=st.status_text())
-            else:
-                box.label(text=st.status_text(), icon="TIME")
+            box = _progress_box(layout, st)
             box.operator("angie.pause_training", icon="PAUSE")
             box.label(text="Pause (or Esc) checkpoints; Resume continues later", icon="INFO")
             return
