@@ -22,6 +22,7 @@ COMMANDS = {
     "train": ("core.training.train", "train a stage (motion, vq, gpt) or --all"),
     "train-speaker": ("core.training.speaker", "a speaker's model from footage in one resumable call"),
     "eval": ("core.lab.evaluate", "FGD, BC and Diversity of a model on a dataset"),
+    "eval-regions": ("core.lab.regions_ablation", "stage 1 with and without the part prior: keypoint error"),
     "bench": ("core.lab.bench", "speed and memory benchmark"),
     "info": ("core.checkpoint", "show what a model file holds"),
     "env": ("core.envinfo", "which torch, which device, where it lives"),

@@ -765,19 +765,30 @@ class ClipDataset:
     def clip_ids(self) -> list[tuple[str, int]]:
         return [(self.videos[vi]["id"], s) for vi, s in self.clips]
 
-    def frame_pairs(self, rng: np.random.Generator, n: int):
+    def frame_pairs(self, rng: np.random.Generator, n: int, with_joints: bool = False):
         """n (source, driving) uint8 frame pairs, each from one random clip (uniform over
-        clips, then two frames uniform within it) -> two arrays (n, S, S, 3)."""
+        clips, then two frames uniform within it) -> two arrays (n, S, S, 3); with
+        `with_joints` also their 2D joints, two arrays (n, J, 2) (the same draws of rng)."""
         if not self.clips:
             raise AngieInputError(f"dataset '{self.data_dir}' has no {self.split} clips")
         ci = rng.integers(0, len(self.clips), size=n)
         fi = rng.integers(0, self.T, size=(n, 2))
-        src, drv = [], []
+        src, drv, jsrc, jdrv = [], [], [], []
         for c, (a, b) in zip(ci, fi):
             vi, s = self.clips[int(c)]
             fr = self.arrays(vi)[0]
             src.append(np.asarray(fr[s + int(a)]))
             drv.append(np.asarray(fr[s + int(b)]))
+            if with_joints:
+                j = self.joints(vi)
+                if j is None:
+                    raise AngieInputError(f"dataset video '{self.video_dir(vi)}' has no 2D joints "
+                                          "(joints.npy), which the part prior needs; train "
+                                          "without --part-prior")
+                jsrc.append(np.asarray(j[s + int(a)]))
+                jdrv.append(np.asarray(j[s + int(b)]))
+        if with_joints:
+            return np.stack(src), np.stack(drv), np.stack(jsrc), np.stack(jdrv)
         return np.stack(src), np.stack(drv)
 
 

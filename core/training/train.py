@@ -223,9 +223,10 @@ def _grad_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class MotionStage(nn.Module):
     """Region predictor + flow + generator with MRAA's training losses."""
 
-    def __init__(self, model, vgg: VGG19Features | None = None):
+    def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
+        self.part_weight = float(part_weight)
         self.region_predictor = model.region_predictor
         self.flow = model.flow
         self.generator = model.generator
@@ -235,7 +236,9 @@ class MotionStage(nn.Module):
         self.scales = scales
         self.pyramid = nn.ModuleList(AntiAliasInterpolation2d(3, s) for s in scales)
 
-    def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS):
+    def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS, parts=None):
+        """`parts`: None, or the part centres (source, driving) (B, P, 2) of the part prior
+        (parts.py), which adds part_weight x its L1 on the first P region means."""
         from ..regions import inv2x2
         src = self.region_predictor(source)
         drv = self.region_predictor(driving)
@@ -260,8 +263,14 @@ class MotionStage(nn.Module):
         eq_affine = (eye - value).abs().mean()
         loss = perc + EQUIVARIANCE_WEIGHT * (eq_shift + eq_affine)
         l1 = (pred.detach() - driving).abs().mean()
-        return loss, {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
-                      "eq_affine": eq_affine.detach(), "l1": l1}
+        out = {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
+               "eq_affine": eq_affine.detach(), "l1": l1}
+        if parts is not None:
+            from .parts import part_prior_loss
+            prior = 0.5 * (part_prior_loss(src["mu"], parts[0]) + part_prior_loss(drv["mu"], parts[1]))
+            loss = loss + self.part_weight * prior
+            out["part_prior"] = prior.detach()
+        return loss, out
 
 
 def trajectory_l1(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -611,6 +620,10 @@ class StageRun:
     def optimizer_step(self, step: int) -> None:
         self.opt.step()
 
+    def header_extra(self) -> dict:
+        """What the stage file's header says beyond the common keys (strings)."""
+        return {}
+
     # --- models -------------------------------------------------------------------------
     def build_model(self):
         from ..models.angie import Angie, load_model
@@ -728,7 +741,7 @@ class StageRun:
                               "batch": str(self.batch), "world_size": str(self.dist.world),
                               "final_loss": f"{self.last_loss:.6g}",
                               "inputs": json.dumps(self.opts.get("inputs", {}), sort_keys=True),
-                              "init_model": self.opts["init_model"] or ""})
+                              "init_model": self.opts["init_model"] or "", **self.header_extra()})
             _log(f"train {self.stage}: wrote {self.final_path}")
         self.dist.barrier()
 
@@ -815,10 +828,37 @@ class MotionRun(StageRun):
     """Stage 1: MRAA self-reconstruction of frame pairs (docs/ARCHITECTURE.md, Training)."""
 
     stage = "motion"
+    RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps")
+
+    def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0, **kw):
+        """`part_prior`: weight of the part prior (parts.py; 0: unsupervised regions, as
+        MRAA); `part_prior_steps`: the first steps it acts on (0: every step)."""
+        super().__init__(*args, **kw)
+        if part_prior < 0 or part_prior_steps < 0:
+            raise AngieInputError("--part-prior and --part-prior-steps must not be negative")
+        self.part_prior, self.part_prior_steps = float(part_prior), int(part_prior_steps)
+        self.opts["part_prior"] = self.part_prior
+        self.opts["part_prior_steps"] = self.part_prior_steps
+        self.part_matrix = None
+
+    @classmethod
+    def options_from_args(cls, a) -> dict:
+        return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
         return 2e-4
+
+    def header_extra(self) -> dict:
+        if self.part_prior <= 0:
+            return {}
+        from .parts import region_parts
+        # the assembled model keeps these (assemble), so the add-on can name the regions
+        return {"part_prior": json.dumps({"weight": self.part_prior, "steps": self.part_prior_steps}),
+                "region_parts": json.dumps(region_parts(self.cfg.num_regions))}
+
+    def _prior_on(self, step: int) -> bool:
+        return self.part_prior > 0 and (self.part_prior_steps == 0 or step < self.part_prior_steps)
 
     def lr_factor(self, step: int) -> float:
         # MRAA's milestones (60 and 90 of 100 epochs)
@@ -826,16 +866,37 @@ class MotionRun(StageRun):
 
     def setup(self, model):
         vgg = VGG19Features.from_file(self.vgg19).to(self.dist.device) if self.vgg19 else None
-        module = MotionStage(model, vgg)
+        if self.part_prior > 0:
+            from .parts import part_matrix
+            names = None
+            for vi in range(len(self.ds.videos)):
+                if self.ds.joints(vi) is None:
+                    raise AngieInputError(
+                        f"--part-prior needs the 2D joints of every training video; "
+                        f"'{self.ds.video_dir(vi)}' has none (synthetic footage carries them); "
+                        "train without --part-prior")
+                vn = self.ds.joint_names(vi)
+                if names is not None and vn != names:
+                    raise AngieInputError(f"the training videos name their joints differently "
+                                          f"('{self.ds.video_dir(vi)}'); prepare them again")
+                names = vn
+            self.part_matrix = part_matrix(names, self.cfg.num_regions)
+        module = MotionStage(model, vgg, self.part_prior)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
     def make_batch(self, step, rng, gen):
         from .data import frames_to_tensor
         dev = self.dist.device
-        src, drv = self.ds.frame_pairs(rng, self.batch)
+        if not self._prior_on(step):
+            src, drv = self.ds.frame_pairs(rng, self.batch)
+            tps = RandomTPS(self.batch, dev, gen, **TPS)
+            return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
+        from .parts import part_targets
+        src, drv, jsrc, jdrv = self.ds.frame_pairs(rng, self.batch, with_joints=True)
         tps = RandomTPS(self.batch, dev, gen, **TPS)
-        return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
+        parts = (part_targets(jsrc, self.part_matrix, dev), part_targets(jdrv, self.part_matrix, dev))
+        return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps, parts)
 
 
 class _OnMotionRun(StageRun):
@@ -1104,6 +1165,10 @@ def stage_run(stage: str, *args, **kw) -> StageRun:
 
 # ============================================================================ assembly
 
+#: header keys of the motion stage file that the assembled model keeps
+MOTION_HEADER_KEYS = ("part_prior", "region_parts")
+
+
 def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | None = None) -> list:
     """RUN/motion, vq, gpt (+ fgd) .safetensors -> one model file; returns its stages."""
     from ..checkpoint import load_checkpoint, save_checkpoint
@@ -1121,7 +1186,9 @@ def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | No
     stages = list(A.ALL_STAGES)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.stage_state(stages).items()}
     fgd_path = os.path.join(run, "fgd.safetensors")
-    extra = dict(extra or {})
+    from ..checkpoint import read_header
+    motion_meta = read_header(os.path.join(run, "motion.safetensors"))[0]
+    extra = {**{k: motion_meta[k] for k in MOTION_HEADER_KEYS if k in motion_meta}, **(extra or {})}
     if include_fgd and os.path.exists(fgd_path):
         _, ft, _ = load_checkpoint(fgd_path, stages_required=["fgd"])
         tensors.update(ft)
@@ -1173,6 +1240,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vq-traj-weight", type=float, default=0.0,
                    help="vq stage: weight of an extra L1 on the cumulative sums (trajectories) "
                         "of the decoded deltas (default 0: the paper's loss only)")
+    p.add_argument("--part-prior", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of the part prior, an L1 tying region k to body part k "
+                        "(core/training/parts.py; needs footage with 2D joints, e.g. synthetic); "
+                        "default 0: unsupervised regions as in MRAA")
+    p.add_argument("--part-prior-steps", type=int, default=0, metavar="N",
+                   help="motion stage: the part prior acts on the first N steps only (default 0: all)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU, "
                         "fp32 on a CPU (bf16 autocast measured slower there)")

@@ -1,0 +1,63 @@
+"""The part prior (issue 14, section 4): a stage-1 training term that ties regions to body
+parts, the prior whose absence the supplement (D) names as ANGIE's failure mode.
+
+Region k < len(PARTS) is pulled towards the centroid of part k's 2D joints (synthetic
+footage carries them in joints.npy; see data.ClipDataset.joints) by an L1 on its mean,
+in the regions' grid units ([-1, 1]).  Regions beyond the parts stay unsupervised.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..errors import AngieInputError
+
+#: (part, the joints whose centroid is the part's centre); the names are synth's POINTS
+PARTS = (
+    ("head", ("head_top", "nose")),
+    ("neck", ("neck",)),
+    ("torso", ("neck", "r_hip", "l_hip")),
+    ("hips", ("r_hip", "l_hip")),
+    ("r_upper_arm", ("r_shoulder", "r_elbow")),
+    ("r_forearm", ("r_elbow", "r_wrist")),
+    ("r_hand", ("r_wrist", "r_hand_tip")),
+    ("l_upper_arm", ("l_shoulder", "l_elbow")),
+    ("l_forearm", ("l_elbow", "l_wrist")),
+    ("l_hand", ("l_wrist", "l_hand_tip")),
+)
+
+
+def region_parts(num_regions: int) -> list[str]:
+    """The part each region is tied to ('' for the free ones), region order."""
+    return [PARTS[k][0] if k < len(PARTS) else "" for k in range(num_regions)]
+
+
+def part_matrix(joint_names, num_regions: int) -> np.ndarray:
+    """(P, J) float32 averaging matrix: joints (J, 2) -> part centres (P, 2), P =
+    min(num_regions, len(PARTS)).  A footage whose joints lack a part's names is refused."""
+    names = list(joint_names or [])
+    index = {n: i for i, n in enumerate(names)}
+    P = min(num_regions, len(PARTS))
+    m = np.zeros((P, len(names)), np.float32)
+    for p, (part, joints) in enumerate(PARTS[:P]):
+        missing = [j for j in joints if j not in index]
+        if missing:
+            raise AngieInputError(f"the part prior needs the joint(s) {', '.join(missing)} for part "
+                                  f"'{part}', which the footage's joints ({', '.join(names) or 'none'}) "
+                                  "lack; train without --part-prior")
+        for j in joints:
+            m[p, index[j]] = 1.0 / len(joints)
+    return m
+
+
+def part_targets(joints: np.ndarray, matrix: np.ndarray, device=None) -> torch.Tensor:
+    """Joints (B, J, 2) as fractions of the side (x right, y down) -> part centres
+    (B, P, 2) in grid units (-1 left/top, +1 right/bottom), the units of region means."""
+    centres = np.einsum("pj,bjc->bpc", matrix, np.asarray(joints, np.float32))
+    return torch.from_numpy(2.0 * centres - 1.0).to(device)
+
+
+def part_prior_loss(mu: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Mean L1 between the first P region means (B, R, 2) and the part centres (B, P, 2)."""
+    P = targets.shape[1]
+    return (mu[:, :P].float() - targets).abs().mean()

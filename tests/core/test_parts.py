@@ -1,0 +1,116 @@
+"""The part prior (core/training/parts.py): part centres from the joints, regions pulled to
+them by training, the prior's names in the model header, and refusals."""
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from core.checkpoint import read_header
+from core.config import ModelConfig
+from core.errors import AngieInputError
+from core.training import parts as P
+from core.training import train as T
+from core.training.data import ClipDataset, frames_to_tensor, prepare
+from helpers import MINI, run_core
+
+
+@pytest.fixture(scope="module")
+def joint_data(tmp_path_factory):
+    """A prepared dataset of version 3 synthetic footage (2D joints in joints.npy) and a
+    mini config with 10 regions, one per part."""
+    base = tmp_path_factory.mktemp("partdata")
+    r = run_core(["synth", "--out", base / "synth", "--speakers", "1", "--minutes", "0.2",
+                  "--clip-seconds", "4", "--size", "64", "--seed", "3"])
+    assert r.returncode == 0, r.stderr
+    cfg = ModelConfig.from_dict({**MINI, "name": "test-mini-10",
+                                 "region": {**MINI["region"], "num_regions": 10}})
+    cfg_path = base / "mini10.json"
+    cfg_path.write_text(cfg.to_json())
+    data = str(base / "data")
+    prepare(str(base / "synth"), data, cfg, progress=False)
+    return data, str(cfg_path), cfg
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_part_centres_are_joint_centroids_in_grid_units():
+    names = ["head_top", "nose", "neck", "r_shoulder", "l_shoulder", "r_elbow", "l_elbow",
+             "r_wrist", "l_wrist", "r_hand_tip", "l_hand_tip", "r_hip", "l_hip"]
+    m = P.part_matrix(names, 12)
+    assert m.shape == (10, 13)                       # 10 parts; regions 10, 11 are free
+    assert np.allclose(m.sum(1), 1.0)
+    rng = np.random.default_rng(0)
+    joints = rng.uniform(0, 1, size=(3, 13, 2)).astype(np.float32)
+    t = P.part_targets(joints, m).numpy()
+    ix = {n: i for i, n in enumerate(names)}
+    hand = (joints[:, ix["r_wrist"]] + joints[:, ix["r_hand_tip"]]) / 2
+    assert np.allclose(t[:, 6], 2 * hand - 1, atol=1e-6)          # r_hand, grid units
+    torso = (joints[:, ix["neck"]] + joints[:, ix["r_hip"]] + joints[:, ix["l_hip"]]) / 3
+    assert np.allclose(t[:, 2], 2 * torso - 1, atol=1e-6)
+    assert P.region_parts(12)[6] == "r_hand" and P.region_parts(12)[10:] == ["", ""]
+    # a footage whose joints lack a part's names is refused, naming them
+    with pytest.raises(AngieInputError, match="r_hand_tip"):
+        P.part_matrix([n for n in names if n != "r_hand_tip"], 10)
+
+
+def test_frame_pairs_with_joints_draw_the_same_frames(joint_data):
+    data, _, cfg = joint_data
+    ds = ClipDataset(data, "train", cfg)
+    a = ds.frame_pairs(np.random.default_rng(5), 6)
+    src, drv, js, jd = ds.frame_pairs(np.random.default_rng(5), 6, with_joints=True)
+    assert np.array_equal(a[0], src) and np.array_equal(a[1], drv)
+    assert js.shape == (6, 13, 2) and np.all((js > 0) & (js < 1))
+
+
+def _part_error(run, data, cfg) -> float:
+    """Mean L1 (grid units) between the trained regions' means and the part centres over
+    every frame of the dataset."""
+    from core.models.angie import load_model
+    model = load_model(os.path.join(run, "motion.safetensors"), stages_required=["motion"]).eval()
+    ds = ClipDataset(data, "all", cfg)
+    errs = []
+    for vi in range(len(ds.videos)):
+        frames = np.asarray(ds.arrays(vi)[0])
+        m = P.part_matrix(ds.joint_names(vi), cfg.num_regions)
+        with torch.no_grad():
+            mu = model.region_predictor(frames_to_tensor(frames))["mu"]
+        errs.append(float(P.part_prior_loss(mu, P.part_targets(ds.joints(vi), m))))
+    return float(np.mean(errs))
+
+
+def test_the_part_prior_ties_regions_to_parts(joint_data, tmp_path):
+    """40 steps with the prior bring the regions' means to the parts; the same 40 steps
+    without it leave them where MRAA's losses put them.  The stage file's header names the
+    part of each region."""
+    data, cfg_path, cfg = joint_data
+    runs = {}
+    for name, w in (("free", 0.0), ("prior", 10.0)):
+        run = str(tmp_path / name)
+        assert T.main(["--stage", "motion", "--config", cfg_path, "--data", data, "--out", run,
+                       "--steps", "40", "--batch", "4", "--lr", "1e-3", "--part-prior", str(w),
+                       "--log-every", "100"]) == 0
+        runs[name] = run
+    free, prior = (_part_error(runs[n], data, cfg) for n in ("free", "prior"))
+    assert prior < 0.6 * free, (prior, free)
+    meta = read_header(os.path.join(runs["prior"], "motion.safetensors"))[0]
+    assert json.loads(meta["region_parts"]) == [p for p, _ in P.PARTS]
+    assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0}
+    assert "region_parts" not in read_header(os.path.join(runs["free"], "motion.safetensors"))[0]
+
+
+def test_the_part_prior_without_joints_is_refused_in_one_line(synth_data, tmp_path):
+    _, data, cfg_path = synth_data                   # the mini dataset has no joints
+    r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
+                  "--out", tmp_path / "run", "--steps", "2", "--part-prior", "1"])
+    assert r.returncode == 2, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "--part-prior needs the 2D joints" in last and "without --part-prior" in last
+    assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
