@@ -183,7 +183,7 @@ class ANGIE_UL_regions(bpy.types.UIList):
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0):
         row = layout.row(align=True)
-        row.label(text=f"Region {index}" + ("  (frozen)" if item.frozen else ""),
+        row.label(text=(item.name or f"Region {index}") + ("  (frozen)" if item.frozen else ""),
                   icon="FREEZE" if item.frozen else "DOT")
         row.prop(item, "hidden", text="", emboss=False, icon="HIDE_ON" if item.hidden else "HIDE_OFF")
         op = row.operator("angie.freeze_region", text="", icon="FREEZE", depress=item.frozen)

@@ -278,11 +278,26 @@ def peek(path) -> tuple[ModelConfig, list]:
     return check_metadata(os.fspath(path), read_header(path)[0])
 
 
+def region_parts(meta: dict, num_regions: int):
+    """The body part each region was tied to in training (the part prior,
+    core/training/parts.py; '' for a free region), or None for unsupervised regions or a
+    header that does not say it properly."""
+    try:
+        parts = json.loads(meta.get("region_parts", "null"))
+    except ValueError:
+        return None
+    if (not isinstance(parts, list) or len(parts) != num_regions
+            or not all(isinstance(p, str) and len(p) <= 32 for p in parts)):
+        return None
+    return parts
+
+
 def model_info(path) -> dict:
     """What the add-on lists about a model file, from its header alone (standard library
     only; raises the one-line AngieInputError of peek):
     {"path", "name", "preset", "footage_seconds", "footage_files", "trained_at",
-    "init_from", "trained_by", "stages", "num_regions", "image_size", "steps"}.
+    "init_from", "trained_by", "stages", "num_regions", "image_size", "steps",
+    "region_parts"}.
     Files not written by `train-speaker` (the sample model, `train --all`) give the file
     name as name, the config's name as preset and None for what they do not record."""
     path = os.fspath(path)
@@ -298,7 +313,7 @@ def model_info(path) -> dict:
         steps = json.loads(meta.get("steps", "null"))
     except ValueError:
         steps = None
-    return {"path": path,
+    return {"path": path, "region_parts": region_parts(meta, cfg.num_regions),
             "name": meta.get("name") or os.path.splitext(os.path.basename(path))[0],
             "preset": meta.get("preset") or cfg.name,
             "footage_seconds": number("footage_seconds", float),

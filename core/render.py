@@ -147,7 +147,8 @@ def default_batch(device: torch.device, image_size: int | None = None) -> int:
 
 def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all: torch.Tensor,
                   opts: GenerateOptions, progress=None, cancel: threading.Event | None = None,
-                  on_frames=None, provenance: dict | None = None, first: int = 0) -> dict:
+                  on_frames=None, provenance: dict | None = None, first: int = 0,
+                  region_parts=None) -> dict:
     """Render the frames of mu_all (N, K, 2), Lp_all (N, K, 3) in batches and write
     folder/frames, folder/overlay (opts.overlay) and folder/regions.json.
 
@@ -155,7 +156,8 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     one batch ahead: the next batch is queued before the previous one is copied back);
     `on_frames(start, frames (B, 3, H, W))` sees every batch as rendered.  `first`: the
     frames before it are on disk already (a resumed job): only their regions are
-    written.  Returns dict(frames, seconds, write_busy_s)."""
+    written.  `region_parts`: the model's part of each region (checkpoint.region_parts),
+    which regions.json keeps.  Returns dict(frames, seconds, write_busy_s)."""
     from .regions import L_to_cov
 
     report = progress or (lambda *a: None)
@@ -163,7 +165,8 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     H, W = renderer.source.shape[-2:]
     K = int(mu_all.shape[1])
     batch = max(1, int(opts.batch_size or default_batch(renderer.device, W)))
-    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K, provenance), max_batches=max(2, -(-8 // batch)))
+    writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K, provenance, region_parts),
+                         max_batches=max(2, -(-8 // batch)))
     t0 = time.monotonic()
 
     def hand_off(start, imgs, mu_b, Lp_b):

@@ -540,7 +540,7 @@ class FrameFiles:
     folder/regions.json, written batch by batch in frame order."""
 
     def __init__(self, folder, opts, n_frames: int, width: int, height: int,
-                 num_regions: int, provenance: dict | None = None):
+                 num_regions: int, provenance: dict | None = None, region_parts=None):
         from .overlay import draw_regions
         from .provenance import writer_options
         self._draw = draw_regions
@@ -549,7 +549,8 @@ class FrameFiles:
         self.frames_w = SequenceWriter(os.path.join(folder, "frames"), opts.fmt, **fkw)
         self.overlay_w = SequenceWriter(os.path.join(folder, "overlay"), opts.fmt, **okw) if opts.overlay else None
         self.regions = RegionsFile(os.path.join(folder, "regions.json"), opts.fps, n_frames, width,
-                                   height, num_regions)
+                                   height, num_regions,
+                                   {"region_parts": list(region_parts)} if region_parts else None)
         self.written = 0
 
     def write_batch(self, start: int, imgs: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:

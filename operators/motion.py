@@ -104,6 +104,8 @@ def import_motion(scene, strip, regions_path: str, hidden=(), frozen=()) -> int:
     pose, so that pose is known for them)."""
     data = read_regions(regions_path)
     props = frames_to_props(data["frames"])
+    parts = data.get("region_parts")
+    parts = parts if isinstance(parts, list) and len(parts) == len(props[0]) else None
     key_motion(scene, strip, props)
     strip["angie_size"] = [int(data["width"]), int(data["height"])]
     strip[TAG_GENERATED] = flat_props(props)
@@ -111,7 +113,8 @@ def import_motion(scene, strip, regions_path: str, hidden=(), frozen=()) -> int:
     regs.clear()
     for k in range(len(props[0])):
         r = regs.add()
-        r.name = f"Region {k}"
+        # a model trained with the part prior says which body part each region is
+        r.name = f"Region {k}" + (f" ({parts[k]})" if parts and parts[k] else "")
         r.hidden = k in set(hidden)
         r.frozen = k in set(frozen)
         if r.frozen:

@@ -114,3 +114,25 @@ def test_the_part_prior_without_joints_is_refused_in_one_line(synth_data, tmp_pa
     last = r.stderr.strip().splitlines()[-1]
     assert "--part-prior needs the 2D joints" in last and "without --part-prior" in last
     assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
+
+
+def test_a_part_prior_model_names_its_regions_in_regions_json(tmp_path, speech_wav, speaker_png):
+    """model_info and a job's regions.json carry the part of each region from the model
+    header; a header whose list does not fit the regions is ignored, not trusted."""
+    from core.checkpoint import model_info, save_checkpoint
+    from core.config import tiny
+    from core.models.angie import Angie
+    from core.regions_file import read_regions
+    torch.manual_seed(0)
+    model = Angie(tiny())
+    tensors = {k: v.contiguous() for k, v in model.stage_state(["motion", "vq", "gpt"]).items()}
+    names = P.region_parts(10)
+    good = save_checkpoint(str(tmp_path / "parts.safetensors"), model.cfg, tensors,
+                           ["motion", "vq", "gpt"], {"region_parts": json.dumps(names)})
+    bad = save_checkpoint(str(tmp_path / "bad.safetensors"), model.cfg, tensors,
+                          ["motion", "vq", "gpt"], {"region_parts": json.dumps(names[:3])})
+    assert model_info(good)["region_parts"] == names and model_info(bad)["region_parts"] is None
+    r = run_core(["infer", "--audio", speech_wav, "--image", speaker_png, "--model", good,
+                  "--out", tmp_path / "job", "--format", "png", "--threads", "1"])
+    assert r.returncode == 0, r.stderr
+    assert read_regions(tmp_path / "job" / "regions.json")["region_parts"] == names
