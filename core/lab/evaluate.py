@@ -332,6 +332,12 @@ def _row_metrics(ae, real_f, all_rows: dict, beats, seed: int) -> dict:
 
 POSE_ROWS_EXTRA = "GT rendered"        # the GT motion through the generator (diagnostic)
 POSE_KEYS = ("FGD_pose", "BC_pose", "Diversity_pose", "Diversity_pose_std", "amplitude_pose")
+#: the paired differences (metric, row a, row b: a - b) given 95 % bootstrap intervals over
+#: clips: the issue's targets and the paper's ablation directions
+POSE_PAIRS = (("FGD_pose", "ANGIE", "random codes"), ("FGD_pose", "ANGIE", "mismatched audio"),
+              ("FGD_pose", "ANGIE", "ANGIE w/o quantization"),
+              ("BC_pose", "ANGIE", "mismatched audio"), ("BC_pose", "ANGIE", "random codes"),
+              ("BC_pose", "ANGIE", "ANGIE w/o refinement"))
 
 
 def pose_subset(n: int, limit: int) -> list[int]:
@@ -389,6 +395,7 @@ def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: 
     real_fs = real_f / scale
     cb = [beats[i] for i in idx]
     out = {n: {k: None for k in POSE_KEYS} for n in ROWS}
+    feats, clip_bc = {}, {}
     for n in ["GT"] + gen_rows + [POSE_ROWS_EXTRA]:
         if n == "GT":
             x = real
@@ -398,6 +405,8 @@ def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: 
         else:
             x = np.stack(joints[n])
         f = Mx.pose_features(x, names) / scale
+        feats[n] = f
+        clip_bc[n] = np.array([Mx.beat_consistency(b, m, NATIVE_FPS) for b, m in zip(cb, x)])
         dm, dsd = Mx.diversity_of_features(f, 400, 5, seed)
         out[n] = {"FGD_pose": 0.0 if n == "GT" else Mx.frechet_distance(real_fs, f),
                   "BC_pose": Mx.mean_bc(cb, list(x), NATIVE_FPS),
@@ -410,8 +419,39 @@ def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: 
             f"frames' std", "windows": int(len(real_f)),
             "real_fgd_halves": _finite(halves) if halves is not None else None,
             "wrist_speed_real": Mx.wrist_speed(real, names),
+            "paired_bootstrap": pose_intervals(real_fs, feats, clip_bc, len(idx), seed),
             "seconds": round(time.monotonic() - t0, 1)}
     return out, info
+
+
+def pose_intervals(real_f, feats: dict, clip_bc: dict, n_clips: int, seed: int,
+                   reps: int = Mx.BOOTSTRAP_REPS) -> dict:
+    """95 % paired bootstrap intervals over clips of POSE_PAIRS' differences: a resample
+    of clips takes the same clips' windows of the real frames and of both rows (FGD_pose)
+    or the same clips' BC (BC_pose).  Keys "METRIC: A - B"; rows not rendered are left out."""
+    w = len(real_f) // max(n_clips, 1)            # windows per clip (pose_features: clip-major)
+
+    def rows_of(idx):
+        return (idx[:, None] * w + np.arange(w)[None]).reshape(-1)
+    out = {}
+    for metric, a, b in POSE_PAIRS:
+        if a not in feats or b not in feats:
+            continue
+        if metric == "FGD_pose":
+            def stat(idx, a=a, b=b):
+                r = rows_of(idx)
+                if len(np.unique(idx)) < 2:
+                    return float("nan")
+                return (Mx.frechet_distance(real_f[r], feats[a][r])
+                        - Mx.frechet_distance(real_f[r], feats[b][r]))
+        else:
+            def stat(idx, a=a, b=b):
+                d = clip_bc[a][idx] - clip_bc[b][idx]
+                d = d[np.isfinite(d)]
+                return float(d.mean()) if d.size else float("nan")
+        out[f"{metric}: {a} - {b}"] = {k: _finite(v) if isinstance(v, float) else v for k, v in
+                                       Mx.paired_bootstrap(stat, n_clips, reps, seed).items()}
+    return out
 
 
 def _video_joints(ds, motion: dict, part: tuple = (0.0, 1.0)):
@@ -459,6 +499,15 @@ def keypoint_metrics(data: str, cfg, motion: dict, unseen=None) -> dict:
             out["keypoint_error_unseen_looks"] = reg.error(Ru, Yu)
             out["keypoint_frames"]["unseen_looks"] = int(len(Ru))
     return out
+
+
+def interval_table(iv: dict) -> str:
+    lines = ["| paired difference (frame space) | value | 95 % interval over clips | excludes 0 |",
+             "|---|---|---|---|"]
+    for name, r in iv.items():
+        lines.append(f"| {name} | {_fmt(r.get('value'))} | [{_fmt(r.get('low'))}, {_fmt(r.get('high'))}] | "
+                     f"{'yes' if r.get('excludes_zero') else 'no'} |")
+    return "\n".join(lines)
 
 
 def pose_table(rows: dict) -> str:
@@ -664,6 +713,10 @@ def main(argv: list[str]) -> int:
     if res["pose"]["extractor"]:
         print()
         print(pose_table(res["rows"]))
+        iv = res.get("pose", {}).get("paired_bootstrap") or {}
+        if iv:
+            print()
+            print(interval_table(iv))
     m = res["motion"]
     print()
     print(f"keypoint error (regions -> joints, fraction of the side): {_fmt(m.get('keypoint_error'), 4)}; "

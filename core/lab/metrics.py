@@ -250,6 +250,32 @@ def mean_beat_precision(audio_beats: Iterable, motions: Iterable, fps: float,
     return _mean_finite(beat_precision(a, m, fps, sigma) for a, m in zip(audio_beats, motions))
 
 
+BOOTSTRAP_REPS = 1000
+
+
+def paired_bootstrap(stat, n: int, reps: int = BOOTSTRAP_REPS, seed: int = 0,
+                     level: float = 0.95) -> dict:
+    """Percentile interval of a paired difference over units (clips): `stat(idx)` is the
+    difference of two rows computed on the units idx (the same resample for both rows,
+    which pairs them), over `reps` resamples of the n units with replacement.
+    -> {"value" (all units), "low", "high", "level", "reps", "excludes_zero"}."""
+    if n < 2:
+        raise ValueError(f"a bootstrap over units needs at least 2; got {n}")
+    rng = np.random.default_rng(seed)
+    value = float(stat(np.arange(n)))
+    draws = []
+    for _ in range(int(reps)):
+        d = float(stat(rng.integers(0, n, size=n)))
+        if math.isfinite(d):
+            draws.append(d)
+    if not draws:
+        return {"value": value, "low": None, "high": None, "level": level, "reps": 0,
+                "excludes_zero": None}
+    lo, hi = np.quantile(draws, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return {"value": value, "low": float(lo), "high": float(hi), "level": level,
+            "reps": len(draws), "excludes_zero": bool(lo > 0 or hi < 0)}
+
+
 def mean_bc(audio_beats: Iterable, motions: Iterable, fps: float, sigma: float = BC_SIGMA) -> float:
     """Mean BC over clips (clips without audio beats are skipped; NaN when all are)."""
     return _mean_finite(beat_consistency(a, m, fps, sigma) for a, m in zip(audio_beats, motions))

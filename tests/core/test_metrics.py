@@ -211,3 +211,41 @@ def test_motion_ae_round_trip_through_file(small_cfg, tmp_path):
     assert torch.equal(back.features(x), ae.features(x))
     save_file({"other.weight": torch.zeros(2)}, str(path))
     assert load_from_file(path, small_cfg) is None
+
+
+def test_paired_bootstrap_separates_a_real_difference_and_not_noise():
+    """A shift of 0.5 between paired units with unit noise: the interval holds 0.5 and
+    excludes 0; two rows of the same noise: the interval holds 0."""
+    rng = np.random.default_rng(1)
+    a = rng.normal(0, 1, 60)
+    b = a - 0.5 + rng.normal(0, 0.3, 60)
+    r = M.paired_bootstrap(lambda i: (a[i] - b[i]).mean(), 60, reps=500, seed=0)
+    assert r["low"] < 0.5 < r["high"] and r["excludes_zero"] and r["reps"] == 500
+    c = a + rng.normal(0, 0.3, 60)
+    r0 = M.paired_bootstrap(lambda i: (a[i] - c[i]).mean(), 60, reps=500, seed=0)
+    assert r0["low"] < 0 < r0["high"] and not r0["excludes_zero"]
+    with pytest.raises(ValueError):
+        M.paired_bootstrap(lambda i: 0.0, 1)
+
+
+def test_pose_intervals_pair_the_clips_of_fgd_and_bc():
+    """pose_intervals: a row whose joints sit off the real ones has a larger FGD_pose than
+    a row near them, and the interval of that difference excludes 0; BC differences come
+    from the same clips."""
+    from core.lab.evaluate import pose_intervals
+    rng = np.random.default_rng(0)
+    names = ["neck", "r_wrist", "l_wrist"]
+    real = rng.uniform(0.3, 0.7, (30, 64, 3, 2))
+    near = real + rng.normal(0, 0.002, real.shape)
+    far = real + 0.05 + rng.normal(0, 0.02, real.shape)
+    real_f = M.pose_features(real, names)
+    scale = M.pose_feature_scale(real_f)
+    feats = {"ANGIE": M.pose_features(near, names) / scale,
+             "random codes": M.pose_features(far, names) / scale}
+    bc = {"ANGIE": np.full(30, 0.8), "random codes": np.full(30, 0.6)}
+    iv = pose_intervals(real_f / scale, feats, bc, 30, seed=0, reps=200)
+    f = iv["FGD_pose: ANGIE - random codes"]
+    assert f["value"] < 0 and f["high"] < 0 and f["excludes_zero"]
+    b = iv["BC_pose: ANGIE - random codes"]
+    assert abs(b["value"] - 0.2) < 1e-9 and b["excludes_zero"]
+    assert "FGD_pose: ANGIE - mismatched audio" not in iv       # rows not rendered are left out
