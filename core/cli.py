@@ -23,6 +23,7 @@ COMMANDS = {
     "train-speaker": ("core.training.speaker", "a speaker's model from footage in one resumable call"),
     "eval": ("core.lab.evaluate", "FGD, BC and Diversity of a model on a dataset"),
     "eval-regions": ("core.lab.regions_ablation", "stage 1 with and without the part prior: keypoint error"),
+    "eval-speech": ("core.lab.speech_eval", "gesture speed in speech and pauses on unheard voices"),
     "bench": ("core.lab.bench", "speed and memory benchmark"),
     "info": ("core.checkpoint", "show what a model file holds"),
     "env": ("core.envinfo", "which torch, which device, where it lives"),
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"angie: unknown command '{name}'\n\n{usage()}", file=sys.stderr)
         return 2
     as_json = _json_mode(rest)
-    if name in ("infer", "bench", "motion", "render", "train-speaker"):
+    if name in ("infer", "bench", "motion", "render", "train", "train-speaker"):
         # before torch (and its OpenMP) is loaded: idle OpenMP threads sleep instead of
         # spinning, so a machine busy with other work (Blender, another job) does not make
         # torch's threads wait on each other (measured: 4 to 10 times slower otherwise)

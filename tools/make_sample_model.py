@@ -1,18 +1,21 @@
 """`make sample-model`: retrain the shipped sample model from scratch, fixed seeds.
 
-    python tools/make_sample_model.py [--work out/sample-model] [--minutes 15] [--threads 2]
+    python tools/make_sample_model.py [--preset small|tiny] [--work out/sample-<preset>]
+                                      [--minutes 15] [--threads 2]
 
-1. `python -m core synth --version 2`: 2 speakers x --minutes minutes in 20 s clips, 64 px,
-   seed 0 (version 2 of the footage, byte-identical to what the shipped model was trained
-   on; version 3 is the default of `synth` since issue 14);
-2. `python -m core prepare --config tiny` (split seed 0: 10 % of the clips, spread over
+1. `python -m core synth`: 2 speakers x --minutes minutes in 20 s clips, seed 0; the
+   `small` recipe (the shipped one since issue 14) draws version 3 footage at 128 px in
+   the 12 training looks (the 4 unseen looks stay out, for the unseen-look test); the
+   `tiny` recipe draws version 2 at 64 px (byte-identical to what the earlier tiny sample
+   model was trained on);
+2. `python -m core prepare --config PRESET` (split seed 0: 10 % of the clips, spread over
    both speakers, are held out as the test split);
-3. `python -m core train --all --config tiny` with the step counts below (chosen so the
-   whole run takes about 30-40 minutes on a 2-core CPU), seed 0, the trainer's default
-   learning rates and the paper's VQ loss plus the trajectory L1 (see LR,
-   VQ_TRAJ_WEIGHT);
+3. `python -m core train --all --config PRESET` with the recipe's step counts, seed 0,
+   the trainer's default learning rates, the paper's VQ loss plus the trajectory L1 (see
+   VQ_TRAJ_WEIGHT) and, for `small`, the part prior (core/training/parts.py) throughout
+   stage 1;
 4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
-   to samples/models/angie-tiny.safetensors (<= 25 MB);
+   to samples/models/angie-PRESET.safetensors (<= 25 MB);
 5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
    held-out clip) and samples/speaker.png (that clip's first frame at model resolution).
 
@@ -36,10 +39,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:          # the ship step reads the model's header with core/
     sys.path.insert(0, ROOT)
 
-# the synthetic footage version the shipped tiny model was trained on (core.lab.synth
-# VERSIONS); a new sample model on version 3 footage is issue 14's section 5
-SYNTH_VERSION = 2
-STEPS = {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}
+# One recipe per preset the sample model has been made at.  small: the step counts are
+# chosen so the whole run takes at most about 120 minutes on a 2-core CPU (README).
+RECIPES = {
+    "small": {"synth_version": 3, "size": 128, "looks": "train", "part_prior": 10.0,
+              "steps": {"motion": 2500, "vq": 3000, "gpt": 1500, "fgd": 600}},
+    "tiny": {"synth_version": 2, "size": 64, "looks": None, "part_prior": 0.0,
+             "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
+}
+STAGES = ("motion", "vq", "gpt", "fgd")
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
 # The trainer's default learning rates (MRAA's motion lr 2e-4); the VQ adds the
 # trajectory L1 (--vq-traj-weight 1, in the VQ's normalised units) to the paper's loss.
@@ -77,7 +85,7 @@ def drop_stale_run(work: str, runs: str, settings: dict) -> bool:
     return stale
 
 
-def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float) -> dict:
+def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float, preset: str) -> dict:
     """Copy the trained model into SHIP_DIR/models and cut the demo speech and picture
     from the first held-out clip; -> what was shipped."""
     import numpy as np
@@ -85,7 +93,7 @@ def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float) -> dic
     ship = os.path.abspath(ship_dir)
     models = os.path.join(ship, "models")
     os.makedirs(models, exist_ok=True)
-    dst = os.path.join(models, "angie-tiny.safetensors")
+    dst = os.path.join(models, f"angie-{preset}.safetensors")
     shutil.copyfile(os.path.join(runs, "model.safetensors"), dst + ".tmp")
     os.replace(dst + ".tmp", dst)
     mb = os.path.getsize(dst) / 1e6
@@ -117,27 +125,36 @@ def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float) -> dic
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--work", default=os.path.join(ROOT, "out", "sample-model"))
+    p.add_argument("--preset", choices=tuple(RECIPES), default="small")
+    p.add_argument("--work", default=None, help="default out/sample-PRESET")
     p.add_argument("--minutes", type=float, default=15.0, help="synthetic minutes per speaker")
     p.add_argument("--threads", type=int, default=2,
                    help="torch threads of the trainer (2 = both cores of the machine it was made on; "
                         "1 is faster when other jobs load the machine)")
     p.add_argument("--demo-seconds", type=float, default=10.0)
     p.add_argument("--fresh", action="store_true", help="delete WORK first")
-    for s in STEPS:
-        p.add_argument(f"--steps-{s}", type=int, default=STEPS[s])
+    for s in STAGES:
+        p.add_argument(f"--steps-{s}", type=int, default=None,
+                       help="default: the recipe's (" + ", ".join(f"{k} {r['steps'][s]}" for k, r in RECIPES.items()) + ")")
     p.add_argument("--device", default="auto")
     p.add_argument("--ship-dir", default=os.path.join(ROOT, "samples"),
-                   help="where models/angie-tiny.safetensors, speech.wav, speaker.png go "
+                   help="where models/angie-PRESET.safetensors, speech.wav, speaker.png go "
                         "(default samples/)")
     a = p.parse_args(argv)
+    recipe = RECIPES[a.preset]
+    for s in STAGES:
+        if getattr(a, f"steps_{s}") is None:
+            setattr(a, f"steps_{s}", recipe["steps"][s])
     py = sys.executable
-    work = os.path.abspath(a.work)
+    work = os.path.abspath(a.work or os.path.join(ROOT, "out", f"sample-{a.preset}"))
     if a.fresh and os.path.isdir(work):
         shutil.rmtree(work)
     os.makedirs(work, exist_ok=True)
     synth, data, runs = (os.path.join(work, n) for n in ("synth", "data", "run"))
+    # idle OpenMP threads sleep instead of spinning: on a machine with other work, spinning
+    # threads made training 4x slower here (measured: motion stage 1.24 -> 0.33 it/s)
     env = dict(os.environ, OMP_NUM_THREADS=str(a.threads), PYTHONPATH=ROOT)
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     times = {}
     t_all = time.monotonic()
 
@@ -154,36 +171,39 @@ def main(argv=None) -> int:
                 m = json.load(f)
         except (OSError, ValueError):
             return False
-        return (m.get("version") == SYNTH_VERSION and m.get("minutes") == a.minutes
-                and m.get("seed") == SEED and m.get("size") == 64
-                and len(m.get("speakers", [])) == 2)
+        return (m.get("version") == recipe["synth_version"] and m.get("minutes") == a.minutes
+                and m.get("seed") == SEED and m.get("size") == recipe["size"]
+                and m.get("looks") == recipe["looks"] and len(m.get("speakers", [])) == 2)
 
     if not synth_is_current():
         for d in (synth, data, runs):         # footage of other settings: start over
             if os.path.isdir(d):
                 print(f"make_sample_model: {d} is from other settings; removing it", file=sys.stderr)
                 shutil.rmtree(d)
-        step("synth", lambda: run([py, "-m", "core", "synth", "--version", str(SYNTH_VERSION),
+        looks = ["--looks", recipe["looks"]] if recipe["looks"] else []
+        step("synth", lambda: run([py, "-m", "core", "synth", "--version", str(recipe["synth_version"]),
                                    "--out", synth, "--speakers", "2",
-                                   "--minutes", str(a.minutes), "--seed", str(SEED), "--size", "64",
-                                   "--clip-seconds", "20"], env))
+                                   "--minutes", str(a.minutes), "--seed", str(SEED),
+                                   "--size", str(recipe["size"]), "--clip-seconds", "20", *looks], env))
     step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
-                                 "--config", "tiny", "--seed", str(SEED)], env))
-    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STEPS}, "batch": BATCH, "lr": LR,
-                "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED}
+                                 "--config", a.preset, "--seed", str(SEED)], env))
+    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STAGES}, "batch": BATCH, "lr": LR,
+                "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED,
+                "preset": a.preset, "part_prior": recipe["part_prior"]}
     drop_stale_run(work, runs, settings)
-    train = [py, "-m", "core", "train", "--all", "--config", "tiny", "--data", data, "--out", runs,
+    train = [py, "-m", "core", "train", "--all", "--config", a.preset, "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
-             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
+             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT),
+             "--part-prior", str(recipe["part_prior"])]
     for s, lr in LR.items():
         train += [f"--lr-{s}", str(lr)]
-    for s in STEPS:
+    for s in STAGES:
         train += [f"--steps-{s}", str(getattr(a, f"steps_{s}")), f"--batch-{s}", str(BATCH[s])]
     step("train", lambda: run(train, env))
 
     def ship():
-        times["ship_info"] = ship_sample(a.ship_dir, runs, data, a.demo_seconds)
+        times["ship_info"] = ship_sample(a.ship_dir, runs, data, a.demo_seconds, a.preset)
     step("ship", ship)
     times["total"] = round(time.monotonic() - t_all, 1)
     times["settings"] = {"minutes_per_speaker": a.minutes, **settings, "threads": a.threads}
