@@ -41,6 +41,9 @@ def run_variant(cfg, data: str, run: str, steps: int, at: list[int], weight: flo
         kp = keypoint_metrics(data, cfg, motion, u)
         points[done] = {"keypoint_error": kp["keypoint_error"],
                         "keypoint_error_unseen_looks": kp["keypoint_error_unseen_looks"],
+                        "part_error": part_error(all_ds, motion, cfg.num_regions),
+                        "part_error_unseen_looks": (part_error(u[0], u[1], cfg.num_regions)
+                                                    if u else None),
                         "loss": loss, "train_seconds": round(time.monotonic() - t0, 1)}
         _log(f"part prior {weight:g}, step {done}: keypoint error {kp['keypoint_error']:.4f}, "
              f"unseen looks {kp['keypoint_error_unseen_looks'] if u else float('nan'):.4f}")
@@ -50,6 +53,25 @@ def run_variant(cfg, data: str, run: str, steps: int, at: list[int], weight: flo
     holder["run"] = r
     r.execute()
     return points
+
+
+def part_error(ds, motion: dict, num_regions: int):
+    """Mean distance (fraction of the side) of region k's mean from part k's centre
+    (parts.PARTS) over every frame of ds: how well the regions *are* the parts, with no
+    fitted map (a fair question only for the part-prior row, whose regions were told)."""
+    import numpy as np
+
+    from ..training.parts import part_matrix, part_targets
+    errs = []
+    for vi, v in enumerate(ds.videos):
+        j = ds.joints(vi)
+        if j is None or v["id"] not in motion:
+            continue
+        m = part_matrix(ds.joint_names(vi), num_regions)
+        centres = (part_targets(np.asarray(j), m).numpy() + 1.0) / 2.0
+        mu = (np.asarray(motion[v["id"]])[:len(centres), :len(m), :2] + 1.0) / 2.0
+        errs.append(np.linalg.norm(mu - centres[:len(mu)], axis=-1).mean())
+    return float(np.mean(errs)) if errs else None
 
 
 def steps_needed(points: dict, level: float, key: str = "keypoint_error"):
@@ -65,8 +87,9 @@ def table(rows: dict, level: float) -> str:
     steps = sorted({s for pts in rows.values() for s in pts})
     last = steps[-1]
     lines = ["| regions | " + " | ".join(f"kp error @{s}" for s in steps)
-             + f" | unseen looks @{last} | steps to kp error <= {level:g} |",
-             "|" + "---|" * (len(steps) + 3)]
+             + f" | unseen looks @{last} | region-to-part distance @{last} (unseen looks)"
+             f" | steps to kp error <= {level:g} |",
+             "|" + "---|" * (len(steps) + 4)]
 
     def f(v):
         return "-" if v is None else f"{v:.4f}"
@@ -74,6 +97,7 @@ def table(rows: dict, level: float) -> str:
         need = steps_needed(pts, level)
         cells = [name, *(f(pts.get(s, {}).get("keypoint_error")) for s in steps),
                  f(pts.get(last, {}).get("keypoint_error_unseen_looks")),
+                 f"{f(pts.get(last, {}).get('part_error'))} ({f(pts.get(last, {}).get('part_error_unseen_looks'))})",
                  str(need) if need is not None else f"> {last}"]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -136,3 +136,21 @@ def test_a_part_prior_model_names_its_regions_in_regions_json(tmp_path, speech_w
                   "--out", tmp_path / "job", "--format", "png", "--threads", "1"])
     assert r.returncode == 0, r.stderr
     assert read_regions(tmp_path / "job" / "regions.json")["region_parts"] == names
+
+
+def test_eval_regions_compares_the_two_rows_at_checkpoints(joint_data, tmp_path):
+    """`python -m core eval-regions`: both rows scored at each --at step on the held-out
+    videos and the unseen-look data; the prior row's regions sit nearer their parts."""
+    data, cfg_path, _ = joint_data
+    out = tmp_path / "abl.json"
+    r = run_core(["eval-regions", "--data", data, "--unseen-data", data, "--config", cfg_path,
+                  "--out", tmp_path / "runs", "--steps", "30", "--at", "10,30", "--threads", "1",
+                  "--part-prior", "10", "--json", out], env={"OMP_NUM_THREADS": "1"})
+    assert r.returncode == 0, r.stderr
+    res = json.loads(out.read_text())
+    free, prior = res["rows"]["ANGIE (unsupervised regions)"], res["rows"]["ANGIE (part prior)"]
+    assert set(free) == set(prior) == {"10", "30"}
+    for row in (free, prior):
+        assert 0 < row["30"]["keypoint_error"] < 0.5 and row["30"]["keypoint_error_unseen_looks"] > 0
+    assert prior["30"]["part_error"] < free["30"]["part_error"]
+    assert "| ANGIE (part prior) |" in r.stdout
