@@ -17,15 +17,17 @@ import numpy as np
 
 from ..errors import AngieInputError
 from ..writer import write_png
-from . import synth_draw
+from . import synth_draw, synth_speech
 from .synth_draw import LOOK_SETS, LOOKS, POINTS, TRAIN_LOOKS, UNSEEN_LOOKS  # noqa: F401
+from .synth_speech import TRAIN_VOICES, UNHEARD_VOICES, VOICE_SETS  # noqa: F401
 
 SAMPLE_RATE = 16000
 FORMAT = "angie-synth"
 VERSION = 3
 #: the versions `--version` can render: 2 is the footage the shipped tiny model was trained
-#: on (tools/make_sample_model.py asks for it), kept byte-identical
-VERSIONS = (2, 3)
+#: on (tools/make_sample_model.py asks for it), kept byte-identical; 4 speaks real
+#: synthesized speech (espeak-ng, flite) and places the gestures from its detected timeline
+VERSIONS = (2, 3, 4)
 
 JOINTS = ("head_dx", "head_dy", "head_roll", "torso_lean", "breath",
           "r_shoulder", "r_elbow", "r_wrist", "l_shoulder", "l_elbow", "l_wrist", "mouth")
@@ -744,10 +746,18 @@ def _as_style(speaker_style) -> dict:
     return speaker_style
 
 
+def _speaker_index(style: dict) -> int:
+    """A style dict's stand-in for a speaker index (picks its base voice in version 4)."""
+    return sum(ord(c) * (i + 1) for i, c in enumerate(style["name"]))
+
+
 def _plan_clip(style: dict, seed: int, seconds: float, fps: float, version: int = VERSION,
-               look=None):
+               look=None, voices="train", speaker=None, voice=None):
     """Audio, joints and meta (no frames) of one clip.  Version 3 adds the joints of
-    JOINTS_V3, the look and the clip's framing (meta["look"], meta["framing"])."""
+    JOINTS_V3, the look and the clip's framing (meta["look"], meta["framing"]).  Version
+    4 speaks sentences with a voice of the pool `voices` (speaker `speaker`'s habits;
+    `voice` forces one) and detects the timeline in that clean speech before augmenting
+    it (meta["voice"], meta["augmentation"])."""
     if seconds <= 0:
         raise AngieInputError(f"clip length {seconds} s must be positive")
     if fps <= 0:
@@ -755,9 +765,28 @@ def _plan_clip(style: dict, seed: int, seconds: float, fps: float, version: int 
     _check_version(version)
     # spawn(5)[:3] are spawn(3): version 3 keeps version 2's audio and joints of a seed
     ss_tl, ss_audio, ss_motion, ss_v3, ss_framing = np.random.SeedSequence(int(seed)).spawn(5)
-    tl = _timeline(style, np.random.default_rng(ss_tl), float(seconds))
     n_samples = int(round(seconds * SAMPLE_RATE))
-    audio, art = _synth_audio(style, tl, n_samples, np.random.default_rng(ss_audio))
+    speech = None
+    if version >= 4:
+        # the same children as version 3, other uses: ss_tl draws the voice, the sentences
+        # and the pauses, ss_audio the augmentation; motion, extras and framing as before
+        pool = synth_speech.voice_pool(voices)
+        if voice is not None:
+            synth_speech.voice_pool([voice])
+        habit = synth_speech.speaker_habit(style, _speaker_index(style) if speaker is None else speaker,
+                                           pool)
+        speech = synth_speech.speak(habit, pool, float(seconds), SAMPLE_RATE,
+                                    np.random.default_rng(ss_tl), voice)
+        tl, art = synth_speech.detect_timeline(speech["audio"], SAMPLE_RATE, speech["pauses"])
+        ts = np.arange(n_samples) / SAMPLE_RATE
+        in_speech = np.zeros(n_samples, bool)
+        for a, b in tl["phrases"]:
+            in_speech |= (ts >= a) & (ts < b)
+        audio, aug = synth_speech.augment(speech["audio"], SAMPLE_RATE, np.random.default_rng(ss_audio),
+                                          in_speech)
+    else:
+        tl = _timeline(style, np.random.default_rng(ss_tl), float(seconds))
+        audio, art = _synth_audio(style, tl, n_samples, np.random.default_rng(ss_audio))
     T = n_frames_for(seconds, fps)
     t = np.arange(T) / float(fps)
     # articulation averaged over each frame's interval, centred on the frame time
@@ -796,6 +825,17 @@ def _plan_clip(style: dict, seed: int, seconds: float, fps: float, version: int 
         meta["look_split"] = "unseen" if lk["name"] in UNSEEN_LOOKS else (
             "train" if lk["name"] in TRAIN_LOOKS else "custom")
         meta["framing"] = synth_draw.clip_framing(lk, np.random.default_rng(ss_framing))
+    if speech is not None:
+        meta["voice"] = speech["voice"]
+        meta["voice_split"] = speech["voice"]["split"]
+        meta["voices"] = voices if isinstance(voices, str) else list(pool)
+        meta["sentences"] = speech["sentences"]
+        meta["sentence_spans"] = speech["spans"]
+        meta["inserted_pauses"] = speech["pauses"]
+        meta["augmentation"] = aug
+        meta["timeline_source"] = ("detected in the clean speech (before augmentation): pauses, "
+                                   "syllable nuclei of the 300-3000 Hz band, stress by prominence")
+        meta["stressed_onsets"] = [round(s["onset"], 5) for s in tl["syllables"] if s["stressed"]]
     return audio, J, meta
 
 
@@ -823,16 +863,19 @@ def _meta_json(meta: dict) -> dict:
 
 
 def render_clip(speaker_style, seed: int, seconds: float = 20.0, fps: float = 25,
-                size: int = 128, look=None, version: int = VERSION, parts: bool = False):
+                size: int = 128, look=None, version: int = VERSION, parts: bool = False,
+                voices="train", voice=None):
     """One clip in memory: (audio float32 (n,) at 16 kHz, frames uint8 (T, H, W, 3),
     meta dict).  `speaker_style` is a dict of SPEAKERS (or an index); `look` a name of
     LOOKS (default: the style's "look"); T = ceil(seconds * fps), n = round(seconds *
     16000).  meta["joints"] is a float array (T, J) here, meta["joints_2d"] (T, 13, 2).
-    With parts (version 3), a fourth item: the part label map (T, H, W) uint8 of
-    synth_draw.PARTS."""
+    With parts (version 3 and 4), a fourth item: the part label map (T, H, W) uint8 of
+    synth_draw.PARTS.  Version 4: `voices` the pool (a name of VOICE_SETS or a list of
+    voice names), `voice` one voice name for this clip."""
     style = _as_style(speaker_style)
     _check_size(size)
-    audio, J, meta = _plan_clip(style, seed, seconds, fps, version, look)
+    speaker = int(speaker_style) if isinstance(speaker_style, (int, np.integer)) else None
+    audio, J, meta = _plan_clip(style, seed, seconds, fps, version, look, voices, speaker, voice)
     r = _renderer(style, meta, size)
     frames = np.empty((len(J), size, size, 3), np.uint8)
     if parts and version < 3:
@@ -866,7 +909,8 @@ def _write_clip(job: dict) -> dict:
     t0 = time.time()
     style = speaker_style(job["speaker"])
     audio, J, meta = _plan_clip(style, job["seed"], job["seconds"], job["fps"],
-                                job.get("version", VERSION), job.get("look"))
+                                job.get("version", VERSION), job.get("look"),
+                                job.get("voices", "train"), job["speaker"])
     meta["size"] = job["size"]
     meta["speaker"] = job["speaker"]
     meta["clip"] = job["clip"]
@@ -885,6 +929,7 @@ def _write_clip(job: dict) -> dict:
         json.dump(_meta_json(meta), f)
     return {"speaker": job["speaker"], "clip": job["clip"], "n_frames": meta["n_frames"],
             "seconds": job["seconds"], "n_beats": len(meta["beats"]),
+            "voice": meta["voice"]["name"] if "voice" in meta else None,
             "elapsed": time.time() - t0}
 
 
@@ -917,9 +962,14 @@ def _parser():
     p.add_argument("--looks", choices=sorted(LOOK_SETS), default="train",
                    help="the looks the clips cycle through: train (default), unseen (never "
                         "used in training: the unseen-look test) or all (version 3)")
+    p.add_argument("--voices", choices=sorted(VOICE_SETS), default="train",
+                   help="the voices version 4 speaks with: train (default), unheard (never used "
+                        "in training: other dialects, variants, languages and flite voices) or all")
     p.add_argument("--version", type=int, default=VERSION, choices=VERSIONS,
                    help=f"footage version (default {VERSION}; 2 is what the shipped tiny model "
-                        "was trained on)")
+                        "was trained on; 3 adds hands, head turn, shrugs and the looks; 4 is version 3 "
+                        "speaking real synthesized speech (espeak-ng, flite), augmented, with the "
+                        "gestures placed from the timeline detected in it)")
     return p
 
 
@@ -943,6 +993,9 @@ def _run(args) -> int:
         raise AngieInputError(f"--fps {args.fps} must be positive")
     _check_size(args.size)
     _check_version(args.version)
+    if args.version >= 4:
+        synth_speech.check_tools()
+    voices = getattr(args, "voices", "train")
     out = os.path.abspath(args.out)
     try:
         os.makedirs(out, exist_ok=True)
@@ -960,12 +1013,15 @@ def _run(args) -> int:
             look = pool[(i + j * args.speakers) % len(pool)] if args.version >= 3 else None
             jobs.append({"speaker": i, "clip": j, "seed": seed, "seconds": sec,
                          "fps": float(args.fps), "size": int(args.size),
-                         "version": int(args.version), "look": look,
+                         "version": int(args.version), "look": look, "voices": voices,
                          "dir": os.path.join(out, f"speaker_{i}", f"clip_{j}")})
     workers = _n_workers(len(jobs))
+    if args.version >= 4 and workers > 1:
+        synth_speech.warm_up()
     print(f"synth: version {args.version}, {args.speakers} speaker(s) x {len(lengths)} clip(s) of "
           f"{args.clip_seconds:g} s at {args.size}x{args.size}, {args.fps:g} fps"
-          f"{', ' + args.looks + ' looks' if args.version >= 3 else ''} -> {out} ({workers} worker(s))",
+          f"{', ' + args.looks + ' looks' if args.version >= 3 else ''}"
+          f"{', ' + voices + ' voices' if args.version >= 4 else ''} -> {out} ({workers} worker(s))",
           file=sys.stderr, flush=True)
     t0 = time.time()
     results = []
@@ -987,6 +1043,7 @@ def _run(args) -> int:
     else:
         for jb in jobs:
             report(_write_clip(jb))
+    voice_of = {(r["speaker"], r["clip"]): r.get("voice") for r in results}
     manifest = {
         "format": FORMAT, "version": int(args.version), "layout": "frame folders with audio.wav",
         "fps": float(args.fps), "size": int(args.size), "sample_rate": SAMPLE_RATE,
@@ -994,6 +1051,9 @@ def _run(args) -> int:
         "minutes": float(args.minutes),
         **({"looks": args.looks, "look_names": list(pool), "train_looks": list(TRAIN_LOOKS),
             "unseen_looks": list(UNSEEN_LOOKS)} if args.version >= 3 else {}),
+        **({"voices": voices, "voice_names": list(VOICE_SETS[voices]),
+            "train_voices": list(TRAIN_VOICES), "unheard_voices": list(UNHEARD_VOICES)}
+           if args.version >= 4 else {}),
         "speakers": [{"index": i, "name": speaker_style(i)["name"], "dir": f"speaker_{i}",
                       "style": speaker_style(i)} for i in range(args.speakers)],
         "clips": [{"speaker": jb["speaker"], "clip": jb["clip"],
@@ -1002,7 +1062,8 @@ def _run(args) -> int:
                    "audio": f"speaker_{jb['speaker']}/clip_{jb['clip']}/audio.wav",
                    "meta": f"speaker_{jb['speaker']}/clip_{jb['clip']}/meta.json",
                    "seconds": jb["seconds"], "n_frames": n_frames_for(jb["seconds"], jb["fps"]),
-                   "seed": jb["seed"], **({"look": jb["look"]} if jb["look"] else {})}
+                   "seed": jb["seed"], **({"look": jb["look"]} if jb["look"] else {}),
+                   **({"voice": voice_of[jb["speaker"], jb["clip"]]} if args.version >= 4 else {})}
                   for jb in jobs],
     }
     tmp = os.path.join(out, f"manifest.json.partial-{os.getpid()}")
