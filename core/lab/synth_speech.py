@@ -338,6 +338,7 @@ def augment(x: np.ndarray, sr: int, rng: np.random.Generator, speech_mask: np.nd
 HOP_S = 0.01
 WIN_S = 0.025
 SILENCE_DB = -30.0          # a frame this far below the clip's loud frames (95th percentile) is quiet
+FLOOR_DB = -70.0            # and any frame below -70 dBFS (digital silence has no loud frames)
 PAUSE_MIN_S = 0.25          # a quiet run at least this long is a pause (a phrase break)
 PHRASE_MIN_S = 0.08         # shorter sound between pauses (a click, a breath) is no phrase
 NUCLEUS_DIST_S = 0.12       # syllable nuclei are at least this far apart
@@ -415,7 +416,7 @@ def detect_timeline(x: np.ndarray, sr: int, known_pauses=None):
     level, band = _envelopes(x, sr)
     T = len(level)
     t = np.arange(T) * HOP_S
-    quiet = level < np.percentile(level, 95) + SILENCE_DB
+    quiet = (level < np.percentile(level, 95) + SILENCE_DB) | (level < FLOOR_DB)
     pause = np.zeros(T, bool)
     need = int(round(PAUSE_MIN_S / HOP_S))
     for a, b in _intervals(quiet):
@@ -481,5 +482,8 @@ def detect_timeline(x: np.ndarray, sr: int, known_pauses=None):
           "beats": [s["onset"] for s in beats], "beat_amps": [s["amp"] for s in beats]}
     # the mouth follows the band envelope (amplitude, 1 at the reference nucleus), shut in pauses
     art_f = np.clip(amp_env / max(ref, 1e-12) - 0.03, 0.0, 1.2) * speech
-    art = np.interp(np.arange(len(x)) / sr, t, art_f)
+    ts = np.arange(len(x)) / sr
+    art = np.interp(ts, t, art_f)
+    for a, b in pauses:
+        art[(ts >= a) & (ts < b)] = 0.0
     return tl, art
