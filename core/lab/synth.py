@@ -1,5 +1,8 @@
 """Synthetic talking speakers whose gestures are caused by their audio.
 
+Versions 2 and 3 speak with a formant synthesizer driven by a random timeline of
+syllables; version 4 speaks sentences with espeak-ng and flite (synth_speech.py) and
+places the same gestures from the timeline detected in that speech.
 Details: docs/ARCHITECTURE.md, "core/lab/synth.py".
 """
 from __future__ import annotations

@@ -234,7 +234,7 @@ def speak(habit: dict, pool: tuple, seconds: float, sr: int, rng: np.random.Gene
     order = rng.permutation(len(texts))
     n = int(round(seconds * sr))
     out = np.zeros(n, np.float32)
-    lead = float(rng.uniform(0.2, 0.6))
+    lead = min(float(rng.uniform(0.2, 0.6)), max(0.0, seconds - 0.8))     # short clips speak too
     pauses, spans, said = [[0.0, lead]], [], []
     cur = int(round(lead * sr))
     pa_lo, pa_hi = habit["pause"]
@@ -247,6 +247,8 @@ def speak(habit: dict, pool: tuple, seconds: float, sr: int, rng: np.random.Gene
             _tts(voice, text, path, tools)
             w = _trim(load_audio(path, sr), sr).astype(np.float64)
             if w.size == 0:
+                if k > 2 * len(texts):
+                    raise AngieInputError(f"{voice['engine']} voice '{voice['voice']}' speaks only silence")
                 continue
             hop = sr // 100
             db = _frame_db(w, hop)
@@ -263,6 +265,8 @@ def speak(habit: dict, pool: tuple, seconds: float, sr: int, rng: np.random.Gene
             gap = int(round(float(rng.uniform(pa_lo, pa_hi)) * sr))
             pauses.append([cur / sr, min(cur + gap, n) / sr])
             cur += gap
+    if pauses[-1][1] < n / sr:          # the silence left at the end
+        pauses[-1][1] = n / sr
     pauses = [[round(a, 5), round(b, 5)] for a, b in pauses if b > a]
     return {"audio": out, "voice": voice, "sentences": said, "pauses": pauses,
             "spans": [[round(a, 5), round(b, 5)] for a, b in spans]}
