@@ -135,7 +135,8 @@ def main(argv=None) -> int:
     p.add_argument("--fresh", action="store_true", help="delete WORK first")
     for s in STAGES:
         p.add_argument(f"--steps-{s}", type=int, default=None,
-                       help="default: the recipe's (" + ", ".join(f"{k} {r['steps'][s]}" for k, r in RECIPES.items()) + ")")
+                       help="default: the recipe's ("
+                            + ", ".join(f"{k} {r['steps'][s]}" for k, r in RECIPES.items()) + ")")
     p.add_argument("--device", default="auto")
     p.add_argument("--ship-dir", default=os.path.join(ROOT, "samples"),
                    help="where models/angie-PRESET.safetensors, speech.wav, speaker.png go "

@@ -3,9 +3,9 @@ in its pauses? (issue 14, section 2.)
 
 Three groups of speech drive the model from one picture:
 - `train voices`: held-out clips of the synthetic speakers it was trained on (--data);
-- `unheard synthesizers`: sentences spoken by espeak-ng (several voices, languages,
-  rates, pitches) and flite voices, none of which the model heard (Debian packages
-  espeak-ng and flite; made here, in --out);
+- `unheard synthesizers`: sentences spoken by the voices of synth version 4's unheard
+  pool (espeak-ng dialects, variants and languages and flite voices that no training
+  footage uses; Debian packages espeak-ng and flite; made here, in --out);
 - `human`: recorded human speech, the phrases of alsa-utils' speaker-test sounds
   (/usr/share/sounds/alsa, a person saying "front left" ...), joined with pauses.
 
@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
 
 import numpy as np
@@ -29,23 +27,9 @@ import numpy as np
 PAUSE_MIN_S = 0.4
 SILENCE_DB = -30.0          # below the clip's 95th-percentile frame level
 GAP_S = 0.8                 # silence between the sentences of a made clip
-SENTENCES = {
-    "en": ["The quarterly numbers look strong, but we still have a lot of work ahead of us.",
-           "Honestly, I did not expect this many people to show up tonight.",
-           "First we cut the budget, then we hired two new engineers, and it worked.",
-           "If you remember one thing from this talk, remember this: test early."],
-    "de": ["Wir haben das Projekt im letzten Sommer begonnen, und es läuft sehr gut.",
-           "Ehrlich gesagt hätte ich nicht gedacht, dass so viele Leute kommen."],
-    "fr": ["Nous avons commencé ce projet l'été dernier, et il avance très bien.",
-           "Franchement, je ne pensais pas voir autant de monde ce soir."],
-    "es": ["Empezamos este proyecto el verano pasado y va muy bien.",
-           "Sinceramente, no esperaba que viniera tanta gente esta noche."],
-}
-#: (voice, language of its sentences, words per minute, pitch 0-99)
-ESPEAK_VOICES = (("en-us", "en", 160, 50), ("en-gb", "en", 140, 35), ("en-us+f3", "en", 175, 65),
-                 ("en-gb-scotland+m3", "en", 150, 40), ("de", "de", 150, 45), ("fr", "fr", 165, 55),
-                 ("es", "es", 170, 50), ("en-us+f2", "en", 190, 70))
-FLITE_VOICES = ("slt", "rms", "awb", "kal16")
+#: sentences per unheard clip, and the rate and pitch the voices speak at
+SENTENCES_PER_CLIP = 4
+WPM, PITCH = 160, 50
 HUMAN_DIR = "/usr/share/sounds/alsa"
 HUMAN_FILES = ("Front_Center.wav", "Front_Left.wav", "Front_Right.wav", "Rear_Center.wav",
                "Rear_Left.wav", "Rear_Right.wav", "Side_Left.wav", "Side_Right.wav")
@@ -53,15 +37,6 @@ HUMAN_FILES = ("Front_Center.wav", "Front_Left.wav", "Front_Right.wav", "Rear_Ce
 
 def _log(msg: str) -> None:
     print(f"eval-speech: {msg}", file=sys.stderr, flush=True)
-
-
-def _need(tool: str, package: str) -> str:
-    from ..errors import AngieInputError
-    path = shutil.which(tool)
-    if not path:
-        raise AngieInputError(f"'{tool}' is not installed; eval-speech makes its unheard speech with "
-                              f"it: apt-get install {package}")
-    return path
 
 
 def _join(waves: list, sr: int) -> np.ndarray:
@@ -72,31 +47,37 @@ def _join(waves: list, sr: int) -> np.ndarray:
     return np.concatenate(parts)
 
 
+def _voice(name: str) -> dict:
+    from .synth_speech import FLITE_F0, voice_language
+    engine, v = name.split(":", 1)
+    out = {"name": name, "engine": engine, "voice": v, "language": voice_language(name), "wpm": WPM}
+    if engine == "espeak-ng":
+        out["pitch"] = PITCH
+    else:
+        out["duration_stretch"], out["f0_mean"] = 1.0, FLITE_F0.get(v, 120.0)
+    return out
+
+
 def make_unheard(out: str, sr: int = 16000) -> dict:
-    """espeak-ng and flite clips (sentences joined with GAP_S of silence) and the human
-    clip in out/ -> {group: [wav paths]}."""
+    """A clip per voice of synth version 4's unheard pool (synth_speech.UNHEARD_VOICES:
+    never heard by a model of version 2, 3 or 4 footage), SENTENCES_PER_CLIP sentences
+    of its language joined with GAP_S of silence, and the human clip, in out/ ->
+    {group: [wav paths]}."""
     import soundfile as sf
 
     from ..audio import load_audio
+    from . import synth_speech as V
+    tools = V.check_tools()
     os.makedirs(out, exist_ok=True)
-    espeak, flite = _need("espeak-ng", "espeak-ng"), _need("flite", "flite")
     groups = {"unheard synthesizers": [], "human": []}
     tmp = os.path.join(out, "tmp.wav")
-    for voice, lang, wpm, pitch in ESPEAK_VOICES:
+    for name in V.UNHEARD_VOICES:
+        voice = _voice(name)
         waves = []
-        for text in SENTENCES[lang]:
-            subprocess.run([espeak, "-v", voice, "-s", str(wpm), "-p", str(pitch), "-w", tmp, text],
-                           check=True, capture_output=True)
+        for text in V.SENTENCES[voice["language"]][-SENTENCES_PER_CLIP:]:
+            V._tts(voice, text, tmp, tools)
             waves.append(load_audio(tmp, sr))
-        path = os.path.join(out, f"espeak_{voice.replace('+', '_')}.wav")
-        sf.write(path, _join(waves, sr), sr, subtype="PCM_16")
-        groups["unheard synthesizers"].append(path)
-    for voice in FLITE_VOICES:
-        waves = []
-        for text in SENTENCES["en"]:
-            subprocess.run([flite, "-voice", voice, "-t", text, "-o", tmp], check=True, capture_output=True)
-            waves.append(load_audio(tmp, sr))
-        path = os.path.join(out, f"flite_{voice}.wav")
+        path = os.path.join(out, name.replace(":", "_").replace("+", "_") + ".wav")
         sf.write(path, _join(waves, sr), sr, subtype="PCM_16")
         groups["unheard synthesizers"].append(path)
     human = [os.path.join(HUMAN_DIR, f) for f in HUMAN_FILES if os.path.exists(os.path.join(HUMAN_DIR, f))]
@@ -245,8 +226,8 @@ def main(argv=None) -> int:
         for path in paths:
             r = drive(model, source, path, opts, dev, pose_net)
             results[group].append(r)
-            _log(f"{group}: {os.path.basename(os.path.dirname(path)) if path.endswith('audio.wav') else os.path.basename(path)}"
-                 f" {r['frames']} frames, {r['pause_frames']} in pauses")
+            shown = os.path.basename(os.path.dirname(path) if path.endswith("audio.wav") else path)
+            _log(f"{group}: {shown} {r['frames']} frames, {r['pause_frames']} in pauses")
     summary = summarise(results)
     print("| speech | track | speed in speech | speed in pauses | speech_pause_ratio | unheard_speed_ratio |")
     print("|---|---|---|---|---|---|")

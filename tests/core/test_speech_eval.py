@@ -44,6 +44,7 @@ def test_speeds_split_by_pauses_and_summarise_the_ratios():
 
 
 def test_without_the_synthesizers_it_says_which_package(monkeypatch, tmp_path):
-    monkeypatch.setattr(S.shutil, "which", lambda tool: None)
-    with pytest.raises(AngieInputError, match="apt-get install espeak-ng"):
+    from core.lab import synth_speech
+    monkeypatch.setattr(synth_speech.shutil, "which", lambda tool: None)
+    with pytest.raises(AngieInputError, match="apt-get install espeak-ng flite"):
         S.make_unheard(str(tmp_path))
