@@ -14,7 +14,7 @@ EXT_ID      := angie
 EXT_VERSION := $(shell sed -n 's/^version *= *"\(.*\)"/\1/p' blender_manifest.toml 2>/dev/null)
 EXT_ZIP     := dist/$(EXT_ID)-$(EXT_VERSION).zip
 
-SAMPLE_MODEL := samples/models/angie-tiny.safetensors
+SAMPLE_MODEL := samples/models/angie-small.safetensors
 AUDIO ?= samples/speech.wav
 IMAGE ?= samples/speaker.png
 OUT   ?= out/demo
@@ -24,7 +24,7 @@ FORMAT ?= png
 RENDER ?= 0
 BLENDER ?=
 
-.PHONY: all env demo test test-core test-blender test-fuzz soak extension generate sample-model bench lint clean
+.PHONY: all env sys-deps demo test test-core test-blender test-fuzz soak extension generate sample-model bench lint clean
 
 all: test
 
@@ -44,7 +44,15 @@ $(BPY45)/.stamp: pyproject.toml tools/pins.py
 	$(BPY45)/bin/pip install -q --disable-pip-version-check -r <($(PINS) bpy45)
 	@touch $@
 
-env: $(CORE)/.stamp $(BPY50)/.stamp $(BPY45)/.stamp
+env: $(CORE)/.stamp $(BPY50)/.stamp $(BPY45)/.stamp sys-deps
+
+# synth version 4 (core/lab/synth_speech.py) speaks with espeak-ng and flite, and
+# eval-speech's human row reads alsa-utils' recorded voice: Debian packages
+sys-deps:
+	@command -v espeak-ng >/dev/null && command -v flite >/dev/null && test -d /usr/share/sounds/alsa || { \
+	  echo "installing espeak-ng, flite and alsa-utils (apt-get)"; \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq espeak-ng flite alsa-utils >/dev/null; }
 
 # --- the extension zip, built by Blender's own builder --------------------------------
 EXT_SOURCES := $(shell git ls-files -co --exclude-standard -- blender_manifest.toml __init__.py addon operators core samples pyproject.toml tools/pins.py LICENSE 2>/dev/null)
@@ -56,7 +64,7 @@ extension: $(EXT_ZIP)
 # --- tests ------------------------------------------------------------------------------
 test: test-core test-blender test-fuzz
 
-test-core: $(CORE)/.stamp
+test-core: $(CORE)/.stamp sys-deps
 	$(CORE)/bin/python -m pytest -q tests/core
 
 test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
