@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine with Python 3.11:
 #   make demo   - environments, dependencies, and the sample job in the VSE
-#   make test   - the whole suite: core/ once, Blender side on bpy 5.0 and 4.5 LTS
+#   make test   - the whole suite: core/ once, the MediaPipe tests (tests/pose), Blender side on bpy 5.0 and 4.5 LTS
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 PYTHON ?= python3.11
@@ -8,6 +8,7 @@ PYTHON ?= python3.11
 CORE  := .venv-core
 BPY50 := .venv-bpy50
 BPY45 := .venv-bpy45
+POSE  := .venv-pose
 PINS   = $(PYTHON) tools/pins.py
 
 EXT_ID      := angie
@@ -24,7 +25,7 @@ FORMAT ?= png
 RENDER ?= 0
 BLENDER ?=
 
-.PHONY: all env demo test test-core test-blender test-fuzz soak extension generate sample-model bench lint clean
+.PHONY: all env demo test test-core test-pose test-blender test-fuzz soak extension generate sample-model bench lint clean
 
 all: test
 
@@ -32,6 +33,13 @@ all: test
 $(CORE)/.stamp: pyproject.toml tools/pins.py
 	@test -x $(CORE)/bin/python || $(PYTHON) -m venv $(CORE)
 	$(CORE)/bin/pip install -q --disable-pip-version-check --only-binary av -r <($(PINS) core test fuzz)
+	@touch $@
+
+# core + test + MediaPipe for `prepare --pose` (tests/pose/); a venv of its own so that
+# nothing else is ever tested with mediapipe (and its opencv, jax) importable
+$(POSE)/.stamp: pyproject.toml tools/pins.py
+	@test -x $(POSE)/bin/python || $(PYTHON) -m venv $(POSE)
+	$(POSE)/bin/pip install -q --disable-pip-version-check --only-binary av,mediapipe -r <($(PINS) core test pose)
 	@touch $@
 
 $(BPY50)/.stamp: pyproject.toml tools/pins.py
@@ -44,7 +52,7 @@ $(BPY45)/.stamp: pyproject.toml tools/pins.py
 	$(BPY45)/bin/pip install -q --disable-pip-version-check -r <($(PINS) bpy45)
 	@touch $@
 
-env: $(CORE)/.stamp $(BPY50)/.stamp $(BPY45)/.stamp
+env: $(CORE)/.stamp $(POSE)/.stamp $(BPY50)/.stamp $(BPY45)/.stamp
 
 # --- the extension zip, built by Blender's own builder --------------------------------
 EXT_SOURCES := $(shell git ls-files -co --exclude-standard -- blender_manifest.toml __init__.py addon operators core samples pyproject.toml tools/pins.py LICENSE 2>/dev/null)
@@ -54,10 +62,13 @@ $(EXT_ZIP): $(BPY50)/.stamp $(EXT_SOURCES)
 extension: $(EXT_ZIP)
 
 # --- tests ------------------------------------------------------------------------------
-test: test-core test-blender test-fuzz
+test: test-core test-pose test-blender test-fuzz
 
 test-core: $(CORE)/.stamp
 	$(CORE)/bin/python -m pytest -q tests/core
+
+test-pose: $(POSE)/.stamp
+	$(POSE)/bin/python -m pytest -q tests/pose
 
 test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
 	# the soak: 30 jobs on 5.0 and 10 on 4.5 LTS keep the suite near 15 minutes; `make soak`
