@@ -155,8 +155,9 @@ def to_uint8(t) -> np.ndarray:
 class _FrameSink:
     """Appends uint8 (S, S, 3) frames to a raw file; `finish` turns it into frames.npy."""
 
-    def __init__(self, folder: str, size: int, limit: int | None = None):
+    def __init__(self, folder: str, size: int, limit: int | None = None, pose=None):
         self.size = size
+        self.pose = pose            # a joints2d.PoseTracker fed each square at source size, or None
         self.raw_path = os.path.join(folder, "frames.raw")
         self.f = open(self.raw_path, "wb")
         self.n = 0
@@ -171,6 +172,8 @@ class _FrameSink:
         """One source frame (already cut square) shown for `repeat` output frames."""
         if repeat <= 0:
             return
+        if self.pose is not None:
+            self.pose.add(square, repeat)
         self.pending.append(square)
         self.pending_repeat.append(repeat)
         # resize in batches of at most _BATCH frames and about 4 M source pixels (HD sources)
@@ -273,12 +276,31 @@ def find_sources(src: str) -> tuple[list[Source], list[dict]]:
     return found, skipped
 
 
-def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float) -> str:
+def _meta_has_joints(s: Source) -> bool:
+    """Whether a frame folder's meta.json carries `joints_2d` (synthetic footage)."""
+    if s.kind != "frames":
+        return False
+    try:
+        with open(os.path.join(s.path, "meta.json"), encoding="utf-8") as f:
+            return '"joints_2d"' in f.read()
+    except OSError:
+        return False
+
+
+def _runs_pose(s: Source, pose: bool) -> bool:
+    """Whether `prepare --pose` runs MediaPipe on s: not on footage with its own joints."""
+    return pose and not _meta_has_joints(s)
+
+
+def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float, pose: bool = False) -> str:
     def stat(p):
         st = os.stat(p)
         return [p, st.st_size, st.st_mtime_ns]
     parts = {"kind": s.kind, "size": cfg.image_size, "audio": cfg.audio.feature_dict(),
              "crop": crop, "frames_fps": frames_fps, "version": INDEX_VERSION}
+    if _runs_pose(s, pose):
+        from .joints2d import SOURCE
+        parts["pose"] = SOURCE      # prepared with --pose: redone with or without it
     if s.kind == "video":
         parts["files"] = [stat(s.path)]
     else:
@@ -404,6 +426,8 @@ def _decode_frames(s: Source, size: int, crop, sink: _FrameSink, fps_out: float,
                 t, fr = load_reference(path, size)
                 src_w, src_h = fr.src_w, fr.src_h
                 box = [fr.crop_x, fr.crop_y, fr.crop_w]
+                if sink.pose is not None:     # the same centre square, before resizing
+                    sink.pose.add(cut_square(read_picture(path), box), rep)
                 sink.flush()
                 for _ in range(rep):
                     if sink.full():
@@ -452,6 +476,30 @@ def source_joints(s: Source, info: dict, n: int):
     return out.astype(np.float32), [str(x) for x in names]
 
 
+JOINTS_UNITS = ("x right, y down, fraction of the prepared square's side from its top left "
+                "corner (may lie outside 0..1)")
+
+
+def _tracked_joints(s: Source, tracker, n: int):
+    """((joints, names, visibility) or None, meta fields) of a PoseTracker's video."""
+    from .joints2d import POINTS, SOURCE
+    seen, found = tracker.frames_seen, tracker.frames_found
+    ms = 1000.0 * tracker.seconds / max(seen, 1)
+    extra = {"pose_source_frames": seen, "pose_frames_with_person": found,
+             "pose_ms_per_frame": round(ms, 1)}
+    got = tracker.result(n)
+    if got is None:
+        _log(f"  warning: {s.vid}: MediaPipe found no person in any of its {seen} frames; "
+             "no joints for this video")
+        return None, extra
+    _log(f"  pose: a person in {found} of {seen} source frames ({ms:.0f} ms a frame)")
+    extra.update({"joints_2d_source": SOURCE,
+                  "joints_visibility": "joints_visibility.npy: (n_frames, 13) MediaPipe's visibility "
+                                       "per joint in 0..1; 0 where no person was found and the "
+                                       "joints are carried from the nearest frame with one"})
+    return (got[0], list(POINTS), got[1]), extra
+
+
 def _source_look(s: Source) -> dict:
     """{"look", "look_split"} of a synthetic clip's meta.json (version 3), else {}."""
     if s.kind != "frames":
@@ -467,12 +515,13 @@ def _source_look(s: Source) -> dict:
 
 
 def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: float,
-                min_frames: int, check=None) -> dict:
-    """Prepare one source into out_videos/<id>; -> its meta dict.  Raises Skip."""
+                min_frames: int, check=None, pose: bool = False) -> dict:
+    """Prepare one source into out_videos/<id>; -> its meta dict.  Raises Skip.  `pose`:
+    2D joints by MediaPipe (joints2d.py) where the source carries none of its own."""
     import soundfile as sf
 
     from .. import audio as A
-    sig = _signature(s, cfg, crop, frames_fps)
+    sig = _signature(s, cfg, crop, frames_fps, pose)
     final = os.path.join(out_videos, s.vid)
     meta_path = os.path.join(final, "meta.json")
     if os.path.exists(meta_path):
@@ -496,7 +545,11 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
                 wave = A.load_audio(s.audio, cfg.audio.sample_rate)
             except AngieInputError as e:
                 raise Skip(f"unreadable audio: {e}") from None
-        sink = _FrameSink(tmp, cfg.image_size)
+        tracker = None
+        if _runs_pose(s, pose):
+            from .joints2d import PoseTracker
+            tracker = PoseTracker()     # one per video: its tracking must not cross videos
+        sink = _FrameSink(tmp, cfg.image_size, pose=tracker)
         try:
             if s.kind == "video":
                 info = _decode_video(s.path, cfg.image_size, crop, sink, NATIVE_FPS, check)
@@ -524,6 +577,8 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         finally:
             if not sink.f.closed:
                 sink.f.close()
+            if tracker is not None:
+                tracker.close()
         wave = wave[:int(math.ceil(n / NATIVE_FPS * cfg.audio.sample_rate))]
         mf, on = A.features_for(wave, n, cfg)
         np.save(os.path.join(tmp, "mfcc.npy"), mf.astype(np.float32))
@@ -531,11 +586,13 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         sf.write(os.path.join(tmp, "audio.wav"), wave, cfg.audio.sample_rate, subtype="FLOAT")
         joints = source_joints(s, info, n)
         extra = {}
+        if tracker is not None:
+            joints, extra = _tracked_joints(s, tracker, n)
+            if joints is not None:
+                np.save(os.path.join(tmp, "joints_visibility.npy"), joints[2])
         if joints is not None:
             np.save(os.path.join(tmp, "joints.npy"), joints[0])
-            extra = {"joints_2d_names": joints[1],
-                     "joints_2d_units": "x right, y down, fraction of the prepared square's "
-                                        "side from its top left corner (may lie outside 0..1)"}
+            extra.update({"joints_2d_names": joints[1], "joints_2d_units": JOINTS_UNITS})
         look = _source_look(s)
         if look:
             extra.update(look)
@@ -566,11 +623,17 @@ def _atomic_json(path: str, obj) -> None:
 
 def prepare(src: str | None, out: str, cfg: ModelConfig, crop=None, seed: int = 0,
             frames_fps: float = 25.0, progress=True, test_fraction: float = TEST_FRACTION,
-            sources: list[Source] | None = None, check=None, on_source=None) -> dict:
+            sources: list[Source] | None = None, check=None, on_source=None,
+            pose: bool = False) -> dict:
     """Prepare every source under `src` (or the given `sources`) into `out`; -> the index
     dict.  `check()` is called between sources and per decoded frame (it raises to stop);
-    `on_source(i, n, rel, meta or None, reason or None)` after each source."""
+    `on_source(i, n, rel, meta or None, reason or None)` after each source.  `pose`: 2D
+    joints of every source without its own by MediaPipe (joints2d.py); refused at once
+    when MediaPipe cannot be imported."""
     log = _log if progress else (lambda m: None)
+    if pose:
+        from .joints2d import require
+        require()
     if sources is None:
         sources, skipped = find_sources(src)
     else:
@@ -589,7 +652,7 @@ def prepare(src: str | None, out: str, cfg: ModelConfig, crop=None, seed: int = 
         if check is not None:
             check()
         try:
-            meta = prepare_one(s, out_videos, cfg, crop, frames_fps, T, check)
+            meta = prepare_one(s, out_videos, cfg, crop, frames_fps, T, check, pose)
         except Skip as e:
             skipped.append({"source": rel, "reason": str(e)})
             log(f"[{i + 1}/{len(sources)}] {rel}: skipped: {e}")
@@ -738,7 +801,8 @@ class ClipDataset:
 
     def joints(self, vi: int):
         """The 2D joints (n_frames, J, 2) float32 of video vi (fraction of the side; from a
-        synthetic clip's meta.json), or None where the footage has none."""
+        synthetic clip's meta.json, or MediaPipe's with `prepare --pose`), or None where
+        the footage has none."""
         if not self.videos[vi].get("joints"):
             return None
         path = os.path.join(self.video_dir(vi), "joints.npy")
@@ -815,7 +879,14 @@ def main(argv: list[str]) -> int:
                    help="share of the videos held out as the test split (default 0.1)")
     p.add_argument("--frames-fps", type=float, default=25.0,
                    help="rate of frame folders without a meta.json fps (default 25)")
+    p.add_argument("--pose", action="store_true",
+                   help="2D joints (joints.npy) of every video by MediaPipe Pose, for train "
+                        "--part-prior and the joint metrics; needs mediapipe 0.10.21 (`make env` "
+                        "builds .venv-pose); frame folders with joints_2d keep their own")
     a = p.parse_args(argv)
+    if a.pose:                          # before any work: a missing MediaPipe is one line
+        from .joints2d import require
+        require()
     if abs(a.fps - NATIVE_FPS) > 1e-9:
         raise AngieInputError(f"--fps {a.fps}: the model's native rate is {NATIVE_FPS} fps; "
                               "sources of any rate are resampled to it")
@@ -827,7 +898,7 @@ def main(argv: list[str]) -> int:
     crop = parse_crop(a.crop)
     t0 = time.monotonic()
     idx = prepare(a.src, a.out, cfg, crop=crop, seed=a.seed, frames_fps=a.frames_fps,
-                  test_fraction=a.test_fraction)
+                  test_fraction=a.test_fraction, pose=a.pose)
     _log(f"wrote {os.path.join(a.out, 'index.json')} ({len(idx['videos'])} videos) in "
          f"{time.monotonic() - t0:.1f} s")
     return 0

@@ -873,7 +873,8 @@ class MotionRun(StageRun):
                 if self.ds.joints(vi) is None:
                     raise AngieInputError(
                         f"--part-prior needs the 2D joints of every training video; "
-                        f"'{self.ds.video_dir(vi)}' has none (synthetic footage carries them); "
+                        f"'{self.ds.video_dir(vi)}' has none (synthetic footage carries them; "
+                        "`prepare --pose` adds them to real footage); "
                         "train without --part-prior")
                 vn = self.ds.joint_names(vi)
                 if names is not None and vn != names:
@@ -1242,7 +1243,8 @@ def _parser() -> argparse.ArgumentParser:
                         "of the decoded deltas (default 0: the paper's loss only)")
     p.add_argument("--part-prior", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of the part prior, an L1 tying region k to body part k "
-                        "(core/training/parts.py; needs footage with 2D joints, e.g. synthetic); "
+                        "(core/training/parts.py; needs footage with 2D joints: synthetic, or prepared "
+                        "with --pose); "
                         "default 0: unsupervised regions as in MRAA")
     p.add_argument("--part-prior-steps", type=int, default=0, metavar="N",
                    help="motion stage: the part prior acts on the first N steps only (default 0: all)")
