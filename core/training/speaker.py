@@ -62,6 +62,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--exit-with-parent", action="store_true",
                    help="pause when the process that started this one dies (the add-on sets it)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--pose", action="store_true",
+                   help="prepare with 2D joints by MediaPipe Pose (prepare --pose; needs mediapipe "
+                        "0.10.21, `make env` builds .venv-pose), for --part-prior")
+    p.add_argument("--part-prior", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of the part prior (train --part-prior; needs joints: "
+                        "--pose for real footage); default 0: off")
     return p
 
 
@@ -152,17 +158,17 @@ def emit_skip(emit, path: str, reason: str) -> None:
 
 # ----------------------------------------------------------------------------- preparing
 
-def _manifest(sources, cfg, seed: int) -> dict:
+def _manifest(sources, cfg, seed: int, pose: bool = False) -> dict:
     from . import data as D
     return {"version": MANIFEST_VERSION, "config": cfg.to_json(), "seed": int(seed),
-            "sources": sorted([s.vid, s.path, D._signature(s, cfg, None, 25.0)] for s in sources)}
+            "sources": sorted([s.vid, s.path, D._signature(s, cfg, None, 25.0, pose)] for s in sources)}
 
 
-def prepare_data(sources, data_dir: str, cfg, seed: int, emit, check) -> dict:
+def prepare_data(sources, data_dir: str, cfg, seed: int, emit, check, pose: bool = False) -> dict:
     """RUN/data from `sources`, skipped when it was prepared from the same files (sizes and
     modification times, RUN/data/footage.json); -> the dataset index."""
     from . import data as D
-    man = _manifest(sources, cfg, seed)
+    man = _manifest(sources, cfg, seed, pose)
     mpath = os.path.join(data_dir, MANIFEST)
     try:
         with open(mpath, encoding="utf-8") as f:
@@ -185,7 +191,7 @@ def prepare_data(sources, data_dir: str, cfg, seed: int, emit, check) -> dict:
         else:
             emit("prepare", i + 1, n, time.monotonic() - t0, file=os.path.basename(rel))
     idx = D.prepare(None, data_dir, cfg, seed=seed, progress=not emit.as_json, test_fraction=0.0,
-                    sources=sources, check=check, on_source=on_source)
+                    sources=sources, check=check, on_source=on_source, pose=pose)
     D._atomic_json(mpath, man)
     return idx
 
@@ -224,7 +230,24 @@ def _train_args(a, cfg_path: str, data: str, out: str, cfg):
         argv += ["--vq-traj-weight", str(rec["vq_traj_weight"])]
     if a.init_from:
         argv += ["--init-from", a.init_from]
+    if a.part_prior:
+        argv += ["--part-prior", str(a.part_prior)]
     return T._parser().parse_args(argv)
+
+
+def _same_prior(final: str, stage: str, weight: float) -> bool:
+    """Whether a finished stage file was trained with the part prior asked for now (only
+    the motion stage has one; its header names it), so that adding or dropping
+    --part-prior on a second run retrains the motion stage instead of skipping it."""
+    if stage != "motion":
+        return True
+    from ..checkpoint import read_header
+    try:
+        got = json.loads(read_header(final)[0].get("part_prior", "null"))
+    except (AngieInputError, ValueError, OSError):
+        return False
+    want = {"weight": float(weight), "steps": 0} if weight > 0 else None
+    return got == want
 
 
 def _say(emit, text: str) -> None:
@@ -269,6 +292,11 @@ def run(a, emit, cancel: threading.Event) -> dict:
         raise AngieInputError("--ckpt-every must be at least 1")
     if a.threads is not None and a.threads < 1:
         raise AngieInputError("--threads must be at least 1")
+    if a.part_prior < 0:
+        raise AngieInputError("--part-prior must not be negative")
+    if a.pose:
+        from .joints2d import require
+        require()
     _check_out(a.model_out)
     if os.path.exists(a.run) and not os.path.isdir(a.run):
         raise AngieInputError(f"--run '{a.run}' is a file; give a folder for the run")
@@ -307,7 +335,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
     data_dir = os.path.join(a.run, "data")
     t0 = time.monotonic()
     try:
-        idx = prepare_data(sources, data_dir, cfg, a.seed, emit, check)
+        idx = prepare_data(sources, data_dir, cfg, a.seed, emit, check, a.pose)
     except AngieCancelled:
         raise _PausedIn("prepare") from None
     times = {"prepare": time.monotonic() - t0}
@@ -327,7 +355,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
         name = f"train {st}"
         emit(name, None, None)
         final = os.path.join(train_dir, f"{st}.safetensors")
-        if T._stage_done(final, steps, st, train_dir, init):
+        if T._stage_done(final, steps, st, train_dir, init) and _same_prior(final, st, a.part_prior):
             _say(emit, f"train-speaker: {name}: already trained ({steps} steps); skipped")
             continue
         t0 = time.monotonic()
