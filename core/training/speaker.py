@@ -237,8 +237,9 @@ def _train_args(a, cfg_path: str, data: str, out: str, cfg):
 
 def _same_prior(final: str, stage: str, weight: float) -> bool:
     """Whether a finished stage file was trained with the part prior asked for now (only
-    the motion stage has one; its header names it), so that adding or dropping
-    --part-prior on a second run retrains the motion stage instead of skipping it."""
+    the motion stage has one; its header names it).  Adding or dropping --part-prior on a
+    second run must not skip the motion stage as done: train then meets the stage's
+    checkpoint of other options and refuses in one line (delete RUN/train/motion)."""
     if stage != "motion":
         return True
     from ..checkpoint import read_header

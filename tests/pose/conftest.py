@@ -1,0 +1,8 @@
+"""The MediaPipe tests (`make test-pose`, .venv-pose): the same environment as tests/core."""
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "2")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+os.environ.setdefault("SOURCE_DATE_EPOCH", "1700000000")
+# MediaPipe's C++ logging (glog / absl) to stderr only from warnings up
+os.environ.setdefault("GLOG_minloglevel", "2")
