@@ -31,10 +31,6 @@ from ..errors import AngieInputError
 MEDIAPIPE_VERSION = "0.10.21"
 SOURCE = f"mediapipe {MEDIAPIPE_VERSION} pose, model_complexity 1"
 FIX = f"`make env` builds .venv-pose with it, or `pip install mediapipe=={MEDIAPIPE_VERSION}`"
-#: MediaPipe crops its 256 x 256 landmark input from the picture it is given, so a picture
-#: larger than the model's size keeps detail for a person smaller than the frame; beyond
-#: this side (4K footage) the copy is shrunk, which a 256-pixel crop cannot tell
-MAX_SIDE = 1024
 
 # MediaPipe Pose landmark indices (BlazePose topology; left/right are the person's)
 _NOSE, _L_EYE, _R_EYE, _L_EAR, _R_EAR, _MOUTH_L, _MOUTH_R = 0, 2, 5, 7, 8, 9, 10
@@ -105,13 +101,18 @@ def to_points(lm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class PoseTracker:
     """MediaPipe Pose over one video's square frames in order (its tracking mode: the
-    landmarks of one frame seed the next); `add` each shown source frame, then `result`."""
+    landmarks of one frame seed the next); `add` each shown source frame, then `result`.
 
-    def __init__(self, max_side: int = MAX_SIDE):
+    The frames are the prepared squares at the source's size, not the model's: MediaPipe
+    warps its own 224-pixel detector input and 256-pixel landmark crop out of the picture
+    it gets, so a person smaller than the frame keeps the source's detail, at no cost
+    (measured: 21 ms a frame on a 2160-pixel square, 20 ms on a 256-pixel one), while the
+    model's 64 or 256 pixels would be blown up into that crop."""
+
+    def __init__(self):
         mp_pose = require()
         self._pose = mp_pose.Pose(static_image_mode=False, model_complexity=1,
                                   smooth_landmarks=True, enable_segmentation=False)
-        self.max_side = int(max_side)
         self._pts: list = []            # per source frame: (13, 2) or None
         self._vis: list = []
         self._rep: list[int] = []
@@ -122,11 +123,7 @@ class PoseTracker:
         if repeat <= 0:
             return
         t0 = time.perf_counter()
-        img = square
-        if img.shape[0] > self.max_side:
-            from .data import resize_frames
-            img = resize_frames([img], self.max_side)[0]
-        res = self._pose.process(np.ascontiguousarray(img))
+        res = self._pose.process(np.ascontiguousarray(square))
         self.seconds += time.perf_counter() - t0
         if res.pose_landmarks is None:
             self._pts.append(None)

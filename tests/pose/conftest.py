@@ -4,5 +4,3 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "2")
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("SOURCE_DATE_EPOCH", "1700000000")
-# MediaPipe's C++ logging (glog / absl) to stderr only from warnings up
-os.environ.setdefault("GLOG_minloglevel", "2")
