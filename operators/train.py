@@ -25,11 +25,17 @@ from ..addon.models import JOB_FILE, read_job, runs_dir
 from .worker import Worker, one_line, write_log
 
 VIDEO_EXTS = (".mp4", ".mov", ".mkv", ".avi", ".webm", ".m4v", ".mpg", ".mpeg", ".mts")
+PARTS_FILE = "parts.json"       # the worker's --footage-list, beside job.json
 
 
 # --------------------------------------------------------------------------- runs on disk
 def _write_job(run_dir: str, job: dict) -> None:
     os.makedirs(run_dir, exist_ok=True)
+    if job.get("parts") is not None:           # before job.json: a resumed job finds it
+        tmp = os.path.join(run_dir, PARTS_FILE + ".tmp")
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(job["parts"], f, indent=1)
+        os.replace(tmp, os.path.join(run_dir, PARTS_FILE))
     tmp = os.path.join(run_dir, JOB_FILE + ".tmp")
     with open(tmp, "w", encoding="utf-8") as f:
         json.dump(job, f, indent=1)
@@ -37,8 +43,42 @@ def _write_job(run_dir: str, job: dict) -> None:
 
 
 # --------------------------------------------------------------------------- inputs
-def footage_of(scene, settings) -> tuple[list[str], list[str]]:
-    """(video files, reasons it cannot start) from the panel's choice of footage."""
+def movie_part(scene, strip) -> dict:
+    """A selected movie strip as the part of its file the training uses: what the strip
+    shows (its trim), with the speech of a selected sound strip beside it (of another
+    file, overlapping it; the part is then where both play) or else the file's own sound.
+    Frames map one to one to the movie's frames at its own rate (strip.fps), the sound
+    strip's seconds at the scene's rate."""
+    path = os.path.normpath(bpy.path.abspath(strip.filepath))
+    fps = compat.scene_fps(scene)
+    mfps = float(getattr(strip, "fps", 0.0) or 0.0) or fps
+    a, b = strip.frame_final_start, strip.frame_final_end
+    paired, best = None, 0
+    for s in compat.all_strips(scene.sequence_editor):
+        if not (compat.is_sound(s) and s.select and not s.mute):
+            continue
+        spath = compat.sound_filepath(s)
+        if not spath or os.path.normpath(spath) == path:     # the movie's own sound
+            continue
+        lo, hi = max(a, s.frame_final_start), min(b, s.frame_final_end)
+        if hi - lo > best:
+            paired, best = (s, spath, lo, hi), hi - lo
+    if paired is not None:
+        a, b = paired[2], paired[3]
+    part = {"video": path}
+    if paired is not None or strip.frame_offset_start or strip.frame_offset_end:
+        part.update({"start_s": round((a - strip.frame_start) / mfps, 6),
+                     "end_s": round((b - strip.frame_start) / mfps, 6)})
+    if paired is not None:
+        s = paired[0]
+        part.update({"sound": os.path.normpath(paired[1]),
+                     "sound_start_s": round((a - s.frame_start) / fps + float(getattr(s, "sound_offset", 0.0)), 6)})
+    return part
+
+
+def footage_of(scene, settings) -> tuple[list[dict], list[str]]:
+    """(parts of video files (movie_part), reasons it cannot start) from the panel's
+    choice of footage."""
     t = settings.train
     if t.source == "FOLDER":
         folder = bpy.path.abspath(t.folder) if t.folder else ""
@@ -50,16 +90,16 @@ def footage_of(scene, settings) -> tuple[list[str], list[str]]:
                        if n.lower().endswith(VIDEO_EXTS) and not n.startswith("."))
         if not files:
             return [], [f"The folder '{folder}' holds no videos (mp4, mov, mkv, ...); choose another folder"]
-        return files, []
-    files = []
+        return [{"video": f} for f in files], []
+    parts = []
     for s in compat.selected_movie_strips(scene):
-        path = os.path.normpath(bpy.path.abspath(s.filepath))
-        if path not in files:               # a file cut into several strips trains once
-            files.append(path)
-    if not files:
+        p = movie_part(scene, s)
+        if p not in parts:                  # a strip copied twice trains once
+            parts.append(p)
+    if not parts:
         return [], ["No movie strips selected: select the strips of the speaker's footage "
-                    "(or train from a folder)"]
-    return files, []
+                    "(and the sound strips beside them, or train from a folder)"]
+    return parts, []
 
 
 def _init_model(settings) -> tuple[str, str]:
@@ -67,8 +107,9 @@ def _init_model(settings) -> tuple[str, str]:
     if t.start == "SCRATCH":
         return "", ""
     if t.start == "SAMPLE":
-        if t.preset != "tiny":
-            return "", ("The sample model is a Tiny model; choose the Tiny preset, or start "
+        if t.preset != env.SAMPLE_PRESET:
+            label = env.SAMPLE_PRESET.capitalize()
+            return "", (f"The sample model is a {label} model; choose the {label} preset, or start "
                         "from scratch or from a model file of this preset")
         return env.default_model_path(), ""
     path = bpy.path.abspath(t.init_model) if t.init_model else ""
@@ -93,6 +134,10 @@ def plan(scene) -> tuple[dict | None, list[str]]:
     if why:
         reasons.append(why)
     files, why_f = footage_of(scene, settings)
+    # whole files with their own sound go by name; trimmed strips and sound strips as parts
+    parts = files
+    if all(set(p) == {"video"} for p in parts):
+        files, parts = list(dict.fromkeys(p["video"] for p in parts)), None
     reasons += why_f
     init, why = _init_model(settings)
     if why:
@@ -110,15 +155,18 @@ def plan(scene) -> tuple[dict | None, list[str]]:
         reasons.append(f"An unfinished training named '{safe}' exists: resume it, or discard it")
     if reasons:
         return None, reasons
-    args = ["--videos", *files, "--run", run_dir, "--model-out", model_out, "--name", name,
+    source = (["--footage-list", os.path.join(run_dir, PARTS_FILE)] if parts is not None
+              else ["--videos", *files])
+    args = [*source, "--run", run_dir, "--model-out", model_out, "--name", name,
             "--config", t.preset, "--device", t.device.lower()]
     if init:
         args += ["--init-from", init]
-    if t.steps > 0:         # else the preset's schedule (tiny: the sample model's recipe)
+    if t.steps > 0:         # else the preset's schedule (core/training/speaker.py RECIPE)
         for stage in ("motion", "vq", "gpt"):
             args += [f"--steps-{stage}", str(t.steps)]
     return {"name": name, "run_dir": run_dir, "model_out": model_out, "args": args,
-            "files": files, "preset": t.preset,
+            "files": sorted({p["video"] for p in parts}) if parts is not None else files,
+            "parts": parts, "preset": t.preset,
             "created": time.strftime("%Y-%m-%d %H:%M:%S")}, []
 
 

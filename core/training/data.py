@@ -219,6 +219,23 @@ class Source:
     vid: str
     speaker: str
     audio: str | None = None
+    # a video's part (seconds into the file; end None: to its end) and, for a video whose
+    # speech was recorded apart (a sound strip beside a movie strip), that sound file and
+    # the second of it that plays with the part's first frame
+    start_s: float = 0.0
+    end_s: float | None = None
+    sound: str | None = None
+    sound_start_s: float = 0.0
+
+    def span(self) -> dict:
+        """The part and sound of a video as prepare records them ({} for a whole video
+        with its own sound)."""
+        out = {}
+        if self.start_s or self.end_s is not None:
+            out.update({"start_s": float(self.start_s), "end_s": self.end_s})
+        if self.sound:
+            out.update({"sound": self.sound, "sound_start_s": float(self.sound_start_s)})
+        return out
 
 
 def _natural_key(s: str):
@@ -302,7 +319,9 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float, pose: bool 
         from .joints2d import SOURCE
         parts["pose"] = SOURCE      # prepared with --pose: redone with or without it
     if s.kind == "video":
-        parts["files"] = [stat(s.path)]
+        parts["files"] = [stat(s.path)] + ([stat(s.sound)] if s.sound else [])
+        if s.span():
+            parts["span"] = s.span()
     else:
         fdir = os.path.join(s.path, "frames")
         names = sorted(os.listdir(fdir))
@@ -323,9 +342,13 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float, pose: bool 
 
 # ----------------------------------------------------------------------------- decoding
 
-def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, check=None) -> dict:
+def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, check=None,
+                  start_s: float = 0.0, end_s: float | None = None, need_audio: bool = True) -> dict:
     """Decode, resample to fps_out and frame one video into `sink`; -> info dict.
-    `check()` is called per frame (it raises to stop, e.g. AngieCancelled)."""
+    `check()` is called per frame (it raises to stop, e.g. AngieCancelled).  Only the
+    part from start_s to end_s (seconds from its first frame) is kept: output frame 0
+    shows the picture on screen at start_s.  need_audio: a video without sound is
+    skipped (not when its speech comes from a separate sound file)."""
     import av
     try:
         container = av.open(path, mode="r")
@@ -334,14 +357,16 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, 
     try:
         if not container.streams.video:
             raise Skip("unreadable: no video stream")
-        if not container.streams.audio:
+        if need_audio and not container.streams.audio:
             raise Skip("no audio track")
         vs = container.streams.video[0]
         vs.thread_type = "AUTO"
         rate = float(vs.average_rate) if vs.average_rate else 0.0
-        a_st = container.streams.audio[0]
+        a_st = container.streams.audio[0] if container.streams.audio else None
         audio_start = (float(a_st.start_time * a_st.time_base)
-                       if a_st.start_time is not None and a_st.time_base else 0.0)
+                       if a_st is not None and a_st.start_time is not None and a_st.time_base else 0.0)
+        start_s = max(0.0, float(start_s))
+        before = None         # the last frame before start_s: on screen at the part's start
         t0 = None
         prev = None           # (square, time)
         n_out = 0
@@ -360,7 +385,16 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, 
                     t0 = t
                     src_w, src_h = frame.width, frame.height
                     box = square_box(src_w, src_h, crop)
-                t = t - t0
+                t = t - t0 - start_s
+                if t < 0:
+                    before = frame
+                    n_src += 1
+                    continue
+                if end_s is not None and t >= end_s - start_s:
+                    break
+                if prev is None and before is not None and t > 0:
+                    # the part starts between two frames: the earlier one is on screen
+                    prev = (np.ascontiguousarray(cut_square(before.to_ndarray(format="rgb24"), box)), 0.0)
                 if prev is not None and t <= prev[1]:
                     continue       # duplicate or out-of-order timestamp: keep the earlier frame
                 if prev is not None:
@@ -380,14 +414,18 @@ def _decode_video(path: str, size: int, crop, sink: _FrameSink, fps_out: float, 
             if prev is None:
                 raise Skip(f"unreadable: the video could not be decoded ({type(e).__name__})") from None
             _log(f"  warning: decoding stopped early ({type(e).__name__}); keeping {n_src} frames")
+        if prev is None and before is not None and start_s > 0:
+            raise Skip(f"the part from {start_s:.2f} s is past the video's last frame")
         if prev is None:
             raise Skip("unreadable: the video has no frames")
         n_end = int(math.ceil((prev[1] + last_dt) * fps_out - 1e-6))
+        if end_s is not None:
+            n_end = min(n_end, int(math.ceil((end_s - start_s) * fps_out - 1e-6)))
         sink.add(prev[0], n_end - n_out)
         n_out = max(n_out, n_end)
         sink.flush()
         return {"src_fps": rate, "src_w": src_w, "src_h": src_h, "src_frames": n_src,
-                "video_start": float(t0 + 0.0), "audio_start": audio_start,
+                "video_start": float(t0 + start_s), "audio_start": audio_start,
                 "n_video": min(n_out, sink.n), "box": list(box)}
     finally:
         container.close()
@@ -552,14 +590,17 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         sink = _FrameSink(tmp, cfg.image_size, pose=tracker)
         try:
             if s.kind == "video":
-                info = _decode_video(s.path, cfg.image_size, crop, sink, NATIVE_FPS, check)
+                info = _decode_video(s.path, cfg.image_size, crop, sink, NATIVE_FPS, check,
+                                     s.start_s, s.end_s, need_audio=not s.sound)
                 try:
-                    wave = A.load_audio(s.path, cfg.audio.sample_rate)
+                    wave = A.load_audio(s.sound or s.path, cfg.audio.sample_rate)
                 except AngieInputError as e:
                     msg = str(e)
                     raise Skip("no audio track" if "no audio stream" in msg else
                                f"unreadable audio: {msg}") from None
-                off = info["video_start"] - info["audio_start"]     # seconds of audio before frame 0
+                # seconds of audio before frame 0: the sound file's own second, or the
+                # file's audio aligned by the streams' start times
+                off = (s.sound_start_s if s.sound else info["video_start"] - info["audio_start"])
                 k = int(round(off * cfg.audio.sample_rate))
                 if k > 0:
                     wave = wave[k:]
@@ -597,7 +638,7 @@ def prepare_one(s: Source, out_videos: str, cfg: ModelConfig, crop, frames_fps: 
         if look:
             extra.update(look)
         meta = {"id": s.vid, "speaker": s.speaker, "kind": s.kind,
-                "source": s.path, "audio_source": s.audio or s.path,
+                "source": s.path, "audio_source": s.audio or s.sound or s.path, **s.span(),
                 "fps": NATIVE_FPS, "n_frames": int(n), "image_size": cfg.image_size,
                 "duration_s": n / NATIVE_FPS, "crop": list(crop) if crop else None,
                 "framing": "centre square" if crop is None else "crop", "signature": sig,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
+import math
 import os
 import sys
 import threading
@@ -16,11 +17,12 @@ from ..errors import AngieCancelled, AngieInputError
 from ..framerate import NATIVE_FPS
 
 STAGES = ("motion", "vq", "gpt")
-#: the recipe of the shipped sample model (tools/make_sample_model.py) for the tiny preset;
-#: other presets take `python -m core train`'s defaults
-RECIPE = {"tiny": {"steps": {"motion": 1000, "vq": 3000, "gpt": 1500},
-                   "batch": {"motion": 4, "vq": 32, "gpt": 32},
-                   "refine_batch": 8, "vq_traj_weight": 1.0}}
+#: the sample models' recipes (tools/make_sample_model.py) for tiny and small; the part
+#: prior only with --part-prior (and --pose for real footage); paper: `train`'s defaults
+RECIPE = {p: {"steps": {"motion": motion, "vq": 3000, "gpt": 1500},
+              "batch": {"motion": 4, "vq": 32, "gpt": 32},
+              "refine_batch": 8, "vq_traj_weight": 1.0}
+          for p, motion in (("tiny", 1000), ("small", 2500))}
 PROGRESS_EVERY_S = 0.25          # at most four progress events a second
 PAUSE_GRACE_S = 120.0            # a pause waits this long for the step under way to end
 MANIFEST = "footage.json"
@@ -40,6 +42,11 @@ def _parser() -> argparse.ArgumentParser:
                      help="footage files (mp4, mov, mkv, ... with the speech inside)")
     src.add_argument("--src", metavar="FOLDER",
                      help="a folder of footage (searched recursively; frame folders as for prepare)")
+    src.add_argument("--footage-list", metavar="FILE.json",
+                     help="parts of videos, each with its own or a separate sound: a JSON list of "
+                          '{"video": PATH, "start_s": 0, "end_s": null, "sound": null, '
+                          '"sound_start_s": 0} (what the add-on writes for trimmed movie strips '
+                          "and the sound strips beside them)")
     p.add_argument("--run", required=True, metavar="RUN_DIR",
                    help="work folder: RUN/data (prepared), RUN/train (checkpoints, stage files)")
     p.add_argument("--model-out", required=True, metavar="PATH.safetensors",
@@ -73,9 +80,10 @@ def _parser() -> argparse.ArgumentParser:
 
 # ----------------------------------------------------------------------------- vetting
 
-def probe(path: str, clip_frames: int) -> float | None:
+def probe(path: str, clip_frames: int, need_audio: bool = True) -> float | None:
     """Seconds of usable footage in a video file (None: the header does not say), or
-    data.Skip with the reason it cannot be used."""
+    data.Skip with the reason it cannot be used.  need_audio False: its speech comes from
+    a separate sound file."""
     from .data import Skip
     need = clip_frames / NATIVE_FPS
     if not os.path.exists(path):
@@ -97,14 +105,16 @@ def probe(path: str, clip_frames: int) -> float | None:
         vs = c.streams.video[0]
         if fmt in STILL_FORMATS or fmt.endswith("_pipe") or vs.frames == 1:
             raise Skip("a still image, not a video")
-        if not c.streams.audio:
-            raise Skip("no audio stream; the speech must be inside the file")
+        if need_audio and not c.streams.audio:
+            raise Skip("no audio stream; the speech must be inside the file or on a sound "
+                       "strip beside its movie strip")
 
         def seconds(st):
             if st.duration is not None and st.time_base:
                 return float(st.duration * st.time_base)
             return None
-        known = [d for d in (seconds(vs), seconds(c.streams.audio[0])) if d is not None]
+        known = [d for d in (seconds(vs), seconds(c.streams.audio[0]) if c.streams.audio else None)
+                 if d is not None]
         if not known and c.duration is not None:
             known = [c.duration / 1e6]
         d = min(known) if known else None
@@ -116,10 +126,77 @@ def probe(path: str, clip_frames: int) -> float | None:
         c.close()
 
 
+def read_footage_list(path: str) -> list:
+    """--footage-list: [{"video", "start_s", "end_s", "sound", "sound_start_s"}], checked;
+    each mistake is one line naming the entry and the field."""
+    try:
+        with open(path, encoding="utf-8") as f:
+            items = json.load(f)
+    except OSError as e:
+        raise AngieInputError(f"--footage-list '{path}' cannot be read ({e.strerror})") from None
+    except ValueError as e:
+        raise AngieInputError(f"--footage-list '{path}' is not JSON ({e})") from None
+    if not isinstance(items, list) or not items:
+        raise AngieInputError(f"--footage-list '{path}' must be a non-empty JSON list of parts")
+    out = []
+    for i, it in enumerate(items):
+        where = f"--footage-list '{path}' entry {i + 1}"
+        if not isinstance(it, dict) or not isinstance(it.get("video"), str) or not it["video"]:
+            raise AngieInputError(f"{where} needs \"video\": the path of a video file")
+        unknown = set(it) - {"video", "start_s", "end_s", "sound", "sound_start_s"}
+        if unknown:
+            raise AngieInputError(f"{where} has unknown field(s) {', '.join(sorted(unknown))}")
+        try:
+            start = float(it.get("start_s") or 0.0)
+            end = None if it.get("end_s") is None else float(it["end_s"])
+            sstart = float(it.get("sound_start_s") or 0.0)
+        except (TypeError, ValueError):
+            raise AngieInputError(f"{where}: start_s, end_s and sound_start_s must be numbers "
+                                  "(seconds)") from None
+        if not (math.isfinite(start) and start >= 0 and math.isfinite(sstart)
+                and (end is None or (math.isfinite(end) and end > start))):
+            raise AngieInputError(f"{where}: the part must have 0 <= start_s < end_s (seconds); got "
+                                  f"{start:g} to {end}")
+        sound = it.get("sound")
+        if sound is not None and (not isinstance(sound, str) or not sound):
+            raise AngieInputError(f"{where}: \"sound\" must be the path of a sound file or null")
+        out.append({"video": os.path.abspath(it["video"]), "start_s": start, "end_s": end,
+                    "sound": os.path.abspath(sound) if sound else None, "sound_start_s": sstart})
+    return out
+
+
 def gather(a, cfg, emit) -> list:
     """The usable footage as prepare's Sources; each unusable file is reported (emit)."""
     from . import data as D
     sources, skipped = [], []
+    if getattr(a, "footage_list", None):
+        seen = {}
+        parts = read_footage_list(a.footage_list)
+        for p in parts:
+            vid = D._safe_id(os.path.splitext(os.path.basename(p["video"]))[0])
+            seen[vid] = seen.get(vid, -1) + 1
+            if seen[vid]:                       # parts of one file: one video each
+                vid = f"{vid}_{seen[vid]}"
+            sources.append(D.Source("video", p["video"], vid, "speaker", start_s=p["start_s"],
+                                    end_s=p["end_s"], sound=p["sound"], sound_start_s=p["sound_start_s"]))
+        usable = []
+        need = cfg.clip_frames / NATIVE_FPS
+        for s in sources:
+            shown = s.path + (f" [{s.start_s:g} s to {s.end_s:g} s]" if s.end_s is not None
+                              else f" [from {s.start_s:g} s]" if s.start_s else "")
+            try:
+                d = probe(s.path, cfg.clip_frames, need_audio=not s.sound)
+                if s.sound and not os.path.isfile(s.sound):
+                    raise D.Skip(f"its sound file '{s.sound}' does not exist")
+                part = (s.end_s if s.end_s is not None else (d if d is not None else math.inf)) - s.start_s
+                if part < need:
+                    raise D.Skip(f"too short: the part is {max(part, 0):.1f} s, shorter than one "
+                                 f"training clip ({need:.2f} s)")
+            except D.Skip as e:
+                emit_skip(emit, shown, str(e))
+                continue
+            usable.append(s)
+        return usable
     if a.videos:
         seen = {}
         for v in a.videos:
@@ -307,7 +384,8 @@ def run(a, emit, cancel: threading.Event) -> dict:
     device = resolve_device(a.device)
     sources = gather(a, cfg, emit)
     if not sources:
-        what = "the given files" if a.videos else f"'{a.src}'"
+        what = ("the given files" if a.videos else
+                f"the parts of --footage-list '{a.footage_list}'" if a.footage_list else f"'{a.src}'")
         raise AngieInputError(f"no usable footage in {what}: each file needs a picture, an audio "
                               f"stream and at least one training clip ({cfg.clip_frames} frames = "
                               f"{cfg.clip_frames / NATIVE_FPS:.2f} s); see the skipped lines above")

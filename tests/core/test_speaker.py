@@ -14,11 +14,13 @@ import time
 
 import numpy as np
 import pytest
+import soundfile as sf
 
-from helpers import ROOT, run_core, speaker_picture, write_config, write_image, write_speaker_mp4
+from helpers import (ROOT, SAMPLE_MODEL, run_core, speaker_picture, speechlike, write_config, write_image,
+                     write_speaker_mp4)
 
 HOOKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "train_hooks.py")
-SAMPLE = os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors")
+SAMPLE = SAMPLE_MODEL
 ENV = {"OMP_NUM_THREADS": "1", "SOURCE_DATE_EPOCH": "1700000000"}
 
 
@@ -93,11 +95,13 @@ def test_init_from_a_model_of_another_config_is_refused(footage, tmp_path):
                   "--config", footage["cfg"], "--init-from", SAMPLE], env=ENV, timeout=120)
     assert r.returncode == 2, r.stderr
     line = r.stderr.strip().splitlines()[-1]
-    assert line.startswith("angie: error: --init-from ") and "image_size 64 vs 32" in line, line
+    from core.checkpoint import peek
+    differs = f"image_size {peek(SAMPLE)[0].image_size} vs 32"
+    assert line.startswith("angie: error: --init-from ") and differs in line, line
     assert "fine-tune with the model's own config" in line
     assert not run.exists() and not out.exists()
     # the same check guards `train --init-from`, before any work
-    with pytest.raises(AngieInputError, match="image_size 64 vs 32"):
+    with pytest.raises(AngieInputError, match=differs):
         T.main(["--all", "--config", footage["cfg"], "--data", str(tmp_path / "nodata"),
                 "--out", str(tmp_path / "r2"), "--init-from", SAMPLE])
     assert not (tmp_path / "r2").exists()
@@ -196,3 +200,60 @@ def test_fine_tuning_starts_from_the_model_and_keeps_to_it(trained, footage, tmp
     with pytest.raises(AngieInputError, match="fine-tuned from 'presenter.safetensors'.*trained from scratch"):
         T.check_run_init(str(tmp_path / "ft"), None)
     T.check_run_init(str(tmp_path / "ft"), str(model))              # the same model: fine
+
+
+def test_a_footage_list_trains_on_parts_and_on_a_separate_sound(footage, tmp_path):
+    """--footage-list (what the add-on writes for trimmed movie strips and the sound strips
+    beside them): a part of a video with its own sound, and a silent video paired with a
+    sound file from its second 0.5; the prepared data holds those parts, the sound file's
+    samples, and a part shorter than a clip is left out with one line."""
+    from core.audio import load_audio
+    long = write_speaker_mp4(tmp_path / "long.mp4", seconds=6.0, seed=3)
+    speech = str(tmp_path / "speech.wav")
+    sf.write(speech, speechlike(6.0, seed=5), 16000, subtype="FLOAT")
+    parts = [{"video": long, "start_s": 1.0, "end_s": 5.0},
+             {"video": footage["mute"], "sound": speech, "sound_start_s": 0.5},
+             {"video": long, "start_s": 5.0}]
+    lst = tmp_path / "parts.json"
+    lst.write_text(json.dumps(parts))
+    run, out = tmp_path / "run", tmp_path / "m.safetensors"
+    r = run_core(["train-speaker", "--footage-list", lst, "--run", run, "--model-out", out,
+                  "--config", footage["cfg"], "--steps-motion", "1", "--steps-vq", "1", "--steps-gpt", "1",
+                  "--batch-motion", "2", "--batch-vq", "4", "--batch-gpt", "4", "--device", "cpu",
+                  "--threads", "1", "--progress", "json"], env=ENV, timeout=300)
+    assert r.returncode == 0, r.stderr
+    skipped = [e for e in _events(r.stdout) if e["event"] == "skipped"]
+    assert len(skipped) == 1 and "[from 5 s]" in skipped[0]["file"] and "too short" in skipped[0]["reason"]
+    idx = json.loads((run / "data" / "index.json").read_text())
+    got = {v["id"]: v for v in idx["videos"]}
+    assert got["long"]["n_frames"] == 100                       # 4 s of the 6 s video
+    meta = json.loads((run / "data" / "videos" / "mute" / "meta.json").read_text())
+    assert meta["sound"] == speech and meta["sound_start_s"] == 0.5
+    wave = load_audio(str(run / "data" / "videos" / "mute" / "audio.wav"), 16000)
+    ref = load_audio(speech, 16000)[8000:8000 + len(wave)]
+    assert len(wave) >= 3.5 * 16000 and np.abs(wave - ref).max() < 1e-4
+    # the part's frames are the whole video's frames from 1 s (frame 25) on
+    os.makedirs(tmp_path / "whole")
+    shutil.copy(long, tmp_path / "whole" / "long.mp4")
+    r2 = run_core(["prepare", "--src", tmp_path / "whole", "--out", tmp_path / "full",
+                   "--config", footage["cfg"]], env=ENV, timeout=120)
+    assert r2.returncode == 0, r2.stderr
+    whole = np.load(next((tmp_path / "full" / "videos").iterdir()) / "frames.npy")
+    part = np.load(run / "data" / "videos" / "long" / "frames.npy")
+    assert np.array_equal(part, whole[25:125]) and out.exists()
+
+
+def test_a_footage_list_with_mistakes_is_refused_in_one_line(footage, tmp_path):
+    cases = [([], "non-empty JSON list"),
+             ([{"start_s": 1}], 'needs "video"'),
+             ([{"video": footage["good"], "start_s": 3, "end_s": 2}], "0 <= start_s < end_s"),
+             ([{"video": footage["good"], "speed": 2}], "unknown field(s) speed")]
+    for i, (items, want) in enumerate(cases):
+        lst = tmp_path / f"bad{i}.json"
+        lst.write_text(json.dumps(items))
+        r = run_core(["train-speaker", "--footage-list", lst, "--run", tmp_path / f"r{i}",
+                      "--model-out", tmp_path / f"m{i}.safetensors", "--config", footage["cfg"]],
+                     env=ENV, timeout=120)
+        line = r.stderr.strip().splitlines()[-1]
+        assert r.returncode == 2 and want in line, line
+        assert not (tmp_path / f"r{i}").exists()
