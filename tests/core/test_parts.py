@@ -33,12 +33,7 @@ def joint_data(tmp_path_factory):
     return data, str(cfg_path), cfg
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")        # conftest: tiny networks, one thread
 
 
 def test_part_centres_are_joint_centroids_in_grid_units():
