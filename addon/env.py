@@ -18,7 +18,10 @@ import time
 # bl_ext.<repo>.angie.addon -> bl_ext.<repo>.angie
 ADDON_PACKAGE = __package__.rpartition(".")[0] if __package__ and "." in __package__ else "angie"
 ADDON_DIR = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SAMPLE_MODEL_REL = os.path.join("samples", "models", "angie-tiny.safetensors")
+#: the preset of the shipped sample model (tools/make_sample_model.py); fine-tuning from it
+#: needs this preset
+SAMPLE_PRESET = "small"
+SAMPLE_MODEL_REL = os.path.join("samples", "models", f"angie-{SAMPLE_PRESET}.safetensors")
 
 TORCH_INDEXES = {
     "CPU": "https://download.pytorch.org/whl/cpu",

@@ -5,7 +5,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, FloatVectorProperty,
                        IntProperty, PointerProperty, StringProperty)
 
-from . import compat
+from . import compat, env
 
 TAG_SOURCE = "angie_source"     # on generated strips: the id of their sound strip
 TAG_ROLE = "angie_role"         # "frames" | "overlay"
@@ -61,10 +61,11 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
         items=[("tiny", "Tiny", "64 x 64 px, 10 regions: trains in minutes on a CPU"),
                ("small", "Small", "128 x 128 px, 10 regions: trains in hours on a CPU"),
                ("paper", "Paper", "256 x 256 px, the paper's sizes: wants a GPU")],
-        default="tiny")
+        default=env.SAMPLE_PRESET)
     start: EnumProperty(
         name="Start From",
-        items=[("SAMPLE", "Sample Model", "Fine-tune the add-on's sample model (needs the Tiny preset)"),
+        items=[("SAMPLE", "Sample Model",
+                f"Fine-tune the add-on's sample model (needs the {env.SAMPLE_PRESET.capitalize()} preset)"),
                ("FILE", "Model File", "Fine-tune a model file of the same preset"),
                ("SCRATCH", "Scratch", "Train every network from random weights")],
         default="SAMPLE")
@@ -76,9 +77,9 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
                               ("CUDA", "CUDA", "An NVIDIA GPU")],
         default="AUTO")
     steps: IntProperty(name="Steps per Stage",
-                       description="Training steps of each stage; 0: the preset's schedule (Tiny: the sample "
-                                   "model's, motion 1000, vq 3000, gpt 1500: about 40 min for 10 min of footage "
-                                   "on a 2-core CPU)",
+                       description="Training steps of each stage; 0: the preset's schedule (Tiny: motion 1000, "
+                                   "vq 3000, gpt 1500, about 40 min for 10 min of footage on a 2-core CPU; "
+                                   "Small: the sample model's, motion 2500, vq 3000, gpt 1500)",
                        default=0, min=0, max=1000000)
     models_dir: StringProperty(name="Models Folder",
                                description="Where the model goes (empty: the add-on's user folder)",

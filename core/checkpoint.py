@@ -292,6 +292,13 @@ def region_parts(meta: dict, num_regions: int):
     return parts
 
 
+def model_region_parts(path):
+    """region_parts of a model file's header (None for unsupervised regions)."""
+    meta, _ = read_header(path)
+    cfg, _ = check_metadata(path, meta)
+    return region_parts(meta, cfg.num_regions)
+
+
 def model_info(path) -> dict:
     """What the add-on lists about a model file, from its header alone (standard library
     only; raises the one-line AngieInputError of peek):

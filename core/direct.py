@@ -333,8 +333,11 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
         record = render_record(data, rows, image_path, model_path, opts, N)
         S = model.cfg.image_size
         mu, Lp = mu.to(device), Lp.to(device)
+        from .checkpoint import model_region_parts
+        parts = model_region_parts(model_path)          # the Regions list names them
         if rng is None and not keep_from:
-            stats = stream_frames(job.path, renderer, mu, Lp, opts, report, cancel, provenance=record)
+            stats = stream_frames(job.path, renderer, mu, Lp, opts, report, cancel, provenance=record,
+                                  region_parts=parts)
             rendered = N
         else:
             # regions.json of every frame, as stream_frames rounds it
@@ -375,7 +378,8 @@ def render_job(motion_path, image_path, model_path, out, opts: GenerateOptions, 
                                    os.path.join(job.path, s, name.format(a + j)))
                 shutil.rmtree(scratch)
                 done[0] += b - a + 1
-            rf = RegionsFile(os.path.join(job.path, "regions.json"), opts.fps, N, S, S, mu.shape[1])
+            rf = RegionsFile(os.path.join(job.path, "regions.json"), opts.fps, N, S, S, mu.shape[1],
+                             {"region_parts": parts} if parts else None)
             for t in range(N):
                 rf.add(mu_px[t], cov_px[t])
             rf.close()

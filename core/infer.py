@@ -54,11 +54,6 @@ class _Background:
         return self._result
 
 
-def _region_parts(model_path, cfg):
-    from .checkpoint import read_header, region_parts
-    return region_parts(read_header(model_path)[0], cfg.num_regions)
-
-
 def _peek_config(model_path):
     """The model's config from the file header alone (no tensor read), or None when the
     header cannot tell it (load_model then says why)."""
@@ -188,6 +183,7 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         renderer = FrameRenderer(model, source, opts.precision)
         _check(cancel)
 
+        from .checkpoint import model_region_parts
         from .direct import record_for_job, shape_motion
         if cached is None:
             report("features", 0, 1)
@@ -213,7 +209,7 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
         record = record_for_job(audio_path, image_path, model_path, opts, n_out,   # inputs are valid here
                                 hashes=hashes)
         stats = stream_frames(job.path, renderer, mu_all, Lp_all, opts, report, cancel, provenance=record,
-                              first=first, region_parts=_region_parts(model_path, cfg))
+                              first=first, region_parts=model_region_parts(model_path))
         with job._swap:                             # a cancel after the last frame still wins
             _check(cancel)
             job.commit()

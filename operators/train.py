@@ -46,7 +46,8 @@ def _write_job(run_dir: str, job: dict) -> None:
 def movie_part(scene, strip) -> dict:
     """A selected movie strip as the part of its file the training uses: what the strip
     shows (its trim), with the speech of a selected sound strip beside it (of another
-    file, overlapping it; the part is then where both play) or else the file's own sound.
+    file, overlapping at least half of it; the part is then where both play) or else the
+    file's own sound.
     Frames map one to one to the movie's frames at its own rate (strip.fps), the sound
     strip's seconds at the scene's rate."""
     path = os.path.normpath(bpy.path.abspath(strip.filepath))
@@ -61,7 +62,9 @@ def movie_part(scene, strip) -> dict:
         if not spath or os.path.normpath(spath) == path:     # the movie's own sound
             continue
         lo, hi = max(a, s.frame_final_start), min(b, s.frame_final_end)
-        if hi - lo > best:
+        # beside it: covering at least half of what the movie strip shows (a short
+        # selected clip elsewhere on the timeline is no recording of this shot)
+        if hi - lo > best and 2 * (hi - lo) >= b - a:
             paired, best = (s, spath, lo, hi), hi - lo
     if paired is not None:
         a, b = paired[2], paired[3]

@@ -13,6 +13,9 @@ import wave
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+#: the shipped sample model (tools/make_sample_model.py; addon/env.py SAMPLE_MODEL_REL)
+SAMPLE_PRESET = "small"
+SAMPLE_MODEL = os.path.join(ROOT, "samples", "models", f"angie-{SAMPLE_PRESET}.safetensors")
 
 
 def speechlike(seconds, sr=16000, seed=0):

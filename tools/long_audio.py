@@ -54,7 +54,7 @@ def main(argv=None) -> int:
     ap.add_argument("what", choices=("motion", "render"))
     ap.add_argument("--seconds", type=float, required=True)
     ap.add_argument("--frames", type=int, default=None, help="render: only the first N frames")
-    ap.add_argument("--model", default=os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors"))
+    ap.add_argument("--model", default=os.path.join(ROOT, "samples", "models", "angie-small.safetensors"))
     ap.add_argument("--image", default=os.path.join(ROOT, "samples", "speaker.png"))
     a = ap.parse_args(argv)
 

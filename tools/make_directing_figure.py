@@ -24,7 +24,7 @@ from core.regions_file import read_regions  # noqa: E402
 from core.writer import write_png  # noqa: E402
 
 REGION, HIDDEN, FRAME, SCALE = 2, 6, 50, 4
-MODEL = os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors")
+MODEL = os.path.join(ROOT, "samples", "models", "angie-small.safetensors")
 IMAGE = os.path.join(ROOT, "samples", "speaker.png")
 
 

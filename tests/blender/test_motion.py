@@ -3,8 +3,8 @@ regions on the frames strip; an edit of one region at frames 40-60 re-renders ju
 frames (the rest byte-identical), undo restores the curves, Reset Motion restores the
 generated ones, the curves and the live overlay survive save and reload, and a bad edit
 is refused without touching the frames.  One 2.6 s job (65 frames of the shipped sample
-model at 64 px: a random model's regions wander far out of the frame) is shared by the
-tests, in order."""
+model at its size: a random model's regions wander far out of the frame) is shared by
+the tests, in order."""
 import hashlib
 import os
 
@@ -12,9 +12,15 @@ import bpy
 import pytest
 
 from angie_bpy import ROOT, addon_module, configure, generated, needs_audio, new_scene, reset_blender, write_wav
+import helpers  # noqa: E402
 
 pytestmark = needs_audio
 REGION = 2
+
+
+def _size() -> int:
+    """The sample model's frame size (its header, read with the standard library)."""
+    return addon_module("core.checkpoint").model_info(helpers.SAMPLE_MODEL)["image_size"]
 EDIT = range(40, 61)          # frame numbers (files frame_000040 .. 60)
 
 
@@ -34,7 +40,7 @@ def job(media, tmp_path_factory):
     wav = write_wav(str(d / "speech26.wav"), 2.6)
     scene, sound = new_scene(25, wav)
     scene.render.resolution_x = scene.render.resolution_y = 64
-    model = os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors")
+    model = helpers.SAMPLE_MODEL
     configure(scene, os.path.join(ROOT, "samples", "speaker.png"), model, str(d / "out"), "PNG")
     bpy.ops.ed.undo_push(message="scene ready")
     assert bpy.ops.angie.generate("EXEC_DEFAULT", True) == {"FINISHED"}
@@ -64,6 +70,10 @@ def test_generate_keys_every_region_per_frame(job):
     data = addon_module("core.regions_file").read_regions(os.path.join(job["out"], "regions.json"))
     assert abs(fc.keyframe_points[10].co[1] - data["frames"][10]["mu"][REGION][0]) < 1e-3
     assert fc.group.name == f"ANGIE region {REGION}"         # how the Graph Editor lists them
+    # the sample model was trained with the part prior: the Regions list names the parts
+    names = [r.name for r in _strip(job).angie.regions]
+    assert data["region_parts"][6] == "r_hand" and names[6] == "Region 6 (r_hand)"
+    assert names[0] == "Region 0 (head)" and len(names) == 10
 
 
 def test_render_edited_motion_changes_only_the_edited_frames_and_undo_restores(job):
@@ -91,7 +101,8 @@ def test_render_edited_motion_changes_only_the_edited_frames_and_undo_restores(j
     with bpy.context.temp_override(window=wm.windows[0]):
         bpy.ops.ed.undo()
     assert _values(job, REGION, "x") == pytest.approx(generated_x, abs=1e-6)
-    assert new.shape[0] == 64 and np.isfinite(new).all() and 0 <= y <= 64
+    S = _size()
+    assert new.shape[0] == S and np.isfinite(new).all() and 0 <= y <= S
 
 
 def test_reset_motion_restores_the_generated_curves(job):
@@ -106,12 +117,12 @@ def test_reset_motion_restores_the_generated_curves(job):
 def test_bad_edit_is_refused_and_nothing_replaced(job):
     before = _digests(job["out"])
     fc = _curves(job)[(REGION, "x")]
-    fc.keyframe_points[20].co[1] = 1000.0           # far outside the 64 x 64 frame
+    fc.keyframe_points[20].co[1] = 1000.0           # far outside the frame
     fc.update()
     with pytest.raises(RuntimeError) as e:          # a scripted call raises the reported error
         bpy.ops.angie.render_motion("EXEC_DEFAULT", True)
     msg = addon_module("addon.state").job.last_message
-    assert "outside the 64 x 64 frame" in msg and "\n" not in msg and "Traceback" not in str(e.value)
+    assert f"outside the {_size()} x {_size()} frame" in msg and "\n" not in msg and "Traceback" not in str(e.value)
     assert _digests(job["out"]) == before
     assert bpy.ops.angie.reset_motion() == {"FINISHED"}
 
@@ -153,7 +164,8 @@ def test_region_list_select_hide_freeze_state_is_saved_with_the_strip(job):
     ov = addon_module("addon.overlay")
     strip = _strip(job)
     regs = strip.angie.regions
-    assert [r.name for r in regs] == [f"Region {k}" for k in range(10)]
+    parts = addon_module("core.regions_file").read_regions(os.path.join(job["out"], "regions.json"))["region_parts"]
+    assert [r.name for r in regs] == [f"Region {k} ({p})" for k, p in enumerate(parts)]
     strip.angie.active_index = 4
     regs[2].hidden = True
     regs[7].frozen = True               # the flag alone (Freeze Region also keys the pose)
@@ -226,7 +238,8 @@ def test_takes_are_switched_with_the_overlay_alone_and_undo_restores(job):
     ov = addon_module("addon.overlay")                     # the live overlay previews the take
     frame = int(_strip(job).frame_start) + 30
     ys = [p[0] for p in dict(ov.strip_regions(_strip(job), frame))[REGION]]
-    assert (max(ys) + min(ys)) / 2 == pytest.approx(t2[30] - 32, abs=0.05)
+    # the view is the 64 x 64 render centred on the origin; regions are in model pixels
+    assert (max(ys) + min(ys)) / 2 == pytest.approx(t2[30] * 64 / _size() - 32, abs=0.05)
     _undo()
     assert _values(job, REGION, "x") == pytest.approx(t1, abs=1e-6)
     assert bpy.ops.angie.choose_take(take=0) == {"FINISHED"}     # back to the generated motion

@@ -1,6 +1,6 @@
 """Train Speaker Model (operators/train.py) with the real worker: a synthetic speaker's
 footage, encoded as an mp4 with sound, on a movie strip trains a model in the add-on's
-user folder (the tiny preset fine-tuned from the sample model, a few steps per stage);
+user folder (the sample model's preset, fine-tuned from it, a few steps per stage);
 a silent movie beside it is left out with one line; the new model is listed with its
 name, preset and footage, and Generate uses it.  A paused run keeps its job on disk and
 resumes to the same weights as the run that was never paused.  Refusals happen before
@@ -15,10 +15,10 @@ import bpy
 import pytest
 
 from angie_bpy import WORKER_PYTHON, addon_module, configure, generated, needs_audio, reset_blender
-from helpers import write_speaker_video
+from helpers import SAMPLE_MODEL, SAMPLE_PRESET, write_speaker_video
 
 STEPS = 4
-SECONDS = 8.0                  # tiny clips are 96 frames at 25 fps: 8 s make two
+SECONDS = 8.0                  # tiny and small clips are 96 frames at 25 fps: 8 s make two
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def _movie_scene(files, name="speaker"):
         s = compat.top_strips(ed).new_movie(os.path.basename(f), f, i + 1, 1)
         s.select = True
     t = scene.angie.train
-    t.name, t.preset, t.start, t.steps, t.device = name, "tiny", "SAMPLE", STEPS, "CPU"
+    t.name, t.preset, t.start, t.steps, t.device = name, SAMPLE_PRESET, "SAMPLE", STEPS, "CPU"
     return scene
 
 
@@ -73,12 +73,12 @@ def test_training_from_movie_strips_makes_a_listed_model_in_the_user_folder(trai
     assert [os.path.basename(f) for f, _ in trained["skipped"]] == ["mute.mp4"]
     assert "audio" in trained["skipped"][0][1]
     _, meta = _tensors(path)
-    assert meta["name"] == "presenter" and meta["preset"] == "tiny"
+    assert meta["name"] == "presenter" and meta["preset"] == SAMPLE_PRESET
     assert abs(float(meta["footage_seconds"]) - SECONDS) < 0.5 and meta["footage_files"] == "1"
-    assert meta["init_from"] == "angie-tiny.safetensors"
+    assert meta["init_from"] == os.path.basename(SAMPLE_MODEL)
     # listed for Generate (after the sample model) with what it is
     labels = [x.label() for x in m.available()]
-    assert labels[0].startswith("Sample model") and labels[1].startswith("presenter (tiny, 8 s of footage")
+    assert labels[0].startswith("Sample model") and labels[1].startswith(f"presenter ({SAMPLE_PRESET}, 8 s of footage")
     # finished: no run folder left, nothing paused
     assert not m.unfinished_runs() and not os.path.exists(os.path.join(m.runs_dir(), "presenter"))
     assert "Trained presenter" in trained["message"]
@@ -138,11 +138,12 @@ def test_refusals_come_before_any_work(fresh, footage, tmp_path):
     t = scene.angie.train
     t.preset = "paper"
     _, reasons = train.plan(scene)
-    assert reasons == ["The sample model is a Tiny model; choose the Tiny preset, or start from "
+    label = SAMPLE_PRESET.capitalize()
+    assert reasons == [f"The sample model is a {label} model; choose the {label} preset, or start from "
                        "scratch or from a model file of this preset"]
     t.preset, t.start, t.init_model = "tiny", "FILE", str(tmp_path / "missing.safetensors")
     assert "does not exist" in train.plan(scene)[1][0]
-    t.start, t.source, t.folder = "SAMPLE", "FOLDER", str(tmp_path)
+    t.preset, t.start, t.source, t.folder = SAMPLE_PRESET, "SAMPLE", "FOLDER", str(tmp_path)
     assert "holds no videos" in train.plan(scene)[1][0]
     t.source = "SELECTED"
     os.makedirs(m.models_dir(create=True), exist_ok=True)
@@ -165,3 +166,35 @@ def test_refusals_come_before_any_work(fresh, footage, tmp_path):
     msg = addon_module("addon.state").train.last_message
     assert "usable" in msg and "\n" not in msg, msg
     assert not os.path.exists(os.path.join(m.runs_dir(), "y"))
+
+
+def test_a_trimmed_movie_strip_and_the_sound_strip_beside_it_train_as_one_part(footage, tmp_path):
+    """The speech recorded apart: a silent movie strip trimmed by 1 s, a selected sound
+    strip beside it from frame 10.  The plan trains the part where both play, with the
+    sound file's seconds that play there (--footage-list, written beside job.json); an
+    untrimmed strip with its own sound goes by name as before."""
+    reset_blender()
+    train = addon_module("operators.train")
+    compat = addon_module("addon.compat")
+    from helpers import speechlike, write_wav
+    wav = write_wav(str(tmp_path / "voice.wav"), speechlike(6.0))
+    scene = _movie_scene([footage["mute"]], "dub")
+    scene.render.fps, scene.render.fps_base = 25, 1.0
+    ed = scene.sequence_editor
+    movie = [s for s in compat.all_strips(ed) if compat.is_movie(s)][0]
+    movie.frame_offset_start = 25                       # the strip starts 1 s into the file
+    snd = compat.top_strips(ed).new_sound("voice", wav, 3, 10)
+    snd.select = True
+    job, reasons = train.plan(scene)
+    assert not reasons, reasons
+    assert job["args"][:2] == ["--footage-list", os.path.join(job["run_dir"], train.PARTS_FILE)]
+    (part,) = job["parts"]
+    assert part["video"] == os.path.normpath(footage["mute"]) and part["sound"] == os.path.normpath(wav)
+    assert part["start_s"] == pytest.approx(1.0) and part["sound_start_s"] == pytest.approx((26 - 10) / 25)
+    assert part["end_s"] == pytest.approx((snd.frame_final_end - 1) / 25)    # where the sound ends
+    assert job["files"] == [os.path.normpath(footage["mute"])]
+    # the whole movie with its own sound: by name, as before
+    snd.select = False
+    movie.frame_offset_start = 0
+    job, reasons = train.plan(scene)
+    assert job["args"][:2] == ["--videos", os.path.normpath(footage["mute"])] and job["parts"] is None

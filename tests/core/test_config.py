@@ -6,6 +6,7 @@ import pytest
 
 from core.config import PRESETS, ModelConfig, load_config, paper, preset, small, tiny
 from core.errors import AngieInputError
+import helpers  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -80,16 +81,19 @@ def test_native_rate_is_the_one_constant():
         ModelConfig.from_dict(d)
 
 
-def test_mfcc_variant_is_recorded_and_old_configs_keep_theirs():
+def test_mfcc_variant_is_recorded_and_old_configs_keep_theirs(tiny_model):
     """audio.mfcc picks the MFCC.  A config without the key (every model file and
-    prepared dataset made before the variant existed, the shipped sample model among
-    them) reads as "librosa" and its audio section is written back without it; the
-    paper preset uses python_speech_features' MFCC (the supplement's numbers)."""
+    prepared dataset made before the variant existed; tiny files are written so still)
+    reads as "librosa" and its audio section is written back without it; the small and
+    paper presets, and the shipped small sample model, use python_speech_features' MFCC
+    (the supplement's numbers)."""
     from core.checkpoint import read_header
     assert tiny().audio.mfcc == "librosa" and paper().audio.mfcc == "psf"
     assert '"mfcc"' not in tiny().to_json()
     assert ModelConfig.from_json(paper().to_json()).audio.mfcc == "psf"
-    meta, _ = read_header(os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors"))
+    sample = ModelConfig.from_json(read_header(helpers.SAMPLE_MODEL)[0]["config"])
+    assert sample.audio.mfcc == "psf" and sample.name == helpers.SAMPLE_PRESET
+    meta, _ = read_header(tiny_model)
     stored = meta["config"]
     assert '"mfcc"' not in stored
     cfg = ModelConfig.from_json(stored)

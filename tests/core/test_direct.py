@@ -18,7 +18,7 @@ from helpers import tree_digest  # noqa: E402
 
 N = 12
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-SAMPLE_MODEL = os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors")
+from helpers import SAMPLE_MODEL  # noqa: E402
 
 
 def run(*argv):
@@ -166,21 +166,23 @@ def test_driving_video_transfers_the_gestures_to_another_look(tmp_path, capsys):
     from core.lab.synth import render_clip, write_png
     from core.models.angie import load_model
     from core.transfer import driving_regions, read_driving
-    # version 2 of the footage: the looks the sample model was trained on
-    _, drv, _ = render_clip(0, seed=4, seconds=2.0, fps=25, size=64, version=2)
-    _, look, _ = render_clip(1, seed=9, seconds=0.2, fps=25, size=64, version=2)
+    from core.lab.synth_draw import TRAIN_LOOKS
+    model = load_model(SAMPLE_MODEL)
+    S = model.cfg.image_size
+    # version 3 of the footage in two of the looks the sample model was trained on
+    _, drv, _ = render_clip(0, seed=4, seconds=2.0, fps=25, size=S, version=3, look=TRAIN_LOOKS[0])
+    _, look, _ = render_clip(1, seed=9, seconds=0.2, fps=25, size=S, version=3, look=TRAIN_LOOKS[5])
     video = _encode(tmp_path / "driver.mp4", drv)
     ref = write_png(str(tmp_path / "look.png"), look[0])
     out = tmp_path / "out"
     assert run("infer", "--driving", video, "--image", ref, "--model", SAMPLE_MODEL, "--out", out) == 0
     names = sorted(os.listdir(out / "frames"))
     assert len(names) == len(drv) == 50
-    model = load_model(SAMPLE_MODEL)
-    pics_out = torch.cat([load_reference(str(out / "frames" / n), 64)[0] for n in names])
+    pics_out = torch.cat([load_reference(str(out / "frames" / n), S)[0] for n in names])
     mu_o, _ = driving_regions(model, pics_out)
-    mu_d, _ = driving_regions(model, read_driving(video, 64, 25.0))
+    mu_d, _ = driving_regions(model, read_driving(video, S, 25.0))
     rel_o, rel_d = (m - m[:1] for m in (mu_o, mu_d))
-    px = 32.0                                    # grid units to pixels at 64 px
+    px = S / 2.0                                 # grid units to pixels
     moving = rel_d.norm(dim=-1).mean(0).argsort(descending=True)[:3]    # the gesturing regions
     err = float((rel_o - rel_d)[:, moving].norm(dim=-1).mean()) * px
     still = float(rel_d[:, moving].norm(dim=-1).mean()) * px

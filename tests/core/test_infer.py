@@ -24,6 +24,7 @@ from core.infer import run_job
 from core.motion import Motion, audio_frames_needed, output_frames, resample_motion
 from core.options import GenerateOptions
 from core.render import FrameRenderer
+import helpers  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -275,7 +276,7 @@ def test_motion_in_blocks_agrees_with_the_whole_sequence(monkeypatch, one_thread
     from core.images import load_reference
     from core.models.angie import load_model
     from helpers import speechlike
-    model = load_model(os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors"))
+    model = load_model(helpers.SAMPLE_MODEL)
     r = FrameRenderer(model, load_reference(os.path.join(ROOT, "samples", "speaker.png"),
                                             model.cfg.image_size)[0])
     n = 320

@@ -17,7 +17,7 @@ from core.errors import AngieInputError
 from core.render import FrameRenderer, resolve_precision
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-SAMPLE_MODEL = os.path.join(ROOT, "samples", "models", "angie-tiny.safetensors")
+from helpers import SAMPLE_MODEL  # noqa: E402
 
 
 def _psnr(a, b) -> float:
