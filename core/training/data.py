@@ -283,14 +283,21 @@ def find_sources(src: str) -> tuple[list[Source], list[dict]]:
                 rel = os.path.normpath(os.path.join(rel_dir, os.path.splitext(fn)[0]))
                 speaker = os.path.basename(dirpath) if rel_dir != "." else root_name
                 found.append(Source("video", os.path.join(dirpath, fn), _safe_id(rel), speaker))
+    unique_ids(found)                     # a.mp4 and a.mov in one folder
+    return found, skipped
+
+
+def unique_ids(sources: list[Source]) -> list[Source]:
+    """Make the sources' ids unique in place: the first keeps its id, later ones get
+    _1, _2, ... (two files of one name, or two parts of one file)."""
     seen: dict[str, int] = {}
-    for s in found:                       # unique ids (a.mp4 and a.mov in one folder)
+    for s in sources:
         if s.vid in seen:
             seen[s.vid] += 1
             s.vid = f"{s.vid}_{seen[s.vid]}"
         else:
             seen[s.vid] = 0
-    return found, skipped
+    return sources
 
 
 def _meta_has_joints(s: Source) -> bool:
@@ -331,12 +338,8 @@ def _signature(s: Source, cfg: ModelConfig, crop, frames_fps: float, pose: bool 
         meta = os.path.join(s.path, "meta.json")
         if os.path.exists(meta):
             parts["files"].append(stat(meta))
-            try:
-                with open(meta, encoding="utf-8") as f:
-                    if '"joints_2d"' in f.read():
-                        parts["joints"] = 1         # prepared with joints.npy
-            except OSError:
-                pass
+            if _meta_has_joints(s):
+                parts["joints"] = 1         # prepared with joints.npy
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:20]
 
 

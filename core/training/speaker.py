@@ -165,20 +165,21 @@ def read_footage_list(path: str) -> list:
     return out
 
 
+def _file_id(path: str) -> str:
+    from .data import _safe_id
+    return _safe_id(os.path.splitext(os.path.basename(path))[0])
+
+
 def gather(a, cfg, emit) -> list:
     """The usable footage as prepare's Sources; each unusable file is reported (emit)."""
     from . import data as D
     sources, skipped = [], []
     if getattr(a, "footage_list", None):
-        seen = {}
-        parts = read_footage_list(a.footage_list)
-        for p in parts:
-            vid = D._safe_id(os.path.splitext(os.path.basename(p["video"]))[0])
-            seen[vid] = seen.get(vid, -1) + 1
-            if seen[vid]:                       # parts of one file: one video each
-                vid = f"{vid}_{seen[vid]}"
-            sources.append(D.Source("video", p["video"], vid, "speaker", start_s=p["start_s"],
-                                    end_s=p["end_s"], sound=p["sound"], sound_start_s=p["sound_start_s"]))
+        for p in read_footage_list(a.footage_list):     # parts of one file: one video each
+            sources.append(D.Source("video", p["video"], _file_id(p["video"]), "speaker",
+                                    start_s=p["start_s"], end_s=p["end_s"], sound=p["sound"],
+                                    sound_start_s=p["sound_start_s"]))
+        D.unique_ids(sources)
         usable = []
         need = cfg.clip_frames / NATIVE_FPS
         for s in sources:
@@ -198,16 +199,8 @@ def gather(a, cfg, emit) -> list:
             usable.append(s)
         return usable
     if a.videos:
-        seen = {}
-        for v in a.videos:
-            path = os.path.abspath(v)
-            vid = D._safe_id(os.path.splitext(os.path.basename(path))[0])
-            if vid in seen:
-                seen[vid] += 1
-                vid = f"{vid}_{seen[vid]}"
-            else:
-                seen[vid] = 0
-            sources.append(D.Source("video", path, vid, "speaker"))
+        sources = D.unique_ids([D.Source("video", os.path.abspath(v), _file_id(v), "speaker")
+                                for v in a.videos])
         shown = {s.path: v for s, v in zip(sources, a.videos)}
     else:
         if not os.path.isdir(a.src):

@@ -760,6 +760,21 @@ class StageRun:
              f"device {self.dist.device}, {len(self.ds)} training clips, precision "
              f"{self._precision_name()}")
 
+    def _progress_printer(self):
+        """progress(step, steps, loss) for the stages that run their own loop (fgd, pose):
+        a line at the first and last step and every log_every seconds."""
+        t0 = time.monotonic()
+        last = [t0]
+
+        def progress(step, steps, loss):
+            now = time.monotonic()
+            if now - last[0] >= self.log_every or step == steps or step == 1:
+                last[0] = now
+                ips = step / max(now - t0, 1e-9)
+                _log(f"train {self.stage}: step {step}/{steps} loss {loss:.5g} {ips:.2f} it/s "
+                     f"ETA {_fmt_time((steps - step) / max(ips, 1e-9))}")
+        return progress
+
     def _precision_name(self) -> str:
         ctx = train_autocast(self.stage, self.dist.device, self.precision)
         return "fp32" if not isinstance(ctx, torch.autocast) else f"{ctx.fast_dtype} autocast, fp32 weights"
@@ -889,15 +904,14 @@ class MotionRun(StageRun):
     def make_batch(self, step, rng, gen):
         from .data import frames_to_tensor
         dev = self.dist.device
-        if not self._prior_on(step):
-            src, drv = self.ds.frame_pairs(rng, self.batch)
-            tps = RandomTPS(self.batch, dev, gen, **TPS)
-            return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps)
-        from .parts import part_targets
-        src, drv, jsrc, jdrv = self.ds.frame_pairs(rng, self.batch, with_joints=True)
+        prior = self._prior_on(step)
+        got = self.ds.frame_pairs(rng, self.batch, with_joints=prior)
         tps = RandomTPS(self.batch, dev, gen, **TPS)
-        parts = (part_targets(jsrc, self.part_matrix, dev), part_targets(jdrv, self.part_matrix, dev))
-        return (frames_to_tensor(src, dev), frames_to_tensor(drv, dev), tps, parts)
+        batch = (frames_to_tensor(got[0], dev), frames_to_tensor(got[1], dev), tps)
+        if prior:
+            from .parts import part_targets
+            batch += (tuple(part_targets(j, self.part_matrix, dev) for j in got[2:]),)
+        return batch
 
 
 class _OnMotionRun(StageRun):
@@ -1078,16 +1092,7 @@ class FGDRun(_OnMotionRun):
         if self.dist.main:
             motions = [np.concatenate([mu, Lp], axis=-1) for mu, Lp in
                        (motion[v["id"]] for v in self.ds.videos)]
-            t0 = time.monotonic()
-            last = [t0]
-
-            def progress(step, steps, loss):
-                now = time.monotonic()
-                if now - last[0] >= self.log_every or step == steps or step == 1:
-                    last[0] = now
-                    ips = step / max(now - t0, 1e-9)
-                    _log(f"train fgd: step {step}/{steps} loss {loss:.5g} {ips:.2f} it/s "
-                         f"ETA {_fmt_time((steps - step) / max(ips, 1e-9))}")
+            progress = self._progress_printer()
             ae = train_motion_ae(motions, self.cfg, steps=self.steps, seed=self.seed,
                                  progress=progress, batch_size=self.batch, lr=self.lr,
                                  device=self.dist.device)
@@ -1123,16 +1128,7 @@ class PoseRun(StageRun):
                                   "extractor")
         names = ds.joint_names(got[0][0])
         if self.dist.main:
-            t0 = time.monotonic()
-            last = [t0]
-
-            def progress(step, steps, loss):
-                now = time.monotonic()
-                if now - last[0] >= self.log_every or step == steps or step == 1:
-                    last[0] = now
-                    ips = step / max(now - t0, 1e-9)
-                    _log(f"train pose: step {step}/{steps} loss {loss:.5g} {ips:.2f} it/s "
-                         f"ETA {_fmt_time((steps - step) / max(ips, 1e-9))}")
+            progress = self._progress_printer()
             _log(f"train pose: {len(got)} videos, {sum(len(f) for _, f, _ in got)} frames, "
                  f"{len(names)} joints, steps {self.steps}, batch {self.batch}, lr {self.lr:g}")
             net = P.train_pose([f for _, f, _ in got], [j for _, _, j in got], names, self.steps,
