@@ -25,6 +25,7 @@ extraction use the modules themselves and keep their exact numbers.
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
@@ -209,16 +210,17 @@ class AntiAliasInterpolation2d(nn.Module):
         self.scale = float(scale)
         self.channels = channels
         if self.scale == 1.0:
-            self.register_buffer("weight", torch.ones(channels, 1, 1, 1), persistent=False)
+            self.register_buffer("weight", torch.ones(channels, 1, 1), persistent=False)
             self.pad = 0
             return
         sigma = (1.0 / self.scale - 1.0) / 2.0
         size = 2 * round(sigma * 4) + 1
         t = torch.arange(size, dtype=torch.float32) - (size - 1) / 2
         g = torch.exp(-t ** 2 / (2 * sigma ** 2))
-        k = g[:, None] * g[None, :]
-        k = k / k.sum()
-        self.register_buffer("weight", k.expand(channels, 1, size, size).clone(), persistent=False)
+        g = g / g.sum()
+        # the 2D kernel g g^T is applied as two 1D passes: the same blur, and 29 x 29 taps
+        # (scale 1/8) were 90 ms of a 128-px training step
+        self.register_buffer("weight", g.expand(channels, 1, size).clone(), persistent=False)
         self.pad = size // 2
 
     def out_size(self, h: int, w: int) -> tuple[int, int]:
@@ -228,9 +230,18 @@ class AntiAliasInterpolation2d(nn.Module):
         if self.scale == 1.0:
             return x
         h, w = self.out_size(*x.shape[2:])
-        out = F.pad(x, (self.pad,) * 4, mode="replicate")
-        out = F.conv2d(out, self.weight.to(x.dtype), groups=self.channels)
-        return F.interpolate(out, size=(h, w), mode="bilinear", align_corners=ALIGN_CORNERS)
+        # fp32 and NCHW whatever comes in: a depthwise convolution in bf16 (autocast, or
+        # channels-last) fell on a CPU kernel that took minutes per training step (measured
+        # on the AMX CPU); on 3 image channels fp32 costs next to nothing
+        off = (torch.autocast(x.device.type, enabled=False) if x.device.type in ("cpu", "cuda")
+               else contextlib.nullcontext())     # (the meta device has no autocast)
+        with off:
+            out = F.pad(x.float().contiguous(), (self.pad,) * 4, mode="replicate")
+            g = self.weight.float()
+            out = F.conv2d(out, g[:, :, :, None], groups=self.channels)
+            out = F.conv2d(out, g[:, :, None, :], groups=self.channels)
+            out = F.interpolate(out, size=(h, w), mode="bilinear", align_corners=ALIGN_CORNERS)
+        return out.to(x.dtype)
 
 
 # --------------------------------------------------------------------------- inference copies
