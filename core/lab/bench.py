@@ -872,17 +872,15 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
     B = TRAIN_BENCH_BATCH[stage]
     g = torch.Generator().manual_seed(0)
     if stage == "motion":
-        net = T.MotionStage(model).to(device).train()
+        net = T.stage_layout(stage, T.MotionStage(model).to(device).train())
         S = cfg.image_size
         # laid out as data.frames_to_tensor gives them (a permuted NHWC array)
         src = torch.rand(B, S, S, 3, generator=g).to(device)
         drv = (src + 0.05 * torch.randn(B, S, S, 3, generator=g).to(device)).clamp(0, 1)
         src, drv = src.permute(0, 3, 1, 2), drv.permute(0, 3, 1, 2)
-        ctx = T.train_autocast(stage, device, precision)
 
         def batch():
-            return T.autocast_batch((src, drv, T.RandomTPS(B, device, torch.Generator().manual_seed(1), **T.TPS)),
-                                    ctx)
+            return src, drv, T.RandomTPS(B, device, torch.Generator().manual_seed(1), **T.TPS)
     elif stage == "vq":
         net = T.VQStage(model).to(device).train()
         K, L = cfg.num_regions, cfg.clip_frames

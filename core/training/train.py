@@ -444,7 +444,7 @@ def _restore_rng(tensors: dict) -> None:
 
 
 def save_train_ckpt(path: str, cfg: ModelConfig, stage: str, module_state: dict,
-                    opt: torch.optim.Optimizer, step: int, opts: dict) -> None:
+                    opt: torch.optim.Optimizer, step: int, opts: dict, scaler=None) -> None:
     from ..checkpoint import save_checkpoint
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in module_state.items()}
     ot, om = _flatten_optimizer(opt)
@@ -452,6 +452,8 @@ def save_train_ckpt(path: str, cfg: ModelConfig, stage: str, module_state: dict,
     tensors.update(_rng_tensors())
     extra = {"kind": CKPT_FORMAT, "stage": stage, "step": str(int(step)),
              "options": json.dumps(opts, sort_keys=True), "optimizer": json.dumps(om)}
+    if scaler is not None and scaler.is_enabled():      # fp16's loss scale, for an exact resume
+        extra["grad_scaler"] = json.dumps(scaler.state_dict())
     save_checkpoint(path, cfg, tensors, [stage], extra)
 
 
@@ -531,16 +533,13 @@ CONV_STAGES = ("motion",)
 
 def train_autocast(stage: str, device: torch.device, precision: str = "auto"):
     """The forward and loss of a training step: bf16 (fp16) autocast for the image stage
-    when asked for ("bf16"; "auto" is bf16 on a GPU, fp32 on a CPU); the weights,
+    where the hardware has it ("auto": bf16 on a GPU and on a CPU whose oneDNN has bf16
+    arithmetic, render.resolve_precision), or when asked for ("bf16"); the weights,
     gradients and the Adam state stay fp32 (autocast casts per op), as do the region
     maths, flow and losses."""
     import contextlib
     from ..render import resolve_precision
-    if precision in ("auto", None) and device.type == "cpu":
-        # measured on the AMX CPU (README): bf16 autocast made training slower, not faster
-        # (motion stage at 128 px 0.45x of fp32), so auto trains in fp32 on CPUs
-        precision = "fp32"
-    p = resolve_precision(device, precision)
+    p = resolve_precision(device, precision or "auto")
     if p == "fp16" and device.type != "cuda":
         raise AngieInputError("training precision 'fp16' needs a GPU; choose auto, fp32 or bf16")
     if stage not in CONV_STAGES or p == "fp32":
@@ -548,14 +547,21 @@ def train_autocast(stage: str, device: torch.device, precision: str = "auto"):
     return torch.autocast(device.type, dtype=torch.bfloat16 if p == "bf16" else torch.float16)
 
 
-def autocast_batch(batch, ctx):
-    """The batch as the step under `ctx` (train_autocast) takes it: under autocast the
-    images contiguous.  frames_to_tensor's images are channels-last in memory (a permuted
-    NHWC array), which suits fp32 (oneDNN's channels-last kernels), but bf16 autocast on
-    them hit a kernel that took minutes per step on the AMX CPU."""
-    if not isinstance(ctx, torch.autocast):
-        return batch
-    return tuple(b.contiguous() if isinstance(b, torch.Tensor) and b.dim() == 4 else b for b in batch)
+def stage_layout(stage: str, module: nn.Module) -> nn.Module:
+    """The image stage's weights channels-last, the layout of its batches (frames_to_tensor
+    gives a permuted NHWC array) and of oneDNN's fastest kernels, fp32 and bf16 alike
+    (measured on the AMX CPU, small preset, stage 1: fp32 1.27 -> 1.07 CPU s per step).
+    The parameters stay the same objects, so an optimizer made before keeps them."""
+    if stage in CONV_STAGES:
+        module.to(memory_format=torch.channels_last)
+    return module
+
+
+def grad_scaler(ctx, device: torch.device):
+    """The loss scaling that fp16 autocast needs (its gradients underflow otherwise); bf16
+    and fp32 need none, and a disabled scaler passes the loss and the step through."""
+    fp16 = isinstance(ctx, torch.autocast) and ctx.fast_dtype == torch.float16
+    return torch.amp.GradScaler(device.type, enabled=fp16)
 
 
 class StageRun:
@@ -618,7 +624,8 @@ class StageRun:
         pass
 
     def optimizer_step(self, step: int) -> None:
-        self.opt.step()
+        self.scaler.step(self.opt)
+        self.scaler.update()
 
     def header_extra(self) -> dict:
         """What the stage file's header says beyond the common keys (strings)."""
@@ -676,8 +683,9 @@ class StageRun:
         self.model = self.build_model()
         module, opt = self.setup(self.model)
         dev = self.dist.device
-        module.to(dev).train()
+        stage_layout(self.stage, module.to(dev).train())
         self.module, self.opt, self.stages = module, opt, [self.stage]
+        self.scaler = grad_scaler(train_autocast(self.stage, dev, self.precision), dev)
         start = self._resume()
         net = module
         if self.dist.active:
@@ -715,6 +723,8 @@ class StageRun:
             raise AngieInputError(f"'{self.ckpt_path}' does not match the model; delete it to start over")
         self.model.load_state_dict(state, strict=False)
         _unflatten_optimizer(self.opt, tensors, json.loads(meta["optimizer"]))
+        if self.scaler.is_enabled() and meta.get("grad_scaler"):
+            self.scaler.load_state_dict(json.loads(meta["grad_scaler"]))
         _restore_rng(tensors)
         step = int(meta["step"])
         if self.dist.main:
@@ -725,7 +735,8 @@ class StageRun:
         self._sync_buffers()
         if self.dist.main:
             os.makedirs(self.stage_dir, exist_ok=True)
-            save_train_ckpt(self.ckpt_path, self.cfg, self.stage, self._state(), self.opt, step, self.opts)
+            save_train_ckpt(self.ckpt_path, self.cfg, self.stage, self._state(), self.opt, step, self.opts,
+                            self.scaler)
         self.dist.barrier()
 
     def _sync_buffers(self) -> None:
@@ -811,11 +822,10 @@ class StageRun:
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * self.lr_factor(step)
             batch = self.make_batch(step, rng, gen)
-            ctx = train_autocast(self.stage, self.dist.device, self.precision)
-            with ctx:
-                loss, parts = self.net(*autocast_batch(batch, ctx))
+            with train_autocast(self.stage, self.dist.device, self.precision):
+                loss, parts = self.net(*batch)
             self.opt.zero_grad(set_to_none=True)
-            loss.backward()
+            self.scaler.scale(loss).backward()
             self.optimizer_step(step)
             self.after_step(step, batch, gen)
             lv = float(loss.detach())
@@ -1245,8 +1255,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--part-prior-steps", type=int, default=0, metavar="N",
                    help="motion stage: the part prior acts on the first N steps only (default 0: all)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                   help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU, "
-                        "fp32 on a CPU (bf16 autocast measured slower there)")
+                   help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
+                        "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     return p

@@ -259,9 +259,10 @@ def test_trajectory_l1_measures_drift_of_decoded_deltas():
 
 
 def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_loss(monkeypatch):
-    """train_autocast: bf16 for the motion stage when asked for, fp32 for vq and the GPT,
-    for `fp32` and for `auto` on a CPU; a motion step under it gives fp32 gradients and a loss
-    within 2 % of the fp32 one (same weights, same batch)."""
+    """train_autocast: bf16 for the motion stage when asked for and for `auto` on a CPU with
+    bf16 arithmetic, fp32 for vq and the GPT, for `fp32` and for `auto` on a CPU without it; a
+    motion step under it (channels-last, as training lays it out) gives fp32 gradients and a
+    loss within 2 % of the fp32 one (same weights, same batch)."""
     import contextlib
     from core import render
     from core.config import tiny
@@ -273,15 +274,19 @@ def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_l
     monkeypatch.setattr(render, "cpu_has_bf16", lambda: False)
     assert isinstance(T.train_autocast("motion", cpu, "auto"), contextlib.nullcontext)
     monkeypatch.setattr(render, "cpu_has_bf16", lambda: True)
-    # auto trains in fp32 on a CPU even with bf16 hardware (measured slower there)
-    assert isinstance(T.train_autocast("motion", cpu, "auto"), contextlib.nullcontext)
+    assert isinstance(T.train_autocast("motion", cpu, "auto"), torch.autocast)
     assert isinstance(T.train_autocast("motion", cpu, "bf16"), torch.autocast)
     with pytest.raises(T.AngieInputError, match="fp16"):
         T.train_autocast("motion", cpu, "fp16")
     torch.manual_seed(0)
     stage = T.MotionStage(Angie(tiny())).train()
+    params = list(stage.parameters())
+    assert T.stage_layout("motion", stage) is stage
+    assert list(stage.parameters()) == params        # the same objects: an optimizer keeps them
+    assert stage.generator.final.weight.is_contiguous(memory_format=torch.channels_last)
     g = torch.Generator().manual_seed(1)
-    src, drv = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 3, 64, 64, generator=g)
+    # laid out as data.frames_to_tensor gives them: a permuted NHWC array
+    src, drv = (torch.rand(2, 64, 64, 3, generator=g).permute(0, 3, 1, 2) for _ in range(2))
     losses = {}
     for p in ("fp32", "bf16"):
         tps = T.RandomTPS(2, cpu, torch.Generator().manual_seed(2), **T.TPS)
@@ -296,3 +301,58 @@ def test_bf16_autocast_for_the_convolutional_stages_keeps_fp32_weights_and_the_l
                    for q in stage.parameters())
         assert stage.generator.final.weight.grad is not None
     assert abs(losses["bf16"] - losses["fp32"]) <= 0.02 * losses["fp32"]
+
+
+def test_fp16_scales_the_loss_and_its_scale_resumes_exactly(data, run_dirs, monkeypatch):
+    """fp16 autocast (a GPU's precision where bf16 is unsupported; run here on the CPU's
+    fp16 kernels) trains through a GradScaler whose state is in the checkpoint: a run
+    paused after step 2 and resumed ends on the same weights and the same loss scale as a
+    straight run (the scale grows every step here, so a scale not restored would differ);
+    bf16 and fp32 get a disabled scaler."""
+    import contextlib
+    import json
+    import threading
+    from core.config import load_config
+    cpu = torch.device("cpu")
+    assert not T.grad_scaler(contextlib.nullcontext(), cpu).is_enabled()
+    assert not T.grad_scaler(torch.autocast("cpu", torch.bfloat16), cpu).is_enabled()
+    assert T.grad_scaler(torch.autocast("cpu", torch.float16), cpu).is_enabled()
+    try:
+        with torch.autocast("cpu", torch.float16):
+            torch.nn.functional.conv2d(torch.rand(1, 3, 8, 8), torch.rand(4, 3, 3, 3))
+    except RuntimeError:
+        pytest.skip("this CPU's kernels have no fp16 convolution")
+
+    def fp16(stage, device, precision="auto"):
+        return torch.autocast("cpu", torch.float16) if stage == "motion" else contextlib.nullcontext()
+    real_scaler = T.grad_scaler
+    monkeypatch.setattr(T, "train_autocast", fp16)
+
+    def growing(ctx, dev):
+        s = real_scaler(ctx, dev)
+        s._growth_interval = 1          # the scale doubles after every step without overflow
+        return s
+    monkeypatch.setattr(T, "grad_scaler", growing)
+    d, cfg_path = data
+    cfg = load_config(cfg_path)
+
+    def run(folder, **kw):
+        r = T.stage_run("motion", cfg, d, str(folder), 4, 2, None, 0, T.Dist("cpu"),
+                        ckpt_every=1000, log_every=1e9, **kw)
+        r.execute()
+        return r
+    straight = run(run_dirs / "fp16-straight")
+    stop = threading.Event()
+    paused_dir = run_dirs / "fp16-paused"
+    with pytest.raises(T.Paused):
+        r = T.stage_run("motion", cfg, d, str(paused_dir), 4, 2, None, 0, T.Dist("cpu"), ckpt_every=1000,
+                        log_every=1e9, cancel=stop, on_step=lambda done, *_: stop.set() if done == 2 else None)
+        r.execute()
+    from safetensors import safe_open
+    with safe_open(str(paused_dir / "motion" / "ckpt.safetensors"), "pt") as f:
+        meta = f.metadata()
+    assert meta["step"] == "2" and json.loads(meta["grad_scaler"])["scale"] > 1
+    resumed = run(paused_dir)
+    assert resumed.scaler.is_enabled() and resumed.scaler.get_scale() == straight.scaler.get_scale()
+    a, b = _weights(run_dirs / "fp16-straight" / "motion.safetensors"), _weights(paused_dir / "motion.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
