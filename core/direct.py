@@ -482,6 +482,8 @@ def render_parser():
     p.add_argument("--no-watermark", dest="watermark", action="store_false")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="auto: what the hardware runs best (as infer)")
+    from .infer import add_writers_argument
+    add_writers_argument(p)
     return p
 
 
@@ -497,7 +499,7 @@ def _motion_fmt(path) -> str:
 
 
 def render_main(argv) -> int:
-    from .infer import _parse_colors
+    from .infer import _parse_colors, check_writers
     from .runtime import setup_worker
     a = render_parser().parse_args(argv)
     if a.batch_size is not None and a.batch_size < 1:
@@ -505,7 +507,7 @@ def render_main(argv) -> int:
     opts = GenerateOptions(device=a.device, batch_size=a.batch_size, fmt=a.fmt or _motion_fmt(a.motion),
                            overlay=a.overlay, overlay_width=a.overlay_width,
                            overlay_labels=a.overlay_labels, watermark=a.watermark, precision=a.precision,
-                           overlay_colors=_parse_colors(a.overlay_colors))
+                           overlay_colors=_parse_colors(a.overlay_colors), writers=check_writers(a.writers))
     as_json = a.progress == "json"
     cancel, line = _lifeline(a, as_json)
     setup_worker(a.threads)
@@ -525,7 +527,7 @@ def infer_driving_main(argv) -> int:
     """`python -m core infer --driving VIDEO ...`: the motion of the video, then its frames,
     in one job folder (motion.json beside the frames)."""
     from .runtime import setup_worker
-    from .infer import build_parser
+    from .infer import build_parser, check_writers
     p = build_parser()
     for act in p._actions:            # the speech is not needed when a video drives
         if act.dest == "audio":
@@ -536,7 +538,8 @@ def infer_driving_main(argv) -> int:
                            batch_size=a.batch_size, fmt=a.fmt, overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            max_seconds=a.max_seconds, precision=a.precision, watermark=a.watermark,
-                           energy=check_energy(a.energy), freeze=parse_freeze(a.freeze))
+                           energy=check_energy(a.energy), freeze=parse_freeze(a.freeze),
+                           writers=check_writers(a.writers))
     as_json = a.progress == "json"
     cancel, line = _lifeline(a, as_json)
     setup_worker(a.threads)

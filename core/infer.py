@@ -90,14 +90,15 @@ def resume_key(audio_path, image_path, model_path, opts: GenerateOptions, device
                hashes: dict | None = None) -> str:
     """What a resumable job's frames depend on: the bytes of its three input files (their
     sha256, `hashes` from provenance.input_hashes when given) and every setting but the
-    batch size (which never changes frames on the CPU) and the length limit."""
+    batch size (which never changes frames on the CPU), the writer count and the length
+    limit."""
     from .provenance import input_hashes
     hashes = hashes or input_hashes(audio_path, image_path, model_path)
     h = hashlib.sha256()
     for name in ("audio", "image", "model"):
         h.update((hashes.get(f"{name}_sha256") or "?").encode())    # ?: the loader says why
         h.update(b"\0")
-    settings = {k: v for k, v in dataclasses.asdict(opts).items() if k not in ("batch_size", "max_seconds")}
+    settings = {k: v for k, v in dataclasses.asdict(opts).items() if k not in ("batch_size", "writers", "max_seconds")}
     h.update(json.dumps([settings, str(device), torch.__version__], sort_keys=True, default=str).encode())
     return h.hexdigest()[:16]
 
@@ -233,6 +234,17 @@ def _parse_colors(text):
     return cols
 
 
+def add_writers_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--writers", type=int, default=0,
+                   help="threads writing frames (default 0: auto, by device and cores)")
+
+
+def check_writers(n: int) -> int:
+    if n < 0:
+        raise AngieInputError(f"--writers {n} must be 0 (auto) or more")
+    return n
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m core infer",
                                 description="Generate a co-speech gesture video from speech and one image.")
@@ -253,6 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frames per network batch (default: by device; another may move a pixel by 1/255)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="auto: bf16 on a GPU and on a CPU with bf16 hardware (AMX-BF16 or AVX512-BF16), else fp32")
+    add_writers_argument(p)
     p.add_argument("--threads", type=int, default=None, help="CPU threads (default: every core)")
     p.add_argument("--no-refine", dest="refine", action="store_false", help="skip the motion refinement")
     p.add_argument("--anchor-s", type=float, default=None,
@@ -363,7 +376,7 @@ def main(argv: list[str]) -> int:
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=a.frames, seed=a.seed, sampling=a.sampling,
                            temperature=a.temperature, top_k=a.top_k, device=a.device,
                            batch_size=a.batch_size, refine=a.refine, anchor_s=a.anchor_s, fmt=a.fmt,
-                           overlay=a.overlay,
+                           overlay=a.overlay, writers=check_writers(a.writers),
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            overlay_colors=_parse_colors(a.overlay_colors), max_seconds=a.max_seconds,
                            precision=a.precision, watermark=a.watermark,

@@ -18,6 +18,7 @@ class GenerateOptions:
     top_k: int | None = None
     device: str = "auto"
     batch_size: int | None = None       # frames per network batch (default by device)
+    writers: int = 0                    # frame-writing threads; 0: auto (writer.auto_writers, by device and cores)
     refine: bool = True                 # add the rhythmic refinement residuals
     anchor_s: float | None = None       # drift anchor (s); None: the model's (cfg.refine.anchor_s)
     fmt: str = "png"                    # "png" (sRGB 8-bit) or "exr" (half, scene-linear)

@@ -6,8 +6,9 @@ runs the per-frame part in inference copies of the networks (models.hourglass) i
 precision the hardware runs best (`resolve_precision`).  Determinism: the same seed and
 settings (batch size, threads, precision) give the same bytes on the same machine;
 another batch size may move a pixel by one 8-bit level.
-`stream_frames` renders in batches and hands them to the one writer thread
-(writer.FrameWriter), so the networks never wait for the disk and memory stays bounded.
+`stream_frames` renders in batches and hands them to the writer threads
+(writer.FrameWriter, `opts.writers`), so the networks never wait for the disk and
+memory stays bounded.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import torch
 from .errors import AngieCancelled, AngieInputError
 from .options import GenerateOptions
 from .regions import regions_to_pixels
-from .writer import FrameFiles, FrameWriter
+from .writer import FrameFiles, FrameWriter, resolve_writers
 
 
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
@@ -152,12 +153,12 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     """Render the frames of mu_all (N, K, 2), Lp_all (N, K, 3) in batches and write
     folder/frames, folder/overlay (opts.overlay) and folder/regions.json.
 
-    The networks run in this thread and hand each batch to the writer thread (on a GPU
+    The networks run in this thread and hand each batch to the writers (on a GPU
     one batch ahead: the next batch is queued before the previous one is copied back);
     `on_frames(start, frames (B, 3, H, W))` sees every batch as rendered.  `first`: the
     frames before it are on disk already (a resumed job): only their regions are
     written.  `region_parts`: the model's part of each region (checkpoint.region_parts),
-    which regions.json keeps.  Returns dict(frames, seconds, write_busy_s)."""
+    which regions.json keeps.  Returns dict(frames, seconds, write_busy_s, writers)."""
     from .regions import L_to_cov
 
     report = progress or (lambda *a: None)
@@ -165,8 +166,9 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
     H, W = renderer.source.shape[-2:]
     K = int(mu_all.shape[1])
     batch = max(1, int(opts.batch_size or default_batch(renderer.device, W)))
+    writers = resolve_writers(getattr(opts, "writers", 0), renderer.device.type)
     writer = FrameWriter(FrameFiles(folder, opts, n_out, W, H, K, provenance, region_parts),
-                         max_batches=max(2, -(-8 // batch)))
+                         max_batches=max(2, -(-8 // batch)), writers=writers)
     t0 = time.monotonic()
 
     def hand_off(start, imgs, mu_b, Lp_b):
@@ -206,5 +208,5 @@ def stream_frames(folder, renderer: FrameRenderer, mu_all: torch.Tensor, Lp_all:
         raise
     seconds = time.monotonic() - t0
     report("frames", n_out, n_out, seconds)
-    return {"frames": n_out, "seconds": seconds, "write_busy_s": writer.busy_s}
+    return {"frames": n_out, "seconds": seconds, "write_busy_s": writer.busy_s, "writers": writers}
 

@@ -46,6 +46,7 @@ class SequenceWriter:
         self.digits = int(digits)
         self.written: list[str] = []
         self._next = self.start
+        self._lock = threading.Lock()      # FrameWriter's workers write frames at once
         self.metadata = metadata
         self.watermark = watermark
         self._png_chunks = b""
@@ -107,8 +108,9 @@ class SequenceWriter:
         except BaseException:
             _silent_remove(tmp)
             raise
-        self.written.append(final)
-        self._next = max(self._next, int(number) + 1)
+        with self._lock:
+            self.written.append(final)
+            self._next = max(self._next, int(number) + 1)
         return final
 
     def _write_file(self, path: str, array: np.ndarray) -> None:
@@ -552,24 +554,34 @@ class FrameFiles:
                                    height, num_regions,
                                    {"region_parts": list(region_parts)} if region_parts else None)
         self.written = 0
+        self._lock = threading.Lock()
 
     def write_batch(self, start: int, imgs: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
         """imgs (B, H, W, 3) float32 in [0, 1] are frames start+1 .. start+B; mu_px
         (B, K, 2) and cov_px (B, K, 2, 2) their regions in pixels.  imgs None: only the
         regions (frames a resumed job kept)."""
-        o = self.opts
-        if imgs is None:                      # resumed: the frames are on disk already
-            for j in range(mu_px.shape[0]):
-                self.regions.add(mu_px[j], cov_px[j])
-            return
-        h, w = imgs.shape[1:3]
-        for j in range(imgs.shape[0]):
+        self.add_regions(mu_px, cov_px)
+        if imgs is not None:
+            for j in range(imgs.shape[0]):
+                self.write_frame(start + j + 1, imgs[j], mu_px[j], cov_px[j])
+
+    def add_regions(self, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
+        """The regions.json lines of the next frames, (B, K, 2) and (B, K, 2, 2): one
+        caller at a time, in frame order."""
+        for j in range(mu_px.shape[0]):
             self.regions.add(mu_px[j], cov_px[j])
-            self.frames_w.write(start + j + 1, imgs[j])
-            if self.overlay_w is not None:
-                ov = self._draw(mu_px[j], cov_px[j], w, h, colors=o.overlay_colors,
-                                line_width=o.overlay_width, labels=o.overlay_labels)
-                self.overlay_w.write(start + j + 1, ov)
+
+    def write_frame(self, number: int, img: np.ndarray, mu_px: np.ndarray, cov_px: np.ndarray) -> None:
+        """Frame `number` (from 1) and its overlay; img (H, W, 3), mu_px (K, 2), cov_px
+        (K, 2, 2).  Safe to call from several threads at once (for distinct numbers)."""
+        o = self.opts
+        self.frames_w.write(number, img)
+        if self.overlay_w is not None:
+            h, w = img.shape[:2]
+            ov = self._draw(mu_px, cov_px, w, h, colors=o.overlay_colors,
+                            line_width=o.overlay_width, labels=o.overlay_labels)
+            self.overlay_w.write(number, ov)
+        with self._lock:
             self.written += 1
 
     def close(self) -> None:
@@ -606,19 +618,71 @@ def adopt_frames(folder, n_frames: int, fmt: str, overlay: bool) -> int:
     return n
 
 
-class FrameWriter:
-    """The one writer thread of a job: `FrameFiles.write_batch` in order, from a bounded
-    queue of batches (`max_batches`), so rendering overlaps writing and memory stays
-    bounded; rendering waits only when the writer is that far behind.  An error in the
-    thread (disk full, ...) is raised in the rendering thread by the next `put` or by
-    `close`."""
+#: most writer threads `auto_writers` gives: PNG/EXR encoding of 256-px frames costs
+#: 5-15 ms, so 8 threads write over 500 frames/s, more than a GPU renders at that size
+MAX_AUTO_WRITERS = 8
 
-    def __init__(self, files: FrameFiles, max_batches: int = 2):
+
+def auto_writers(device_type: str, cores: int | None = None) -> int:
+    """The writer threads of `writers` 0 (auto) for rendering on `device_type`.
+
+    CPU: the networks already use every core and one writer thread overlaps them (on 2
+    cores a frame renders in far longer than it is written), so more writers only take
+    cores from torch: 1, and one per 8 cores on big machines.  GPU: the rendering
+    thread needs about one core to feed the GPU and the rest can encode."""
+    cores = int(cores or os.cpu_count() or 1)
+    if device_type == "cpu":
+        return 1 if cores < 16 else min(4, cores // 8)
+    return max(1, min(MAX_AUTO_WRITERS, cores - 1))
+
+
+def resolve_writers(writers, device_type: str) -> int:
+    """`writers` of the job options: 0 or None = auto (`auto_writers`), else that many."""
+    import operator
+    try:
+        n = operator.index(0 if writers is None else writers)
+    except TypeError:
+        n = -1
+    if n < 0 or isinstance(writers, bool):
+        raise AngieInputError(f"writers {writers!r} must be a whole number, 0 (auto) or more")
+    return n or auto_writers(device_type)
+
+
+class FrameWriter:
+    """The writer of a job's frames: `put` batches from the rendering thread, written in
+    other threads, so rendering overlaps writing and memory stays bounded (`max_batches`
+    batches wait; rendering waits only when the writers are that far behind).
+
+    One dispatcher thread takes the batches in order and writes regions.json itself (one
+    writer, frame order).  With `writers` 1 it writes the frames too, one after the
+    other; with more it hands each frame to one of `writers` threads, which finish in
+    any order.  Threads, not processes: OpenImageIO's write_image and numpy's array
+    operations release the GIL, and encoding is most of a frame's cost (README,
+    "Performance").  Each file is written under a temp name and renamed, so a frame file
+    is complete or absent whatever the order; `complete` is the number of leading frames
+    (from 1) whose files are all written, which is what `adopt_frames` finds on disk
+    after a crash.  An error in any thread (disk full, ...) is raised in the rendering
+    thread by the next `put` or by `close`; after it, frames not started are skipped."""
+
+    def __init__(self, files: FrameFiles, max_batches: int = 2, writers: int = 1):
         self.files = files
+        self.writers = max(1, int(writers))
         self.q: queue.Queue = queue.Queue(maxsize=max(1, int(max_batches)))
         self.error: BaseException | None = None
-        self.busy_s = 0.0
+        self.busy_s = 0.0                     # thread-seconds spent writing, all threads
+        self.complete = 0
         self._stop = False
+        self._lock = threading.Lock()
+        self._done: set[int] = set()          # frames written past `complete` (out of order)
+        self.pool: list[threading.Thread] = []
+        if self.writers > 1:
+            # at most `writers` frames wait for a thread: with the running ones and the
+            # dispatcher's batch, memory stays a few batches whatever the writer count
+            self.tasks: queue.Queue = queue.Queue(maxsize=self.writers)
+            self.pool = [threading.Thread(target=self._work, name=f"angie-writer-{i + 1}", daemon=True)
+                         for i in range(self.writers)]
+            for t in self.pool:
+                t.start()
         self.thread = threading.Thread(target=self._run, name="angie-writer", daemon=True)
         self.thread.start()
 
@@ -627,22 +691,78 @@ class FrameWriter:
             raise self.error
         self.q.put((start, imgs, mu_px, cov_px))
 
-    def _run(self) -> None:
-        while True:
-            item = self.q.get()
-            if item is None:
-                return
-            if self.error is not None or self._stop:
-                continue                      # drain: the job is failing
-            t = time.perf_counter()
-            try:
-                self.files.write_batch(*item)
-            except BaseException as e:        # noqa: BLE001 - handed to the rendering thread
+    def _fail(self, e: BaseException) -> None:
+        with self._lock:
+            if self.error is None:            # the first error is the one reported
                 self.error = e
+
+    def _written(self, number: int, seconds: float) -> None:
+        """Frame `number` is on disk: advance `complete` over the frames now contiguous."""
+        with self._lock:
+            self.busy_s += seconds
+            self._done.add(number)
+            while self.complete + 1 in self._done:
+                self._done.discard(self.complete + 1)
+                self.complete += 1
+
+    def _failing(self) -> bool:
+        return self.error is not None or self._stop
+
+    def _run(self) -> None:
+        try:
+            while True:
+                item = self.q.get()
+                if item is None:
+                    return
+                if self._failing():
+                    continue                  # drain: the job is failing
+                self._batch(*item)
+        finally:
+            for _ in self.pool:
+                self.tasks.put(None)
+            for t in self.pool:
+                t.join()
+
+    def _batch(self, start, imgs, mu_px, cov_px) -> None:
+        t = time.perf_counter()
+        try:
+            self.files.add_regions(mu_px, cov_px)
+        except BaseException as e:            # noqa: BLE001 - handed to the rendering thread
+            self._fail(e)
+            return
+        with self._lock:
             self.busy_s += time.perf_counter() - t
+        n = mu_px.shape[0]
+        if imgs is None:                      # a resumed job's frames, on disk already
+            for j in range(n):
+                self._written(start + j + 1, 0.0)
+            return
+        for j in range(n):
+            task = (start + j + 1, imgs[j], mu_px[j], cov_px[j])
+            if self.pool:
+                self.tasks.put(task)
+            elif not self._failing():
+                self._frame(*task)
+
+    def _work(self) -> None:
+        while True:
+            task = self.tasks.get()
+            if task is None:
+                return
+            if not self._failing():
+                self._frame(*task)
+
+    def _frame(self, number, img, mu_px, cov_px) -> None:
+        t = time.perf_counter()
+        try:
+            self.files.write_frame(number, img, mu_px, cov_px)
+        except BaseException as e:            # noqa: BLE001 - handed to the rendering thread
+            self._fail(e)
+            return
+        self._written(number, time.perf_counter() - t)
 
     def close(self) -> None:
-        """Wait for every frame to be written; raises the writer's error, if any."""
+        """Wait for every frame to be written; raises the writers' error, if any."""
         self.q.put(None)
         self.thread.join()
         if self.error is not None:
@@ -650,8 +770,9 @@ class FrameWriter:
         self.files.close()
 
     def abort(self) -> None:
+        """Stop: frames not started are dropped, frames being written are finished
+        (complete files only), regions.json is left unfinished."""
         self._stop = True
         self.q.put(None)
         self.thread.join()
         self.files.discard()
-
