@@ -3,7 +3,7 @@ the same weights.
 
     python -m core bench [--config tiny|small|paper|FILE.json] [--model FILE] [--frames N]
                          [--device auto|cpu|cuda] [--precision auto|fp32|bf16|fp16]
-                         [--batch-size B] [--threads T] [--rss-fps F] [--json OUT]
+                         [--batch-size B] [--threads T] [--writers N] [--rss-fps F] [--json OUT]
     python -m core bench --train [--config tiny,small,paper] [--image-size S] [--reps N]
                          [--train-stages motion,vq,gpt] [--json OUT]
 
@@ -17,7 +17,12 @@ a CPU.  What is measured (JSON keys):
   `audio_features` (decoding excluded, 10 s of speech), `gpt`, `refinement`,
   `region_flow` (the reference's regions, once per job and shared out over the N frames,
   plus the flow predictor), `generator` (the reference's encoding, likewise shared out,
-  plus the decoder), `writing` (frame, overlay and regions.json, one thread).
+  plus the decoder), `writing` (frame, overlay and regions.json with a job's metadata
+  and watermark, one writer thread).
+* `writers`: the writer threads of the jobs the bench runs (`--writers`, default 0 =
+  auto: writer.auto_writers); `write_fps[fmt][n]`: frames/s of writing alone (as
+  `writing`, at most WRITE_BENCH_FRAMES frames) in png and exr with 1 writer thread and
+  with `writers` (at least 2).
 * `fps_end_to_end`: N frames / the wall time of a whole `run_job` on the 10 s speech
   (model loading, features, GPT, refinement, networks, writing: everything);
   `realtime_factor` = fps_end_to_end / 25, the multiple of real time at 25 fps.
@@ -68,10 +73,12 @@ TRAIN_BENCH_BATCH, steps interleaved), `train_speedup_bf16`, `train_gflop_per_st
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
 import platform
+import shutil
 import statistics
 import subprocess
 import sys
@@ -343,7 +350,8 @@ class _Ctx:
     """What the phases of one run share: device, model, inputs, renderer, results."""
 
 
-def phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log) -> "_Ctx":
+def phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log,
+                writers=0) -> "_Ctx":
     """The model (random weights of the preset, seed 0, or the file), the synthetic
     speech and reference, the options."""
     import torch
@@ -358,6 +366,8 @@ def phase_setup(cfg_name, model_path, frames, device, batch_size, threads, preci
     c.settings = setup_worker(threads)
     c.dev = resolve_device(device)
     c.precision = resolve_precision(c.dev, precision)
+    from ..writer import resolve_writers
+    c.writers = resolve_writers(writers, c.dev.type)
     c.tmp = tempfile.TemporaryDirectory(prefix="angie-bench-")
     c.work = c.tmp.name
     c.t_run = time.perf_counter()
@@ -384,7 +394,8 @@ def phase_setup(cfg_name, model_path, frames, device, batch_size, threads, preci
     c.n10 = 10 * NATIVE_FPS
     n = int(frames) if frames else (c.n10 if c.cfg.name == "tiny" or c.S <= 64 else 16)
     c.n_frames = max(1, n)
-    c.opts = GenerateOptions(fps=25.0, seed=0, batch_size=c.batch, device=str(c.dev), precision=c.precision)
+    c.opts = GenerateOptions(fps=25.0, seed=0, batch_size=c.batch, device=str(c.dev), precision=c.precision,
+                             writers=c.writers)
     c.quick = c.n_frames <= 16 and c.S <= 64
     return c
 
@@ -475,7 +486,30 @@ def phase_stages(c) -> dict:
         "writing": 1000 * t_write / n,
     }
     c.log("bench: stages (ms/frame) " + ", ".join(f"{k} {v:.2f}" for k, v in c.stages_ms.items()))
+    phase_writing(c)
     return c.stages_ms
+
+
+#: frames per format and writer count in `phase_writing` (at most): enough for a steady
+#: rate, few enough that the four runs take seconds
+WRITE_BENCH_FRAMES = 64
+
+
+def phase_writing(c) -> None:
+    """Writing alone (frame, overlay, regions.json, with provenance and watermark as a
+    job writes them) in frames/s, PNG and EXR, with 1 writer thread and with the job's
+    (at least 2, so the table always says what a pool gives here)."""
+    n = min(c.n_frames, WRITE_BENCH_FRAMES)
+    counts = sorted({1, max(2, c.writers)})
+    c.write_fps = {}
+    for fmt in ("png", "exr"):
+        opts = dataclasses.replace(c.opts, fmt=fmt)
+        c.write_fps[fmt] = {str(w): n / _write_only(c.work, c.renderer, c.mu_all[:n], c.Lp_all[:n], opts,
+                                                    writers=w, batch=c.batch, tag=f"{fmt}-{w}")
+                            for w in counts}
+    c.log("bench: writing alone (frames/s) " + "; ".join(
+        f"{fmt} " + ", ".join(f"{w} writer{'s' * (w != '1')} {v:.1f}" for w, v in d.items())
+        for fmt, d in c.write_fps.items()))
 
 
 def phase_flops(c) -> None:
@@ -579,7 +613,7 @@ def phase_end_to_end(c) -> None:
     from ..options import GenerateOptions
     out = os.path.join(c.work, "job")
     opts = GenerateOptions(fps=25.0, seed=0, batch_size=c.batch, device=str(c.dev), precision=c.precision,
-                           frames=None if c.n_frames == c.n10 else c.n_frames)
+                           frames=None if c.n_frames == c.n10 else c.n_frames, writers=c.writers)
     c.t_job, res = _timed(lambda: run_job(c.audio10, c.image, c.model_path, out, opts), c.dev)
     c.job_frames = res["frames"]
     c.fps_e2e = res["frames"] / c.t_job
@@ -646,9 +680,9 @@ def phase_memory(c) -> None:
 
 
 def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size=None, threads=None,
-        rss_fps=25.0, log=print, precision="auto") -> dict:
+        rss_fps=25.0, log=print, precision="auto", writers=0) -> dict:
     import torch
-    c = phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log)
+    c = phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log, writers)
     c.rss_fps = rss_fps
     phase_peaks(c)
     phase_motion(c)
@@ -702,6 +736,8 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         "naive_png_max_level_diff": c.naive_png_levels,
         "reference_s": c.t_ref,
         "stages_ms": c.stages_ms,
+        "writers": c.writers,
+        "write_fps": c.write_fps,
         "audio_features_s_120s": c.t_feat120,
         "gpt_s_10s": c.gpt10,
         "gpt_s_120s": c.gpt120,
@@ -737,24 +773,39 @@ def _max_png_level_diff(a, b) -> int:
     return worst
 
 
-def _write_only(work, renderer, mu_all, Lp_all, opts) -> float:
-    """Time of writing the frames alone (frame, overlay, regions.json), in one thread."""
+def _write_only(work, renderer, mu_all, Lp_all, opts, writers=1, batch=1, tag="") -> float:
+    """Time of writing the frames alone (frame, overlay, regions.json) through the job's
+    FrameWriter with `writers` threads, in batches of `batch` (one rendered frame repeated)."""
     import torch
-    from ..regions import regions_to_pixels
-    from ..writer import FrameFiles
-    from ..regions import L_to_cov
+    from ..provenance import job_record
+    from ..regions import L_to_cov, regions_to_pixels
+    from ..writer import FrameFiles, FrameWriter
     n, K = mu_all.shape[:2]
     H, W = renderer.source.shape[-2:]
     with torch.inference_mode():
-        imgs = renderer.render(mu_all[:1], Lp_all[:1]).permute(0, 2, 3, 1).cpu().numpy()
+        img = renderer.render(mu_all[:1], Lp_all[:1]).permute(0, 2, 3, 1).cpu().numpy()
         mu_px, cov_px = regions_to_pixels(mu_all.float(), L_to_cov(Lp_all).float(), W, H)
     mu_px, cov_px = mu_px.cpu().numpy(), cov_px.cpu().numpy()
-    files = FrameFiles(os.path.join(work, "write-only"), opts, n, W, H, K)
+    imgs = np.repeat(img, max(1, int(batch)), axis=0)
+    folder = os.path.join(work, f"write-only-{tag}" if tag else "write-only")
+    os.makedirs(folder, exist_ok=True)
+    # a job's record: its PNG chunks / EXR attributes and the watermark cost time too
+    record = job_record(None, None, None, {"seed": 0}, hashes={f"{k}_sha256": "0" * 64
+                                                                for k in ("model", "audio", "image")})
+    w = FrameWriter(FrameFiles(folder, opts, n, W, H, K, record), max_batches=max(2, -(-8 // len(imgs))),
+                    writers=writers)
     t = time.perf_counter()
-    for i in range(n):
-        files.write_batch(i, imgs, mu_px[i:i + 1], cov_px[i:i + 1])
-    files.close()
-    return time.perf_counter() - t
+    try:
+        for start in range(0, n, len(imgs)):
+            b = min(len(imgs), n - start)
+            w.put(start, imgs[:b], mu_px[start:start + b], cov_px[start:start + b])
+        w.close()
+    except BaseException:
+        w.abort()
+        raise
+    dt = time.perf_counter() - t
+    shutil.rmtree(folder, ignore_errors=True)
+    return dt
 
 
 def _same_files(a, b) -> bool:
@@ -781,6 +832,9 @@ def table(r: dict) -> str:
         ("region + flow prediction", f"{st['region_flow']:.2f} ms/frame"),
         ("generator", f"{st['generator']:.2f} ms/frame"),
         ("writing (frame, overlay, regions)", f"{st['writing']:.2f} ms/frame"),
+        ("writing alone, frames/s", "; ".join(f"{fmt} " + ", ".join(f"{v:.0f} with {w}" for w, v in d.items())
+                                              for fmt, d in r["write_fps"].items())
+                                    + f" (jobs use {r['writers']})"),
         ("end to end (writing included)", f"{r['fps_end_to_end']:.2f} fps, {r['realtime_factor']:.2f}x real time"),
         ("frame loop", f"{r['fps_frames']:.2f} fps (naive {r['fps_naive']:.2f} fps)"),
         ("network FLOPs", f"{r['gflop_per_frame']:.3f} GFLOP/frame "
@@ -802,6 +856,7 @@ def table(r: dict) -> str:
 
 
 def main(argv: list[str]) -> int:
+    from ..infer import add_writers_argument, check_writers
     p = argparse.ArgumentParser(prog="python -m core bench", description="Speed and memory of inference "
                                 "(--train: training throughput).")
     p.add_argument("--config", default="tiny", help="preset (tiny, small, paper) or config JSON (default tiny); "
@@ -814,6 +869,7 @@ def main(argv: list[str]) -> int:
                    help="the renderer's precision (default auto: by the hardware)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--threads", type=int, default=None)
+    add_writers_argument(p)
     p.add_argument("--rss-fps", type=float, default=25.0,
                    help="frame rate of the memory jobs (default 25; features and GPT cover the speech anyway)")
     p.add_argument("--train", action="store_true",
@@ -842,7 +898,7 @@ def main(argv: list[str]) -> int:
                if not (math.isfinite(v) and v > 0)]
     else:
         r = run(a.config, a.model, a.frames, a.device, a.batch_size, a.threads, a.rss_fps, log=log,
-                precision=a.precision)
+                precision=a.precision, writers=check_writers(a.writers))
         print(table(r))
         bad = [k for k in KEYS if isinstance(r[k], float) and not math.isfinite(r[k])]
     if a.json:

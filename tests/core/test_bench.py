@@ -45,6 +45,17 @@ def test_bench_tiny_reports_everything_and_its_relations_hold(tmp_path, capsys):
     assert r["peak_gflops"] == max(p[r["peak_kernel"]] for p in r["peak_runs"])
     assert 0 < r["utilisation"] < 2 and len(r["utilisation_batches"]) == 1      # 8 frames: one batch
     assert "utilisation" in capsys.readouterr().out           # the table
+    # writing alone, with 1 writer and a pool (auto gives 1 on a CPU with few cores)
+    assert r["writers"] >= 1
+    for fmt in ("png", "exr"):
+        counts = sorted(r["write_fps"][fmt], key=int)
+        assert counts[0] == "1" and int(counts[-1]) == max(2, r["writers"])
+        assert all(math.isfinite(v) and v > 0 for v in r["write_fps"][fmt].values())
+
+
+def test_bench_writers_option_is_checked():
+    with pytest.raises(AngieInputError, match="--writers -1"):
+        bench.main(["--writers", "-1"])
 
 
 def test_bench_fp32_on_request(tmp_path):
