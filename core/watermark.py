@@ -123,11 +123,12 @@ class Embedder:
         self._full: np.ndarray | None = None
 
     def pattern(self, h: int, w: int) -> np.ndarray:
-        if self._full is None or self._full.shape != (h, w):
+        full = self._full                 # one read: writer threads share the embedder
+        if full is None or full.shape[:2] != (h, w):      # (h, w, 3): compare the size only
             reps = (-(-h // TILE), -(-w // TILE))
             t = np.tile(self._tile, reps)[:h, :w]
-            self._full = np.ascontiguousarray(t[..., None] * COLOR.astype(np.float32))
-        return self._full
+            full = self._full = np.ascontiguousarray(t[..., None] * COLOR.astype(np.float32))
+        return full
 
     def apply(self, image: np.ndarray) -> np.ndarray:
         """A marked copy of `image` (values in [0, 1]; alpha, if any, untouched)."""
