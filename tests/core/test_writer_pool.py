@@ -253,3 +253,12 @@ def test_a_job_with_several_writers_gives_the_same_files(tmp_path, speech_wav, s
     keys = {resume_key(speech_wav, speaker_png, tiny_model, GenerateOptions(writers=w), torch.device("cpu"))
             for w in (0, 1, 4)}
     assert len(keys) == 1
+
+
+def test_the_watermark_pattern_is_made_once_per_size():
+    from core.watermark import Embedder
+    e = Embedder(0x1234abcd)
+    p = e.pattern(40, 24)
+    assert e.pattern(40, 24) is p and p.shape == (40, 24, 3)
+    q = e.pattern(24, 40)
+    assert q is not p and q.shape == (24, 40, 3)
