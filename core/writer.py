@@ -626,10 +626,11 @@ MAX_AUTO_WRITERS = 8
 def auto_writers(device_type: str, cores: int | None = None) -> int:
     """The writer threads of `writers` 0 (auto) for rendering on `device_type`.
 
-    CPU: the networks already use every core and one writer thread overlaps them (on 2
-    cores a frame renders in far longer than it is written), so more writers only take
-    cores from torch: 1, and one per 8 cores on big machines.  GPU: the rendering
-    thread needs about one core to feed the GPU and the rest can encode."""
+    CPU: the networks already take every core and one writer thread, overlapping them,
+    keeps up; a second only takes cores from torch (2 shared cores, stream_frames with
+    1 vs 2 writers: 64 px 119 vs 103 fps, 128 px 48.9 vs 49.2 fps).  So 1, and one per 8
+    cores from 16 cores on (not measured: no such machine).  GPU: the rendering thread
+    needs about one core to feed it and the rest can encode (not measured: no GPU)."""
     cores = int(cores or os.cpu_count() or 1)
     if device_type == "cpu":
         return 1 if cores < 16 else min(4, cores // 8)
