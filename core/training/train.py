@@ -564,6 +564,40 @@ def grad_scaler(ctx, device: torch.device):
     return torch.amp.GradScaler(device.type, enabled=fp16)
 
 
+class _Prefetch:
+    """`inputs(step)` of a training loop, the next step's made in a thread while a step
+    trains, so a GPU does not wait for frames read and decoded from the disk (the
+    DataLoader's job; one thread is enough for one batch per step).  A batch depends on
+    its step's seed only, so it is the same with or without the thread.  `on` False: made
+    in the loop."""
+
+    def __init__(self, make, start: int, stop: int, on: bool):
+        self.make, self.stop = make, stop
+        self.pool = None
+        self.ahead: dict = {}
+        if on:
+            from concurrent.futures import ThreadPoolExecutor
+            self.pool = ThreadPoolExecutor(1, thread_name_prefix="angie-batches")
+
+    def __enter__(self):
+        return self
+
+    def __call__(self, step: int):
+        if self.pool is None:
+            return self.make(step)
+        fut = self.ahead.pop(step, None) or self.pool.submit(self.make, step)
+        if step + 1 < self.stop:
+            self.ahead[step + 1] = self.pool.submit(self.make, step + 1)
+        return fut.result()
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            for f in self.ahead.values():
+                f.cancel()
+            self.pool.shutdown(wait=True)
+        return False
+
+
 class StageRun:
     """One stage's run: data, model, optimizer, resume, the step loop and the files.
 
@@ -571,6 +605,9 @@ class StageRun:
     what trains (`setup`), the batches (`make_batch`) and work after a step."""
 
     stage = ""
+    #: make the next step's batch in a thread while a step trains (_Prefetch); only for
+    #: stages whose batches use nothing but their step's generators and the data
+    PREFETCH = False
     #: option keys a checkpoint must share with the run that resumes it
     RESUME_KEYS = ("stage", "seed", "batch", "world_size", "config", "vgg19", "data", "init_model")
 
@@ -809,19 +846,26 @@ class StageRun:
             return {"steps": start, "resumed_at": start}
         if self.dist.main:
             self._log_start(start)
-        t0 = time.monotonic()
-        last_log = t0
+        with _Prefetch(self._step_inputs, start, self.steps, self.PREFETCH) as inputs:
+            return self._steps(start, inputs)
+
+    def _step_inputs(self, step: int):
+        """The seed, generators and batch of `step`: a function of the step alone."""
+        s = step_seed(self.seed, self.stage, step, self.dist.rank)
+        rng = np.random.default_rng(s)
+        gen = torch.Generator().manual_seed(s)
+        return s, rng, gen, self.make_batch(step, rng, gen)
+
+    def _steps(self, start: int, inputs) -> dict:
+        t0 = last_log = time.monotonic()
         history, parts_history = [], []
         for step in range(start, self.steps):
             if self.cancel is not None and self.cancel.is_set():
                 self._pause(step, start)
-            s = step_seed(self.seed, self.stage, step, self.dist.rank)
+            s, rng, gen, batch = inputs(step)
             torch.manual_seed(s)
-            rng = np.random.default_rng(s)
-            gen = torch.Generator().manual_seed(s)
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * self.lr_factor(step)
-            batch = self.make_batch(step, rng, gen)
             with train_autocast(self.stage, self.dist.device, self.precision):
                 loss, parts = self.net(*batch)
             self.opt.zero_grad(set_to_none=True)
@@ -853,6 +897,7 @@ class MotionRun(StageRun):
     """Stage 1: MRAA self-reconstruction of frame pairs (docs/ARCHITECTURE.md, Training)."""
 
     stage = "motion"
+    PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0, **kw):

@@ -356,3 +356,16 @@ def test_fp16_scales_the_loss_and_its_scale_resumes_exactly(data, run_dirs, monk
     assert resumed.scaler.is_enabled() and resumed.scaler.get_scale() == straight.scaler.get_scale()
     a, b = _weights(run_dirs / "fp16-straight" / "motion.safetensors"), _weights(paused_dir / "motion.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_batches_made_ahead_in_a_thread_train_the_same_weights(data, run_dirs, monkeypatch):
+    """The motion stage makes the next step's batch in a thread (_Prefetch) while a step
+    trains; its batches depend on their step's seed only, so a run with the thread and
+    one without end on the same bytes."""
+    assert T.MotionRun.PREFETCH
+    d, cfg = data
+    _stage("motion", d, cfg, run_dirs / "ahead", 3)
+    monkeypatch.setattr(T.MotionRun, "PREFETCH", False)
+    _stage("motion", d, cfg, run_dirs / "inline", 3)
+    a, b = _weights(run_dirs / "ahead" / "motion.safetensors"), _weights(run_dirs / "inline" / "motion.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
