@@ -614,14 +614,16 @@ class StageRun:
     def __init__(self, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
                  lr: float | None, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
                  stages_from: str | None = None, log_every: float = 10.0, precision: str = "auto",
-                 init_model: str | None = None, on_step=None, cancel=None):
+                 init_model: str | None = None, on_step=None, cancel=None, compile: bool = False):
         """`stages_from`: a model file holding the earlier stages (--from); `init_model`: a
         model whose weights of this stage the training starts from (--init-from, fine-
-        tuning); `on_step(done, steps, loss, seconds, done_here)` is called after every step
+        tuning); `compile`: the image stage's step through torch.compile, eager if that
+        fails (`_forward`); `on_step(done, steps, loss, seconds, done_here)` is called after every step
         (seconds and done_here: since this process started the stage);
         `cancel` (a threading.Event): when set, the run writes its checkpoint at the next
         step boundary and raises Paused."""
         self.precision = precision
+        self.compile = bool(compile)
         self.cfg, self.data, self.run = cfg, data, run
         self.steps, self.batch, self.seed = int(steps), int(batch), int(seed)
         self.lr = float(lr if lr is not None else self.default_lr(cfg))
@@ -728,7 +730,9 @@ class StageRun:
         if self.dist.active:
             from torch.nn.parallel import DistributedDataParallel as DDP
             net = DDP(module, device_ids=[dev.index] if dev.type == "cuda" else None)
-        self.net = net
+        self.net = self.eager = net
+        if self.compile and self.stage in CONV_STAGES:
+            self.net = torch.compile(net)
         info = self._loop(start)
         self._finish()
         return info
@@ -856,6 +860,24 @@ class StageRun:
         gen = torch.Generator().manual_seed(s)
         return s, rng, gen, self.make_batch(step, rng, gen)
 
+    def _forward(self, batch, seed: int):
+        """The loss of a step.  A compiled net that fails (no compiler, an unsupported op:
+        torch.compile compiles at its first calls) is dropped for the eager one with one
+        line, and the step runs again from its seed."""
+        try:
+            with train_autocast(self.stage, self.dist.device, self.precision):
+                return self.net(*batch)
+        except Exception as e:            # noqa: BLE001 - any compiler failure falls back
+            if self.net is self.eager:
+                raise
+            _log(f"train {self.stage}: torch.compile failed ({type(e).__name__}: "
+                 f"{str(e).splitlines()[0][:160] if str(e) else ''}); training without it")
+            self.net = self.eager
+            self.opt.zero_grad(set_to_none=True)
+            torch.manual_seed(seed)
+            with train_autocast(self.stage, self.dist.device, self.precision):
+                return self.net(*batch)
+
     def _steps(self, start: int, inputs) -> dict:
         t0 = last_log = time.monotonic()
         history, parts_history = [], []
@@ -866,8 +888,7 @@ class StageRun:
             torch.manual_seed(s)
             for g in self.opt.param_groups:
                 g["lr"] = self.lr * self.lr_factor(step)
-            with train_autocast(self.stage, self.dist.device, self.precision):
-                loss, parts = self.net(*batch)
+            loss, parts = self._forward(batch, s)
             self.opt.zero_grad(set_to_none=True)
             self.scaler.scale(loss).backward()
             self.optimizer_step(step)
@@ -1302,6 +1323,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")
+    p.add_argument("--compile", action="store_true",
+                   help="motion stage: through torch.compile (eager if it fails); off by default: "
+                        "on the 2-core CPU it had not compiled the step after 10 minutes")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine)")
     return p
@@ -1327,6 +1351,7 @@ def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist, **hooks) -> dict:
     r = stage_run(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
                   vgg19=a.vgg19, stages_from=a.stages_from, log_every=a.log_every,
                   precision=a.precision, init_model=a.init_model if stage != "fgd" else None,
+                  compile=a.compile,
                   **hooks, **RUNS[stage].options_from_args(a))
     return r.execute()
 

@@ -369,3 +369,30 @@ def test_batches_made_ahead_in_a_thread_train_the_same_weights(data, run_dirs, m
     _stage("motion", d, cfg, run_dirs / "inline", 3)
     a, b = _weights(run_dirs / "ahead" / "motion.safetensors"), _weights(run_dirs / "inline" / "motion.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_failing_torch_compile_falls_back_to_the_eager_step(data, run_dirs, monkeypatch, capsys):
+    """`--compile` where torch.compile fails at its first call (no compiler, an op it
+    cannot trace): one line says so and the run trains eagerly from that step's seed, to
+    the same bytes as a run without --compile."""
+    d, cfg = data
+    _stage("motion", d, cfg, run_dirs / "eager", 3)
+    calls = []
+
+    class Broken(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, *args):
+            calls.append(1)
+            torch.rand(5)                 # consumes the global generator, as a traced run would
+            raise RuntimeError("BackendCompilerFailed: no C++ compiler\nmore lines")
+    monkeypatch.setattr(torch, "compile", lambda net, **kw: Broken(net))
+    _stage("motion", d, cfg, run_dirs / "compiled", 3, compile=True)
+    assert calls == [1]
+    err = capsys.readouterr().err
+    assert "torch.compile failed (RuntimeError: BackendCompilerFailed: no C++ compiler); " \
+           "training without it" in err
+    a, b = _weights(run_dirs / "eager" / "motion.safetensors"), _weights(run_dirs / "compiled" / "motion.safetensors")
+    assert all(torch.equal(a[k], b[k]) for k in a)
