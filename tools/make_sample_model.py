@@ -4,13 +4,16 @@
                                       [--minutes 15] [--threads 2]
 
 1. `python -m core synth`: 2 speakers x --minutes minutes in 20 s clips, seed 0; the
-   `small` recipe (the shipped one since issue 14) draws version 3 footage at 128 px in
-   the 12 training looks (the 4 unseen looks stay out, for the unseen-look test); the
-   `tiny` recipe draws version 2 at 64 px (byte-identical to what the earlier tiny sample
-   model was trained on);
+   `small` recipe (the shipped one since issue 14) draws version 4 footage (synthesized
+   speech of the training voices) at 128 px in the 12 training looks (the 4 unseen looks
+   stay out, for the unseen-look test), and version 3 footage of the same looks for stage
+   1 (WORK/synth-motion: the same pictures with formant speech, which stage 1 never
+   hears); the `tiny` recipe draws version 2 at 64 px (byte-identical to what the earlier
+   tiny sample model was trained on);
 2. `python -m core prepare --config PRESET` (split seed 0: 10 % of the clips, spread over
    both speakers, are held out as the test split);
-3. `python -m core train --all --config PRESET` with the recipe's step counts, seed 0,
+3. `python -m core train --all --config PRESET` (small: `--stage motion` on the version-3
+   data first) with the recipe's step counts, seed 0,
    the trainer's default learning rates, the paper's VQ loss plus the trajectory L1 (see
    VQ_TRAJ_WEIGHT) and, for `small`, the part prior (core/training/parts.py) throughout
    stage 1;
@@ -41,9 +44,12 @@ if ROOT not in sys.path:          # the ship step reads the model's header with 
 
 # One recipe per preset the sample model has been made at.  small: the step counts are
 # chosen so the whole run takes at most about 120 minutes on a 2-core CPU (README).
+# `motion_synth_version`: the footage stage 1 learns from, when it is not `synth_version`'s
+# (small: the version-3 pictures, which version 4 keeps, with its speech replaced by
+# synthesized speech for the stages that learn from the sound).
 RECIPES = {
-    "small": {"synth_version": 3, "size": 128, "looks": "train", "part_prior": 10.0,
-              "steps": {"motion": 2500, "vq": 3000, "gpt": 1500, "fgd": 600}},
+    "small": {"synth_version": 4, "motion_synth_version": 3, "size": 128, "looks": "train",
+              "part_prior": 10.0, "steps": {"motion": 2500, "vq": 3000, "gpt": 1500, "fgd": 600}},
     "tiny": {"synth_version": 2, "size": 64, "looks": None, "part_prior": 0.0,
              "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
 }
@@ -152,6 +158,9 @@ def main(argv=None) -> int:
         shutil.rmtree(work)
     os.makedirs(work, exist_ok=True)
     synth, data, runs = (os.path.join(work, n) for n in ("synth", "data", "run"))
+    versions = {"": recipe["synth_version"]}
+    if recipe.get("motion_synth_version", recipe["synth_version"]) != recipe["synth_version"]:
+        versions["-motion"] = recipe["motion_synth_version"]
     # idle OpenMP threads sleep instead of spinning: on a machine with other work, spinning
     # threads made training 4x slower here (measured: motion stage 1.24 -> 0.33 it/s)
     env = dict(os.environ, OMP_NUM_THREADS=str(a.threads), PYTHONPATH=ROOT)
@@ -159,38 +168,41 @@ def main(argv=None) -> int:
     times = {}
     t_all = time.monotonic()
 
-    def step(name, fn):
+    def step(name, fn, *args):
         t0 = time.monotonic()
-        fn()
+        fn(*args)
         times[name] = round(time.monotonic() - t0, 1)
         print(f"make_sample_model: {name} took {times[name]:.0f} s "
               f"({times[name] / 60:.1f} min)", file=sys.stderr, flush=True)
 
-    def synth_is_current() -> bool:
+    def synth_is_current(folder: str, version: int) -> bool:
         try:
-            with open(os.path.join(synth, "manifest.json"), encoding="utf-8") as f:
+            with open(os.path.join(folder, "manifest.json"), encoding="utf-8") as f:
                 m = json.load(f)
         except (OSError, ValueError):
             return False
-        return (m.get("version") == recipe["synth_version"] and m.get("minutes") == a.minutes
+        return (m.get("version") == version and m.get("minutes") == a.minutes
                 and m.get("seed") == SEED and m.get("size") == recipe["size"]
                 and m.get("looks") == recipe["looks"] and len(m.get("speakers", [])) == 2)
 
-    if not synth_is_current():
-        for d in (synth, data, runs):         # footage of other settings: start over
-            if os.path.isdir(d):
-                print(f"make_sample_model: {d} is from other settings; removing it", file=sys.stderr)
-                shutil.rmtree(d)
-        looks = ["--looks", recipe["looks"]] if recipe["looks"] else []
-        step("synth", lambda: run([py, "-m", "core", "synth", "--version", str(recipe["synth_version"]),
-                                   "--out", synth, "--speakers", "2",
-                                   "--minutes", str(a.minutes), "--seed", str(SEED),
-                                   "--size", str(recipe["size"]), "--clip-seconds", "20", *looks], env))
-    step("prepare", lambda: run([py, "-m", "core", "prepare", "--src", synth, "--out", data,
-                                 "--config", a.preset, "--seed", str(SEED)], env))
+    for tag, version in versions.items():
+        folder, prepared = synth + tag, data + tag
+        if not synth_is_current(folder, version):
+            for d in (folder, prepared, runs):        # footage of other settings: start over
+                if os.path.isdir(d):
+                    print(f"make_sample_model: {d} is from other settings; removing it", file=sys.stderr)
+                    shutil.rmtree(d)
+            looks = ["--looks", recipe["looks"]] if recipe["looks"] else []
+            step("synth" + tag, run, [py, "-m", "core", "synth", "--version", str(version),
+                                      "--out", folder, "--speakers", "2", "--minutes", str(a.minutes),
+                                      "--seed", str(SEED), "--size", str(recipe["size"]),
+                                      "--clip-seconds", "20", *looks], env)
+        step("prepare" + tag, run, [py, "-m", "core", "prepare", "--src", folder, "--out", prepared,
+                                    "--config", a.preset, "--seed", str(SEED)], env)
     settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STAGES}, "batch": BATCH, "lr": LR,
                 "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED,
-                "preset": a.preset, "part_prior": recipe["part_prior"]}
+                "preset": a.preset, "part_prior": recipe["part_prior"],
+                "footage": {tag or "all": v for tag, v in versions.items()}}
     drop_stale_run(work, runs, settings)
     train = [py, "-m", "core", "train", "--all", "--config", a.preset, "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
@@ -201,7 +213,11 @@ def main(argv=None) -> int:
         train += [f"--lr-{s}", str(lr)]
     for s in STAGES:
         train += [f"--steps-{s}", str(getattr(a, f"steps_{s}")), f"--batch-{s}", str(BATCH[s])]
-    step("train", lambda: run(train, env))
+    if "-motion" in versions:      # stage 1 on its own footage; --all then skips it as trained
+        motion = [*train[:4], "--stage", "motion", *train[5:]]
+        motion[motion.index("--data") + 1] = data + "-motion"
+        step("train-motion", run, motion, env)
+    step("train", run, train, env)
 
     def ship():
         times["ship_info"] = ship_sample(a.ship_dir, runs, data, a.demo_seconds, a.preset)

@@ -1332,11 +1332,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _stage_opts(a, stage: str, cfg: ModelConfig):
-    steps = getattr(a, f"steps_{stage}") if a.all else None
+    # --steps-STAGE (etc.) over --steps over the default, with --all and with --stage alike
+    steps = getattr(a, f"steps_{stage}")
     steps = steps if steps is not None else (a.steps if a.steps is not None else DEFAULT_STEPS[stage])
-    batch = getattr(a, f"batch_{stage}") if a.all else None
+    batch = getattr(a, f"batch_{stage}")
     batch = batch if batch is not None else (a.batch if a.batch is not None else DEFAULT_BATCH[stage])
-    lr = getattr(a, f"lr_{stage}") if a.all else None
+    lr = getattr(a, f"lr_{stage}")
     lr = lr if lr is not None else (a.lr if a.lr is not None else default_lr(stage, cfg))
     if steps < 1 or batch < 1 or not lr > 0:
         raise AngieInputError(f"stage {stage}: steps, batch and lr must be positive")

@@ -396,3 +396,16 @@ def test_a_failing_torch_compile_falls_back_to_the_eager_step(data, run_dirs, mo
            "training without it" in err
     a, b = _weights(run_dirs / "eager" / "motion.safetensors"), _weights(run_dirs / "compiled" / "motion.safetensors")
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stage_options_apply_with_stage_as_with_all():
+    """--steps-STAGE (and --batch-, --lr-) win over --steps with --stage too: a recipe that
+    trains one stage alone gets the schedule it names (it was silently the default)."""
+    from core.config import tiny
+    base = ["--data", "D", "--out", "O", "--steps", "9", "--steps-motion", "5", "--batch-motion", "3"]
+    a = T._parser().parse_args(["--stage", "motion", *base])
+    assert T._stage_opts(a, "motion", tiny())[:2] == (5, 3)
+    a = T._parser().parse_args(["--stage", "vq", *base])
+    assert T._stage_opts(a, "vq", tiny())[:2] == (9, T.DEFAULT_BATCH["vq"])
+    a = T._parser().parse_args(["--all", *base])
+    assert T._stage_opts(a, "motion", tiny())[:2] == (5, 3)
