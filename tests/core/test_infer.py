@@ -279,21 +279,24 @@ def test_motion_in_blocks_agrees_with_the_whole_sequence(monkeypatch, one_thread
     model = load_model(helpers.SAMPLE_MODEL)
     r = FrameRenderer(model, load_reference(os.path.join(ROOT, "samples", "speaker.png"),
                                             model.cfg.image_size)[0])
-    n = 320
+    default_margin = M.REFINE_MARGIN
+    n = 2 * default_margin + 500        # blocks of 400 frames even with the default margin
     mfcc, codes = audio_mod.motion_inputs(speechlike(n / 25 + 0.5), n, model.cfg)
     monkeypatch.setattr(M, "REFINE_MARGIN", 96)
 
     def run(opts, block=None):
         return M.predict_motion(model, mfcc, codes, r.mu0, r.Lp0, opts, block=block)
     for opts in (GenerateOptions(refine=False), GenerateOptions(refine=False, anchor_s=0.0)):
-        whole, blocked = run(opts), run(opts, block=40)
+        whole, blocked = run(opts), run(opts, block=400)
         assert torch.equal(whole.codes_mu, blocked.codes_mu)
         assert (whole.mu - blocked.mu).abs().max() < 1e-5 and (whole.Lp - blocked.Lp).abs().max() < 1e-5
     ref = run(GenerateOptions())
     errs = []
-    for margin in (16, 96):
+    # how far the BiLSTM's state reaches is the model's: the shipped model's error was
+    # 0.031 / 0.022 / 0.015 at margins 16 / 96 / 512 and 8e-6 at the default 1024
+    for margin in (96, default_margin):
         monkeypatch.setattr(M, "REFINE_MARGIN", margin)
-        got = run(GenerateOptions(), block=80)
+        got = run(GenerateOptions(), block=400)
         errs.append(max(float((got.mu - ref.mu).abs().max()), float((got.Lp - ref.Lp).abs().max())))
     assert errs[1] < 5e-3 and errs[1] < 0.6 * errs[0], errs
     mu, Lp = resample_motion(ref, 1500, 37.5)
