@@ -79,10 +79,11 @@ test-pose: $(POSE)/.stamp
 	$(POSE)/bin/python -m pytest -q tests/pose
 
 test-blender: $(EXT_ZIP) $(CORE)/.stamp $(BPY45)/.stamp
-	# the soak: 30 jobs on 5.0 and 10 on 4.5 LTS keep the suite near 15 minutes; `make soak`
+	# the soak: 15 jobs on 5.0 and 10 on 4.5 LTS keep the suite near 15 minutes (counts of
+	# handlers, threads, fds and children must not move at all; RSS within 50 MB); `make soak`
 	# runs the issue's 50 on 5.0 (about 4 s a job: the worker's start)
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
-	  ANGIE_SOAK_JOBS=30 $(BPY50)/bin/python -m pytest -q --durations=10 tests/blender
+	  ANGIE_SOAK_JOBS=15 $(BPY50)/bin/python -m pytest -q --durations=10 tests/blender
 	ANGIE_EXTENSION_ZIP=$(abspath $(EXT_ZIP)) ANGIE_WORKER_PYTHON=$(abspath $(CORE))/bin/python \
 	  ANGIE_SOAK_JOBS=10 $(BPY45)/bin/python -m pytest -q --durations=10 tests/blender
 
