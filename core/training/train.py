@@ -574,7 +574,7 @@ class _Prefetch:
     def __init__(self, make, start: int, stop: int, on: bool):
         self.make, self.stop = make, stop
         self.pool = None
-        self.ahead: dict = {}
+        self.ahead = None                 # (step, future) of the batch being made
         if on:
             from concurrent.futures import ThreadPoolExecutor
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="angie-batches")
@@ -585,15 +585,16 @@ class _Prefetch:
     def __call__(self, step: int):
         if self.pool is None:
             return self.make(step)
-        fut = self.ahead.pop(step, None) or self.pool.submit(self.make, step)
+        ahead, self.ahead = self.ahead, None
+        fut = ahead[1] if ahead and ahead[0] == step else self.pool.submit(self.make, step)
         if step + 1 < self.stop:
-            self.ahead[step + 1] = self.pool.submit(self.make, step + 1)
+            self.ahead = (step + 1, self.pool.submit(self.make, step + 1))
         return fut.result()
 
     def __exit__(self, *exc):
         if self.pool is not None:
-            for f in self.ahead.values():
-                f.cancel()
+            if self.ahead:
+                self.ahead[1].cancel()
             self.pool.shutdown(wait=True)
         return False
 
@@ -864,19 +865,18 @@ class StageRun:
         """The loss of a step.  A compiled net that fails (no compiler, an unsupported op:
         torch.compile compiles at its first calls) is dropped for the eager one with one
         line, and the step runs again from its seed."""
-        try:
-            with train_autocast(self.stage, self.dist.device, self.precision):
-                return self.net(*batch)
-        except Exception as e:            # noqa: BLE001 - any compiler failure falls back
-            if self.net is self.eager:
-                raise
-            _log(f"train {self.stage}: torch.compile failed ({type(e).__name__}: "
-                 f"{str(e).splitlines()[0][:160] if str(e) else ''}); training without it")
-            self.net = self.eager
-            self.opt.zero_grad(set_to_none=True)
-            torch.manual_seed(seed)
-            with train_autocast(self.stage, self.dist.device, self.precision):
-                return self.net(*batch)
+        while True:
+            try:
+                with train_autocast(self.stage, self.dist.device, self.precision):
+                    return self.net(*batch)
+            except Exception as e:        # noqa: BLE001 - any compiler failure falls back
+                if self.net is self.eager:
+                    raise
+                _log(f"train {self.stage}: torch.compile failed ({type(e).__name__}: "
+                     f"{str(e).splitlines()[0][:160] if str(e) else ''}); training without it")
+                self.net = self.eager
+                self.opt.zero_grad(set_to_none=True)
+                torch.manual_seed(seed)
 
     def _steps(self, start: int, inputs) -> dict:
         t0 = last_log = time.monotonic()
