@@ -501,6 +501,31 @@ def keypoint_metrics(data: str, cfg, motion: dict, unseen=None) -> dict:
     return out
 
 
+def hand_speed_ratio(ds, motion: dict, region_parts) -> float | None:
+    """Mean speed of the regions tied to the hands (a part prior model's `region_parts`)
+    over that of the hands' centres from the joints, every frame of ds's videos with
+    joints: how far the regions follow the hands before anything is rendered (1: all
+    the way).  None for unsupervised regions or footage without joints."""
+    from ..training.parts import part_matrix, part_targets
+    hands = [k for k, p in enumerate(region_parts or []) if p in ("r_hand", "l_hand")]
+    if not hands:
+        return None
+    reg, part = [], []
+    for vi, v in enumerate(ds.videos):
+        j = ds.joints(vi)
+        if j is None or v["id"] not in motion:
+            continue
+        m = np.asarray(motion[v["id"]], np.float64)
+        n = min(len(m), len(j))
+        t = part_targets(np.asarray(j[:n]), part_matrix(ds.joint_names(vi), len(region_parts))).numpy()
+        reg.append(np.linalg.norm(np.diff(m[:n, hands, :2], axis=0), axis=-1).ravel())
+        part.append(np.linalg.norm(np.diff(t[:, hands], axis=0), axis=-1).ravel())
+    if not reg:
+        return None
+    d = float(np.concatenate(part).mean())
+    return float(np.concatenate(reg).mean()) / d if d > 0 else None
+
+
 def interval_table(iv: dict) -> str:
     lines = ["| paired difference (frame space) | value | 95 % interval over clips | excludes 0 |",
              "|---|---|---|---|"]
@@ -630,6 +655,10 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     kp = keypoint_metrics(data, cfg, motion, unseen)
     stage1.update(kp)
     stage1["amplitude_ratio"] = results["ANGIE"].get("amplitude_pose")
+    # where the amplitude goes: the regions' own travel, then the ground truth's rendered
+    from ..checkpoint import model_info
+    stage1["hand_speed_ratio"] = hand_speed_ratio(all_ds, motion, model_info(model_path).get("region_parts"))
+    stage1["gt_rendered_amplitude_ratio"] = pose_info.get("GT rendered", {}).get("amplitude_pose")
     if pose_net is not None:
         from .pose import dataset_error
         stage1["pose_error"] = dataset_error(pose_net, ds)["error"]
@@ -723,6 +752,8 @@ def main(argv: list[str]) -> int:
           f"unseen looks: {_fmt(m.get('keypoint_error_unseen_looks'), 4)}; amplitude ratio: "
           f"{_fmt(m.get('amplitude_ratio'))}; pose extractor error: {_fmt(m.get('pose_error'), 4)}"
           f" (unseen looks {_fmt(m.get('pose_error_unseen_looks'), 4)})")
+    print(f"where the amplitude goes: hand regions' speed / hands' {_fmt(m.get('hand_speed_ratio'))}; "
+          f"ground truth's regions rendered, wrist speed / real {_fmt(m.get('gt_rendered_amplitude_ratio'))}")
     if a.json:
         tmp = f"{a.json}.tmp-{os.getpid()}"
         folder = os.path.dirname(os.path.abspath(a.json))

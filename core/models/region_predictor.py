@@ -27,13 +27,19 @@ class RegionPredictor(nn.Module):
                                    num_blocks=rc.num_blocks, max_features=rc.max_features)
         self.regions = nn.Conv2d(self.predictor.out_filters, rc.num_regions, kernel_size=7, padding=3)
 
-    def forward(self, image: torch.Tensor) -> dict:
+    def forward(self, image: torch.Tensor, log_heatmap: bool = False) -> dict:
         """image (B, 3, H, W) -> dict(heatmap (B, K, h, w) summing to 1 over pixels,
-        mu (B, K, 2), cov (B, K, 2, 2), Lp (B, K, 3), affine (B, K, 2, 2))."""
+        mu (B, K, 2), cov (B, K, 2, 2), Lp (B, K, 3), affine (B, K, 2, 2)); with
+        `log_heatmap` also its log (log_softmax: finite where the heatmap underflows,
+        for the part prior's heatmap term)."""
         x = self.down(image)
         logits = self.regions(self.predictor(x)).float()     # the region maths in fp32 (bf16 training)
         b, k, h, w = logits.shape
-        heatmap = F.softmax(logits.view(b, k, h * w) / self.temperature, dim=-1).view(b, k, h, w)
+        scaled = logits.view(b, k, h * w) / self.temperature
+        heatmap = F.softmax(scaled, dim=-1).view(b, k, h, w)
         mu, cov = R.heatmap_to_gaussian(heatmap)
-        return {"heatmap": heatmap, "mu": mu, "cov": cov, "Lp": R.cov_to_L(cov),
-                "affine": R.cov_to_affine(cov)}
+        out = {"heatmap": heatmap, "mu": mu, "cov": cov, "Lp": R.cov_to_L(cov),
+               "affine": R.cov_to_affine(cov)}
+        if log_heatmap:
+            out["log_heatmap"] = F.log_softmax(scaled, dim=-1).view(b, k, h, w)
+        return out

@@ -3,12 +3,16 @@ parts, the prior whose absence the supplement (D) names as ANGIE's failure mode.
 
 Region k < len(PARTS) is pulled towards the centroid of part k's 2D joints (synthetic
 footage carries them in joints.npy; see data.ClipDataset.joints) by an L1 on its mean,
-in the regions' grid units ([-1, 1]).  Regions beyond the parts stay unsupervised.
+in the regions' grid units ([-1, 1]), and optionally (`part_heatmap_loss`) its heatmap
+towards a small Gaussian at that centre: the L1 alone let a hand's region spread over
+the forearm and torso, its mean travelling a quarter of the hand's way (README, "What
+limits the arms' travel").  Regions beyond the parts stay unsupervised.
 """
 from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ..errors import AngieInputError
 
@@ -61,3 +65,24 @@ def part_prior_loss(mu: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     """Mean L1 between the first P region means (B, R, 2) and the part centres (B, P, 2)."""
     P = targets.shape[1]
     return (mu[:, :P].float() - targets).abs().mean()
+
+
+#: std (grid units) of the Gaussian a part's heatmap is pulled to: 0.06 = 3 % of the
+#: side, two heatmap pixels at 64 x 64, about half a hand's length at 128 px
+PART_SIGMA = 0.06
+
+
+def part_heatmap_loss(log_heatmap: torch.Tensor, targets: torch.Tensor,
+                      sigma: float = PART_SIGMA) -> torch.Tensor:
+    """Mean KL divergence (nats) from a Gaussian of std `sigma` at each part centre
+    (B, P, 2) to the first P region heatmaps, given as their logs (B, R, h, w): 0 when
+    region k's heatmap is that Gaussian.  A gradient reaches every pixel's logit, also
+    where the heatmap has no mass yet (the L1 on the mean moves only what is there)."""
+    from ..regions import make_grid
+    b, _, h, w = log_heatmap.shape
+    P = targets.shape[1]
+    grid = make_grid(h, w, log_heatmap.device, torch.float32).view(1, 1, h * w, 2)
+    d2 = ((grid - targets.float()[:, :, None, :]) ** 2).sum(-1)              # (B, P, h*w)
+    log_t = F.log_softmax(-d2 / (2.0 * sigma ** 2), dim=-1)
+    logq = log_heatmap[:, :P].float().reshape(b, P, h * w)
+    return (log_t.exp() * (log_t - logq)).sum(-1).mean()

@@ -223,10 +223,12 @@ def _grad_l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class MotionStage(nn.Module):
     """Region predictor + flow + generator with MRAA's training losses."""
 
-    def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0):
+    def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
+                 heatmap_weight: float = 0.0):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
         self.part_weight = float(part_weight)
+        self.heatmap_weight = float(heatmap_weight)
         self.region_predictor = model.region_predictor
         self.flow = model.flow
         self.generator = model.generator
@@ -238,10 +240,12 @@ class MotionStage(nn.Module):
 
     def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS, parts=None):
         """`parts`: None, or the part centres (source, driving) (B, P, 2) of the part prior
-        (parts.py), which adds part_weight x its L1 on the first P region means."""
+        (parts.py), which adds part_weight x its L1 on the first P region means and
+        heatmap_weight x the KL of their heatmaps to Gaussians at the centres."""
         from ..regions import inv2x2
-        src = self.region_predictor(source)
-        drv = self.region_predictor(driving)
+        want_log = parts is not None and self.heatmap_weight > 0
+        src = self.region_predictor(source, log_heatmap=want_log)
+        drv = self.region_predictor(driving, log_heatmap=want_log)
         out = self.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
         pred = self.generator(source, out["flow"], out["occlusion"])
         perc = pred.new_zeros(())
@@ -266,10 +270,15 @@ class MotionStage(nn.Module):
         out = {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
                "eq_affine": eq_affine.detach(), "l1": l1}
         if parts is not None:
-            from .parts import part_prior_loss
+            from .parts import part_heatmap_loss, part_prior_loss
             prior = 0.5 * (part_prior_loss(src["mu"], parts[0]) + part_prior_loss(drv["mu"], parts[1]))
             loss = loss + self.part_weight * prior
             out["part_prior"] = prior.detach()
+            if want_log:
+                kl = 0.5 * (part_heatmap_loss(src["log_heatmap"], parts[0])
+                            + part_heatmap_loss(drv["log_heatmap"], parts[1]))
+                loss = loss + self.heatmap_weight * kl
+                out["part_heatmap"] = kl.detach()
         return loss, out
 
 
@@ -919,22 +928,32 @@ class MotionRun(StageRun):
 
     stage = "motion"
     PREFETCH = True
-    RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps")
+    RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap")
 
-    def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0, **kw):
-        """`part_prior`: weight of the part prior (parts.py; 0: unsupervised regions, as
-        MRAA); `part_prior_steps`: the first steps it acts on (0: every step)."""
+    def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
+                 part_heatmap: float = 0.0, **kw):
+        """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
+        unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
+        `part_prior` > 0); `part_prior_steps`: the first steps they act on (0: every step)."""
         super().__init__(*args, **kw)
-        if part_prior < 0 or part_prior_steps < 0:
-            raise AngieInputError("--part-prior and --part-prior-steps must not be negative")
+        if part_prior < 0 or part_prior_steps < 0 or part_heatmap < 0:
+            raise AngieInputError("--part-prior, --part-heatmap and --part-prior-steps must not "
+                                  "be negative")
+        if part_heatmap > 0 and part_prior <= 0:
+            raise AngieInputError("--part-heatmap is a term of the part prior; give --part-prior "
+                                  "a weight too (e.g. --part-prior 10)")
         self.part_prior, self.part_prior_steps = float(part_prior), int(part_prior_steps)
+        self.part_heatmap = float(part_heatmap)
         self.opts["part_prior"] = self.part_prior
         self.opts["part_prior_steps"] = self.part_prior_steps
+        if self.part_heatmap > 0:            # absent otherwise: older checkpoints resume
+            self.opts["part_heatmap"] = self.part_heatmap
         self.part_matrix = None
 
     @classmethod
     def options_from_args(cls, a) -> dict:
-        return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps}
+        return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
+                "part_heatmap": a.part_heatmap}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -945,7 +964,10 @@ class MotionRun(StageRun):
             return {}
         from .parts import region_parts
         # the assembled model keeps these (assemble), so the add-on can name the regions
-        return {"part_prior": json.dumps({"weight": self.part_prior, "steps": self.part_prior_steps}),
+        prior = {"weight": self.part_prior, "steps": self.part_prior_steps}
+        if self.part_heatmap > 0:
+            prior["heatmap"] = self.part_heatmap
+        return {"part_prior": json.dumps(prior),
                 "region_parts": json.dumps(region_parts(self.cfg.num_regions))}
 
     def _prior_on(self, step: int) -> bool:
@@ -973,7 +995,7 @@ class MotionRun(StageRun):
                                           f"('{self.ds.video_dir(vi)}'); prepare them again")
                 names = vn
             self.part_matrix = part_matrix(names, self.cfg.num_regions)
-        module = MotionStage(model, vgg, self.part_prior)
+        module = MotionStage(model, vgg, self.part_prior, self.part_heatmap)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
@@ -1320,6 +1342,10 @@ def _parser() -> argparse.ArgumentParser:
                         "default 0: unsupervised regions as in MRAA")
     p.add_argument("--part-prior-steps", type=int, default=0, metavar="N",
                    help="motion stage: the part prior acts on the first N steps only (default 0: all)")
+    p.add_argument("--part-heatmap", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of the part prior's heatmap term, a KL pulling region "
+                        "k's heatmap to a small Gaussian at part k's centre (with --part-prior; "
+                        "default 0: the L1 on the means only)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")

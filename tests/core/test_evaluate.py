@@ -116,6 +116,9 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
                 "pose_error_unseen_looks"):
         assert m[key] is not None and m[key] >= 0, key
     assert m["amplitude_ratio"] == res["rows"]["ANGIE"]["amplitude_pose"]
+    # where the amplitude goes: the ground truth rendered; no hand regions without a part prior
+    assert m["gt_rendered_amplitude_ratio"] == res["pose"]["GT rendered"]["amplitude_pose"]
+    assert m["hand_speed_ratio"] is None and "where the amplitude goes" in printed
     assert m["keypoint_frames"]["split"] == "train videos -> test videos"
 
     # an autoencoder from a file (train.py's RUN/fgd.safetensors); the motion rows are

@@ -56,6 +56,30 @@ def test_part_centres_are_joint_centroids_in_grid_units():
         P.part_matrix([n for n in names if n != "r_hand_tip"], 10)
 
 
+def test_the_heatmap_term_is_zero_at_the_target_and_pulls_where_there_is_no_mass():
+    """part_heatmap_loss: ~0 when a region's heatmap is the target Gaussian; larger the
+    further off; a finite gradient on the target's pixels even where the heatmap has
+    underflowed to 0 there (why it takes log_softmax, not the log of the heatmap)."""
+    from core.regions import make_grid
+    h = w = 32
+    grid = make_grid(h, w).view(1, 1, h * w, 2)
+    centre = torch.tensor([[[0.25, -0.4]]])
+    d2 = ((grid - centre[:, :, None]) ** 2).sum(-1)
+    at = torch.log_softmax(-d2 / (2 * P.PART_SIGMA ** 2), -1).view(1, 1, h, w)
+    assert float(P.part_heatmap_loss(at, centre)) < 1e-5
+    near = P.part_heatmap_loss(at, centre + 0.05)
+    far = P.part_heatmap_loss(at, centre + 0.5)
+    assert 0.1 < float(near) < float(far)
+    # a heatmap sharply peaked far from the part: its exp underflows at the part's pixels
+    logits = (-((grid - torch.tensor([[[-0.8, 0.8]]])[:, :, None]) ** 2).sum(-1) / 1e-3)
+    logits = logits.view(1, 1, h, w).requires_grad_(True)
+    logq = torch.log_softmax(logits.view(1, 1, -1) / 0.1, -1).view(1, 1, h, w)
+    assert float(logq.detach().exp().view(-1)[d2.view(-1).argmin()]) == 0.0
+    P.part_heatmap_loss(logq, centre).backward()
+    g = logits.grad.view(-1)
+    assert torch.isfinite(g).all() and float(g[d2.view(-1).argmin()]) < 0   # raise the part's logit
+
+
 def test_frame_pairs_with_joints_draw_the_same_frames(joint_data):
     data, _, cfg = joint_data
     ds = ClipDataset(data, "train", cfg)
@@ -87,11 +111,11 @@ def test_the_part_prior_ties_regions_to_parts(joint_data, tmp_path):
     part of each region."""
     data, cfg_path, cfg = joint_data
     runs = {}
-    for name, w in (("free", 0.0), ("prior", 10.0)):
+    for name, w, hm in (("free", 0.0, 0.0), ("prior", 10.0, 0.0), ("heatmap", 10.0, 1.0)):
         run = str(tmp_path / name)
         assert T.main(["--stage", "motion", "--config", cfg_path, "--data", data, "--out", run,
                        "--steps", "40", "--batch", "4", "--lr", "1e-3", "--part-prior", str(w),
-                       "--log-every", "100"]) == 0
+                       "--part-heatmap", str(hm), "--log-every", "100"]) == 0
         runs[name] = run
     free, prior = (_part_error(runs[n], data, cfg) for n in ("free", "prior"))
     assert prior < 0.6 * free, (prior, free)
@@ -99,6 +123,30 @@ def test_the_part_prior_ties_regions_to_parts(joint_data, tmp_path):
     assert json.loads(meta["region_parts"]) == [p for p, _ in P.PARTS]
     assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0}
     assert "region_parts" not in read_header(os.path.join(runs["free"], "motion.safetensors"))[0]
+    # the heatmap term: its KL falls below the L1-only run's, and the header says it was on
+    kl = {n: _part_heatmap_kl(runs[n], data, cfg) for n in ("prior", "heatmap")}
+    assert kl["heatmap"] < 0.8 * kl["prior"], kl
+    meta = read_header(os.path.join(runs["heatmap"], "motion.safetensors"))[0]
+    assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0, "heatmap": 1.0}
+
+
+def _part_heatmap_kl(run, data, cfg) -> float:
+    from core.models.angie import load_model
+    model = load_model(os.path.join(run, "motion.safetensors"), stages_required=["motion"]).eval()
+    ds = ClipDataset(data, "all", cfg)
+    frames = np.asarray(ds.arrays(0)[0])
+    m = P.part_matrix(ds.joint_names(0), cfg.num_regions)
+    with torch.no_grad():
+        out = model.region_predictor(frames_to_tensor(frames), log_heatmap=True)
+    return float(P.part_heatmap_loss(out["log_heatmap"], P.part_targets(ds.joints(0), m)))
+
+
+def test_the_heatmap_term_without_the_prior_is_refused(joint_data, tmp_path):
+    data, cfg_path, _ = joint_data
+    r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
+                  "--out", tmp_path / "run", "--steps", "2", "--part-heatmap", "1"])
+    assert r.returncode == 2, r.stderr
+    assert "give --part-prior a weight" in r.stderr.strip().splitlines()[-1]
 
 
 def test_the_part_prior_without_joints_is_refused_in_one_line(synth_data, tmp_path):
@@ -149,3 +197,24 @@ def test_eval_regions_compares_the_two_rows_at_checkpoints(joint_data, tmp_path)
         assert 0 < row["30"]["keypoint_error"] < 0.5 and row["30"]["keypoint_error_unseen_looks"] > 0
     assert prior["30"]["part_error"] < free["30"]["part_error"]
     assert "| ANGIE (part prior) |" in r.stdout
+
+
+def test_hand_speed_ratio_measures_how_far_the_hand_regions_follow_the_hands(joint_data):
+    """eval's motion.hand_speed_ratio on real joints: regions at the part centres -> 1,
+    regions travelling half the way -> 0.5, unsupervised regions -> None."""
+    from core.lab.evaluate import hand_speed_ratio
+    data, _, cfg = joint_data
+    ds = ClipDataset(data, "all", cfg)
+    names = P.region_parts(cfg.num_regions)
+    full, half = {}, {}
+    for vi, v in enumerate(ds.videos):
+        t = P.part_targets(ds.joints(vi), P.part_matrix(ds.joint_names(vi), cfg.num_regions)).numpy()
+        m = np.zeros((len(t), cfg.num_regions, 5), np.float32)
+        m[:, :t.shape[1], :2] = t
+        full[v["id"]] = m
+        h = m.copy()
+        h[:, :, :2] = 0.5 * (m[:, :, :2] + m[:1, :, :2])      # half way from frame 0
+        half[v["id"]] = h
+    assert abs(hand_speed_ratio(ds, full, names) - 1.0) < 1e-6
+    assert abs(hand_speed_ratio(ds, half, names) - 0.5) < 1e-6
+    assert hand_speed_ratio(ds, full, None) is None and hand_speed_ratio(ds, full, [""] * 10) is None
