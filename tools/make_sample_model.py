@@ -47,9 +47,12 @@ if ROOT not in sys.path:          # the ship step reads the model's header with 
 # `motion_synth_version`: the footage stage 1 learns from, when it is not `synth_version`'s
 # (small: the version-3 pictures, which version 4 keeps, with its speech replaced by
 # synthesized speech for the stages that learn from the sound).
+# small's stage 1: 5000 steps with the part prior's heatmap and mask terms, the measured
+# direction of README "What limits the arms' travel" (not yet run end to end in one go).
 RECIPES = {
     "small": {"synth_version": 4, "motion_synth_version": 3, "size": 128, "looks": "train",
-              "part_prior": 10.0, "steps": {"motion": 2500, "vq": 3000, "gpt": 1500, "fgd": 600}},
+              "part_prior": 10.0, "part_heatmap": 1.0, "part_mask": 1.0,
+              "steps": {"motion": 5000, "vq": 3000, "gpt": 1500, "fgd": 600}},
     "tiny": {"synth_version": 2, "size": 64, "looks": None, "part_prior": 0.0,
              "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
 }
@@ -202,13 +205,16 @@ def main(argv=None) -> int:
     settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STAGES}, "batch": BATCH, "lr": LR,
                 "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED,
                 "preset": a.preset, "part_prior": recipe["part_prior"],
+                "part_heatmap": recipe.get("part_heatmap", 0.0), "part_mask": recipe.get("part_mask", 0.0),
                 "footage": {tag or "all": v for tag, v in versions.items()}}
     drop_stale_run(work, runs, settings)
     train = [py, "-m", "core", "train", "--all", "--config", a.preset, "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
              "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT),
-             "--part-prior", str(recipe["part_prior"])]
+             "--part-prior", str(recipe["part_prior"]),
+             "--part-heatmap", str(recipe.get("part_heatmap", 0.0)),
+             "--part-mask", str(recipe.get("part_mask", 0.0))]
     for s, lr in LR.items():
         train += [f"--lr-{s}", str(lr)]
     for s in STAGES:

@@ -67,22 +67,84 @@ def part_prior_loss(mu: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
     return (mu[:, :P].float() - targets).abs().mean()
 
 
-#: std (grid units) of the Gaussian a part's heatmap is pulled to: 0.06 = 3 % of the
+#: std (grid units) of the Gaussians a part's heatmap is pulled to: 0.06 = 3 % of the
 #: side, two heatmap pixels at 64 x 64, about half a hand's length at 128 px
 PART_SIGMA = 0.06
+#: points along a bone whose Gaussians make a two-joint part's target
+SEGMENT_POINTS = 9
 
 
-def part_heatmap_loss(log_heatmap: torch.Tensor, targets: torch.Tensor,
+def segment_matrix(joint_names, num_regions: int) -> np.ndarray:
+    """(P, 2, J) float32: joints (J, 2) -> the two ends of each part's bone.  A part of
+    two joints (an arm's segment, a hand, the head, the hips) is the bone between them,
+    so the heatmap it is pulled to is elongated along it and the region's affine (from
+    its covariance) turns with the limb; a part of one or three joints (neck, torso) is
+    its centroid at both ends (an isotropic target, centred where the L1 pulls)."""
+    centre = part_matrix(joint_names, num_regions)
+    index = {n: i for i, n in enumerate(joint_names)}
+    m = np.repeat(centre[:, None], 2, axis=1)
+    for p, (_, joints) in enumerate(PARTS[:len(centre)]):
+        if len(joints) == 2:
+            m[p] = 0.0
+            m[p, 0, index[joints[0]]] = m[p, 1, index[joints[1]]] = 1.0
+    return m
+
+
+def part_points(joints: np.ndarray, segments: np.ndarray, device=None,
+                n: int = SEGMENT_POINTS) -> torch.Tensor:
+    """Joints (B, J, 2) as fractions of the side -> (B, P, n, 2) points evenly along each
+    part's bone (segment_matrix), in grid units; their mean is the part's centre."""
+    ends = np.einsum("pej,bjc->bpec", segments, np.asarray(joints, np.float32))
+    t = np.linspace(0.0, 1.0, n, dtype=np.float32)[None, None, :, None]
+    pts = ends[:, :, :1] + t * (ends[:, :, 1:] - ends[:, :, :1])
+    return torch.from_numpy(2.0 * pts - 1.0).to(device)
+
+
+def part_heatmap_loss(log_heatmap: torch.Tensor, points: torch.Tensor,
                       sigma: float = PART_SIGMA) -> torch.Tensor:
-    """Mean KL divergence (nats) from a Gaussian of std `sigma` at each part centre
-    (B, P, 2) to the first P region heatmaps, given as their logs (B, R, h, w): 0 when
-    region k's heatmap is that Gaussian.  A gradient reaches every pixel's logit, also
-    where the heatmap has no mass yet (the L1 on the mean moves only what is there)."""
+    """Mean KL divergence (nats) from each part's target to the first P region heatmaps,
+    given as their logs (B, R, h, w): 0 when region k's heatmap is the target.  The
+    target of part k is the mixture of Gaussians of std `sigma` at its points (B, P, n, 2)
+    (`part_points`; (B, P, 2): one point, a single Gaussian).  A gradient reaches every
+    pixel's logit, also where the heatmap has no mass yet (the L1 on the mean moves only
+    what is there)."""
     from ..regions import make_grid
+    if points.dim() == 3:
+        points = points[:, :, None]
     b, _, h, w = log_heatmap.shape
-    P = targets.shape[1]
-    grid = make_grid(h, w, log_heatmap.device, torch.float32).view(1, 1, h * w, 2)
-    d2 = ((grid - targets.float()[:, :, None, :]) ** 2).sum(-1)              # (B, P, h*w)
-    log_t = F.log_softmax(-d2 / (2.0 * sigma ** 2), dim=-1)
+    P = points.shape[1]
+    grid = make_grid(h, w, log_heatmap.device, torch.float32).view(1, 1, 1, h * w, 2)
+    d2 = ((grid - points.float()[:, :, :, None, :]) ** 2).sum(-1)           # (B, P, n, h*w)
+    log_t = F.log_softmax(torch.logsumexp(-d2 / (2.0 * sigma ** 2), dim=2), dim=-1)
     logq = log_heatmap[:, :P].float().reshape(b, P, h * w)
     return (log_t.exp() * (log_t - logq)).sum(-1).mean()
+
+
+#: pixels within this distance (grid units; 3 % of the side) of a part's bone are that
+#: part's for the mask term; the rest of the frame is left to the losses
+MASK_RADIUS = 0.06
+
+
+def part_mask_loss(mask_logits: torch.Tensor, points: torch.Tensor,
+                   radius: float = MASK_RADIUS) -> torch.Tensor:
+    """Cross-entropy of the flow predictor's masks (B, K + 1, h, w; channel 0 the
+    background, k + 1 region k) on the pixels of the driving frame that lie within
+    `radius` of a part's bone (from its first to its last point (B, P, n, 2),
+    `part_points`; a one-point part is a disk): such a pixel should
+    move with its nearest part's region.  Without it the masks of a briefly trained
+    stage 1 gave every pixel to the torso and background regions, so the hands' regions
+    moved and the frames did not (README, "What limits the arms' travel").  0 when no
+    pixel is near a bone."""
+    from ..regions import make_grid
+    b, _, h, w = mask_logits.shape
+    grid = make_grid(h, w, mask_logits.device, torch.float32).view(1, 1, 1, h * w, 2)
+    a, e = points.float()[:, :, :1], points.float()[:, :, -1:]          # the bone's ends (B, P, 1, 2)
+    ab = e - a
+    t = (((grid[:, :, 0] - a) * ab).sum(-1, keepdim=True)
+         / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)).clamp(0.0, 1.0)
+    d = ((grid[:, :, 0] - (a + t * ab)) ** 2).sum(-1)                       # (B, P, h*w) to the segment
+    dmin, part = d.min(dim=1)
+    label = torch.where(dmin <= radius ** 2, part + 1, torch.full_like(part, -100)).view(b, h, w)
+    if not bool((label >= 0).any()):
+        return mask_logits.float().sum() * 0.0
+    return F.cross_entropy(mask_logits.float(), label, ignore_index=-100)

@@ -224,11 +224,12 @@ class MotionStage(nn.Module):
     """Region predictor + flow + generator with MRAA's training losses."""
 
     def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
-                 heatmap_weight: float = 0.0):
+                 heatmap_weight: float = 0.0, mask_weight: float = 0.0):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
         self.part_weight = float(part_weight)
         self.heatmap_weight = float(heatmap_weight)
+        self.mask_weight = float(mask_weight)
         self.region_predictor = model.region_predictor
         self.flow = model.flow
         self.generator = model.generator
@@ -240,14 +241,16 @@ class MotionStage(nn.Module):
 
     def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS, parts=None):
         """`parts`: None, or the part centres (source, driving) (B, P, 2) of the part prior
-        (parts.py), which adds part_weight x its L1 on the first P region means and
-        heatmap_weight x the KL of their heatmaps to Gaussians at the centres."""
+        (parts.py), which adds part_weight x its L1 on the first P region means, and with
+        heatmap_weight or mask_weight the parts' bone points (source, driving) (B, P, n, 2)
+        after them: heatmap_weight x the KL of the heatmaps to the targets they make,
+        mask_weight x the cross-entropy of the flow's masks on the driving bones' pixels."""
         from ..regions import inv2x2
         want_log = parts is not None and self.heatmap_weight > 0
         src = self.region_predictor(source, log_heatmap=want_log)
         drv = self.region_predictor(driving, log_heatmap=want_log)
-        out = self.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
-        pred = self.generator(source, out["flow"], out["occlusion"])
+        flow_out = self.flow(source, {"mu": drv["mu"], "cov": drv["cov"]}, src)
+        pred = self.generator(source, flow_out["flow"], flow_out["occlusion"])
         perc = pred.new_zeros(())
         for down in self.pyramid:
             p, g = down(pred), down(driving)
@@ -275,10 +278,15 @@ class MotionStage(nn.Module):
             loss = loss + self.part_weight * prior
             out["part_prior"] = prior.detach()
             if want_log:
-                kl = 0.5 * (part_heatmap_loss(src["log_heatmap"], parts[0])
-                            + part_heatmap_loss(drv["log_heatmap"], parts[1]))
+                kl = 0.5 * (part_heatmap_loss(src["log_heatmap"], parts[2])
+                            + part_heatmap_loss(drv["log_heatmap"], parts[3]))
                 loss = loss + self.heatmap_weight * kl
                 out["part_heatmap"] = kl.detach()
+            if self.mask_weight > 0:
+                from .parts import part_mask_loss
+                ce = part_mask_loss(flow_out["mask_logits"], parts[3])
+                loss = loss + self.mask_weight * ce
+                out["part_mask"] = ce.detach()
         return loss, out
 
 
@@ -928,32 +936,36 @@ class MotionRun(StageRun):
 
     stage = "motion"
     PREFETCH = True
-    RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap")
+    RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
+                                          "part_mask")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
-                 part_heatmap: float = 0.0, **kw):
+                 part_heatmap: float = 0.0, part_mask: float = 0.0, **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
-        `part_prior` > 0); `part_prior_steps`: the first steps they act on (0: every step)."""
+        `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
+        `part_prior_steps`: the first steps they act on (0: every step)."""
         super().__init__(*args, **kw)
-        if part_prior < 0 or part_prior_steps < 0 or part_heatmap < 0:
-            raise AngieInputError("--part-prior, --part-heatmap and --part-prior-steps must not "
-                                  "be negative")
-        if part_heatmap > 0 and part_prior <= 0:
-            raise AngieInputError("--part-heatmap is a term of the part prior; give --part-prior "
-                                  "a weight too (e.g. --part-prior 10)")
+        if min(part_prior, part_prior_steps, part_heatmap, part_mask) < 0:
+            raise AngieInputError("--part-prior, --part-heatmap, --part-mask and --part-prior-steps "
+                                  "must not be negative")
+        for name, w in (("--part-heatmap", part_heatmap), ("--part-mask", part_mask)):
+            if w > 0 and part_prior <= 0:
+                raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
+                                      "a weight too (e.g. --part-prior 10)")
         self.part_prior, self.part_prior_steps = float(part_prior), int(part_prior_steps)
-        self.part_heatmap = float(part_heatmap)
+        self.part_heatmap, self.part_mask = float(part_heatmap), float(part_mask)
         self.opts["part_prior"] = self.part_prior
         self.opts["part_prior_steps"] = self.part_prior_steps
-        if self.part_heatmap > 0:            # absent otherwise: older checkpoints resume
-            self.opts["part_heatmap"] = self.part_heatmap
-        self.part_matrix = None
+        for k in ("part_heatmap", "part_mask"):    # absent at 0: older checkpoints resume
+            if getattr(self, k) > 0:
+                self.opts[k] = getattr(self, k)
+        self.part_matrix = self.segments = None
 
     @classmethod
     def options_from_args(cls, a) -> dict:
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
-                "part_heatmap": a.part_heatmap}
+                "part_heatmap": a.part_heatmap, "part_mask": a.part_mask}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -967,6 +979,8 @@ class MotionRun(StageRun):
         prior = {"weight": self.part_prior, "steps": self.part_prior_steps}
         if self.part_heatmap > 0:
             prior["heatmap"] = self.part_heatmap
+        if self.part_mask > 0:
+            prior["mask"] = self.part_mask
         return {"part_prior": json.dumps(prior),
                 "region_parts": json.dumps(region_parts(self.cfg.num_regions))}
 
@@ -980,7 +994,7 @@ class MotionRun(StageRun):
     def setup(self, model):
         vgg = VGG19Features.from_file(self.vgg19).to(self.dist.device) if self.vgg19 else None
         if self.part_prior > 0:
-            from .parts import part_matrix
+            from .parts import part_matrix, segment_matrix
             names = None
             for vi in range(len(self.ds.videos)):
                 if self.ds.joints(vi) is None:
@@ -995,7 +1009,8 @@ class MotionRun(StageRun):
                                           f"('{self.ds.video_dir(vi)}'); prepare them again")
                 names = vn
             self.part_matrix = part_matrix(names, self.cfg.num_regions)
-        module = MotionStage(model, vgg, self.part_prior, self.part_heatmap)
+            self.segments = segment_matrix(names, self.cfg.num_regions)
+        module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
@@ -1007,8 +1022,11 @@ class MotionRun(StageRun):
         tps = RandomTPS(self.batch, dev, gen, **TPS)
         batch = (frames_to_tensor(got[0], dev), frames_to_tensor(got[1], dev), tps)
         if prior:
-            from .parts import part_targets
-            batch += (tuple(part_targets(j, self.part_matrix, dev) for j in got[2:]),)
+            from .parts import part_points, part_targets
+            parts = tuple(part_targets(j, self.part_matrix, dev) for j in got[2:])
+            if self.part_heatmap > 0 or self.part_mask > 0:
+                parts += tuple(part_points(j, self.segments, dev) for j in got[2:])
+            batch += (parts,)
         return batch
 
 
@@ -1346,6 +1364,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: weight of the part prior's heatmap term, a KL pulling region "
                         "k's heatmap to a small Gaussian at part k's centre (with --part-prior; "
                         "default 0: the L1 on the means only)")
+    p.add_argument("--part-mask", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of the part prior's mask term, a cross-entropy giving "
+                        "the pixels near part k's bone to region k's motion in the flow's masks "
+                        "(with --part-prior; default 0: off)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")

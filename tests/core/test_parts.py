@@ -80,6 +80,54 @@ def test_the_heatmap_term_is_zero_at_the_target_and_pulls_where_there_is_no_mass
     assert torch.isfinite(g).all() and float(g[d2.view(-1).argmin()]) < 0   # raise the part's logit
 
 
+def test_bone_targets_are_centred_on_the_parts_and_lie_along_the_bones():
+    """part_points: its points' mean is each part's centre (the L1's target); a two-joint
+    part's target prefers a heatmap elongated along the bone over the same one across it."""
+    from core.regions import make_grid
+    names = ["head_top", "nose", "neck", "r_shoulder", "l_shoulder", "r_elbow", "l_elbow",
+             "r_wrist", "l_wrist", "r_hand_tip", "l_hand_tip", "r_hip", "l_hip"]
+    rng = np.random.default_rng(1)
+    joints = rng.uniform(0.2, 0.8, size=(4, 13, 2)).astype(np.float32)
+    seg = P.segment_matrix(names, 10)
+    pts = P.part_points(joints, seg)
+    assert pts.shape == (4, 10, P.SEGMENT_POINTS, 2)
+    assert torch.allclose(pts.mean(2), P.part_targets(joints, P.part_matrix(names, 10)), atol=1e-5)
+    assert torch.allclose(pts[:, 1, 0], pts[:, 1, -1]) and torch.allclose(pts[:, 2, 0], pts[:, 2, -1])
+    # a forearm from (-0.3, -0.3) to (0.3, 0.3): a heatmap along that diagonal beats one across it
+    bone = torch.stack([torch.linspace(-0.3, 0.3, P.SEGMENT_POINTS)] * 2, -1)[None, None]
+    h = w = 32
+    g = make_grid(h, w).view(-1, 2)
+    along = g @ torch.tensor([1.0, 1.0]) / 2 ** 0.5
+    across = g @ torch.tensor([1.0, -1.0]) / 2 ** 0.5
+
+    def logq(major, minor):
+        return torch.log_softmax(-(major ** 2 / 0.08 + minor ** 2 / 0.004), 0).view(1, 1, h, w)
+    assert P.part_heatmap_loss(logq(along, across), bone) < 0.5 * P.part_heatmap_loss(logq(across, along), bone)
+
+
+def test_the_mask_term_gives_the_pixels_near_a_bone_to_its_region():
+    """part_mask_loss: masks that give a bone's pixels to that part's region (channel
+    k + 1) score low, masks that give them to the background or to another region score
+    high; pixels far from every bone do not count; no bone in the frame: 0."""
+    from core.regions import make_grid
+    h = w = 32
+    K = 10
+    g = make_grid(h, w).view(h, w, 2)
+    pts = torch.full((1, K, P.SEGMENT_POINTS, 2), 5.0)          # every part far outside
+    pts[0, 6] = torch.stack([torch.linspace(-0.5, 0.5, P.SEGMENT_POINTS), torch.zeros(P.SEGMENT_POINTS)], -1)
+    dx = (g[..., 0].abs() - 0.5).clamp_min(0)                 # distance to the segment
+    near = dx ** 2 + g[..., 1] ** 2 <= P.MASK_RADIUS ** 2
+    good = torch.zeros(1, K + 1, h, w)
+    good[0, 7][near] = 10.0                                      # region 6 = channel 7 on the bone
+    bad = torch.zeros(1, K + 1, h, w)
+    bad[0, 0][near] = 10.0                                       # the background there
+    assert float(P.part_mask_loss(good, pts)) < 1e-3 < 5.0 < float(P.part_mask_loss(bad, pts))
+    far = good.clone()
+    far[0, 3][~near] = 50.0                                      # whatever happens off the bone
+    assert abs(float(P.part_mask_loss(far, pts)) - float(P.part_mask_loss(good, pts))) < 1e-6
+    assert float(P.part_mask_loss(good, torch.full_like(pts, 5.0))) == 0.0
+
+
 def test_frame_pairs_with_joints_draw_the_same_frames(joint_data):
     data, _, cfg = joint_data
     ds = ClipDataset(data, "train", cfg)
@@ -115,7 +163,7 @@ def test_the_part_prior_ties_regions_to_parts(joint_data, tmp_path):
         run = str(tmp_path / name)
         assert T.main(["--stage", "motion", "--config", cfg_path, "--data", data, "--out", run,
                        "--steps", "40", "--batch", "4", "--lr", "1e-3", "--part-prior", str(w),
-                       "--part-heatmap", str(hm), "--log-every", "100"]) == 0
+                       "--part-heatmap", str(hm), "--part-mask", str(hm), "--log-every", "100"]) == 0
         runs[name] = run
     free, prior = (_part_error(runs[n], data, cfg) for n in ("free", "prior"))
     assert prior < 0.6 * free, (prior, free)
@@ -123,11 +171,11 @@ def test_the_part_prior_ties_regions_to_parts(joint_data, tmp_path):
     assert json.loads(meta["region_parts"]) == [p for p, _ in P.PARTS]
     assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0}
     assert "region_parts" not in read_header(os.path.join(runs["free"], "motion.safetensors"))[0]
-    # the heatmap term: its KL falls below the L1-only run's, and the header says it was on
+    # the heatmap and mask terms: the KL falls below the L1-only run's, the header says so
     kl = {n: _part_heatmap_kl(runs[n], data, cfg) for n in ("prior", "heatmap")}
     assert kl["heatmap"] < 0.8 * kl["prior"], kl
     meta = read_header(os.path.join(runs["heatmap"], "motion.safetensors"))[0]
-    assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0, "heatmap": 1.0}
+    assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0, "heatmap": 1.0, "mask": 1.0}
 
 
 def _part_heatmap_kl(run, data, cfg) -> float:
@@ -141,12 +189,15 @@ def _part_heatmap_kl(run, data, cfg) -> float:
     return float(P.part_heatmap_loss(out["log_heatmap"], P.part_targets(ds.joints(0), m)))
 
 
-def test_the_heatmap_term_without_the_prior_is_refused(joint_data, tmp_path):
+@pytest.mark.parametrize("term", ["--part-heatmap", "--part-mask"])
+def test_a_term_of_the_prior_without_the_prior_is_refused(joint_data, tmp_path, term):
     data, cfg_path, _ = joint_data
     r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
-                  "--out", tmp_path / "run", "--steps", "2", "--part-heatmap", "1"])
+                  "--out", tmp_path / "run", "--steps", "2", term, "1"])
     assert r.returncode == 2, r.stderr
-    assert "give --part-prior a weight" in r.stderr.strip().splitlines()[-1]
+    last = r.stderr.strip().splitlines()[-1]
+    assert term in last and "give --part-prior a weight" in last
+    assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
 
 
 def test_the_part_prior_without_joints_is_refused_in_one_line(synth_data, tmp_path):
