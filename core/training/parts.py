@@ -3,10 +3,11 @@ parts, the prior whose absence the supplement (D) names as ANGIE's failure mode.
 
 Region k < len(PARTS) is pulled towards the centroid of part k's 2D joints (synthetic
 footage carries them in joints.npy; see data.ClipDataset.joints) by an L1 on its mean,
-in the regions' grid units ([-1, 1]), and optionally (`part_heatmap_loss`) its heatmap
-towards a small Gaussian at that centre: the L1 alone let a hand's region spread over
-the forearm and torso, its mean travelling a quarter of the hand's way (README, "What
-limits the arms' travel").  Regions beyond the parts stay unsupervised.
+in the regions' grid units ([-1, 1]).  Two optional terms: `part_heatmap_loss` pulls its
+heatmap towards Gaussians along the part's bone (the L1 alone let a hand's region spread
+over the forearm and torso, its mean travelling a third of the hand's way), and
+`part_mask_loss` gives the flow's masks the pixels near a bone to that part's region
+(README, "What limits the arms' travel").  Regions beyond the parts stay unsupervised.
 """
 from __future__ import annotations
 
