@@ -77,14 +77,10 @@ def drift_anchor(cfg, opts: GenerateOptions) -> float:
 
 
 #: native frames per block of the motion stage (VQ decoder, drift-anchored sum,
-#: refinement, a multiple of the 8 frames of a code): a job of at most
-#: MOTION_BLOCK + 2 * REFINE_MARGIN frames (6 min 50 s at 25 fps) is one block, the
-#: whole-sequence computation exactly; longer jobs hold one block's temporaries at a time
+#: refinement, a multiple of the 8 frames of a code): a job of at most MOTION_BLOCK
+#: frames (5 min 28 s at 25 fps) is one block; longer jobs hold one block's temporaries
+#: at a time, and the refinement's per-frame features and states (MotionRefiner.forward_blocked)
 MOTION_BLOCK = 8192
-#: frames of MFCC context the refinement's BiLSTM reads on each side of a block: the
-#: residuals of the kept frames agree with the whole-sequence BiLSTM's within the
-#: tolerance tests/core/test_infer.py states
-REFINE_MARGIN = 1024
 #: codes of context the VQ decoder reads on each side of a block (its three k3
 #: convolutions after x2 upsampling see less than 2 codes either way)
 VQ_MARGIN = 4
@@ -105,8 +101,8 @@ def predict_motion(model, mfcc, onset_codes: np.ndarray, mu0: torch.Tensor,
 
     `codes` = (codes_mu, codes_L) replaces the GPT (ablations, ground truth);
     ref_condition=False gives the GPT the mean reference instead of mu0, Lp0 (ablation).
-    Beyond `block` (default MOTION_BLOCK) frames plus the margins the VQ decoder, the sum
-    and the refinement run block by block with margins (memory flat in the length)."""
+    Beyond `block` (default MOTION_BLOCK) frames the VQ decoder, the sum and the
+    refinement run block by block, the same numbers as one block within float error."""
     from .regions import anchor_decay, from_deltas, positive_L
     dev = mu0.device
     K = model.cfg.num_regions
@@ -126,7 +122,7 @@ def predict_motion(model, mfcc, onset_codes: np.ndarray, mu0: torch.Tensor,
     decay = anchor_decay(drift_anchor(model.cfg, opts), NATIVE_FPS)
     block = int(block or MOTION_BLOCK)
     block = max(8, block // 8 * 8)
-    if n_native > block + 2 * REFINE_MARGIN:
+    if n_native > block:
         mu, Lp = _blocked_motion(model, mfcc, codes_mu, codes_L, mu0, Lp0, opts, decay, block)
         return Motion(mu, Lp, codes_mu[0], codes_L[0])
     d_mu, d_L = model.vq.decode_codes(codes_mu, codes_L)          # (1, 2K, T), (1, 3K, T)
@@ -150,9 +146,9 @@ def predict_motion(model, mfcc, onset_codes: np.ndarray, mu0: torch.Tensor,
 
 def _blocked_motion(model, mfcc, codes_mu, codes_L, mu0, Lp0, opts, decay: float, block: int):
     """predict_motion's VQ decoding, sum and refinement, `block` native frames at a time:
-    the decoder reads VQ_MARGIN codes and the refiner REFINE_MARGIN frames beyond each
-    side; the drift-anchored sum carries its state from block to block (the same
-    recurrence).  -> (mu (T, K, 2), Lp (T, K, 3))."""
+    the decoder reads VQ_MARGIN codes beyond each side; the drift-anchored sum and the
+    refinement's BiLSTM carry their states from block to block (the same recurrences).
+    -> (mu (T, K, 2), Lp (T, K, 3))."""
     from .regions import positive_L
     dev = mu0.device
     K = model.cfg.num_regions
@@ -162,6 +158,11 @@ def _blocked_motion(model, mfcc, codes_mu, codes_L, mu0, Lp0, opts, decay: float
     mu_out = torch.empty(n_native, K, 2, device=dev)
     Lp_out = torch.empty(n_native, K, 3, device=dev)
     y_mu = y_L = None                       # the sum's state after the previous block
+    res_all = None
+    if opts.refine:
+        def rows(a, b):
+            return torch.from_numpy(np.require(_windows(mfcc, a, b), np.float32, ['C', 'W'])).to(dev)[None]
+        res_all = model.refine.forward_blocked(rows, n_native, block, chunk=REFINE_CHUNK)[0]
     for a in range(0, n_native, block):
         b = min(n_native, a + block)
         # deltas of frames a..b-1 (zero past the codes: hold still)
@@ -181,10 +182,8 @@ def _blocked_motion(model, mfcc, codes_mu, codes_L, mu0, Lp0, opts, decay: float
             d_L[:, 0] = 0
         mu, y_mu = _integrate(d_mu, mu0[None], decay, y_mu)
         Lp, y_L = _integrate(d_L, Lp0[None], decay, y_L)
-        if opts.refine:
-            lo, hi = max(0, a - REFINE_MARGIN), min(n_native, b + REFINE_MARGIN)
-            m = torch.from_numpy(np.require(_windows(mfcc, lo, hi), np.float32, ['C', 'W'])).to(dev)[None]
-            res = model.refine(m, chunk=REFINE_CHUNK)[:, a - lo:b - lo]
+        if res_all is not None:
+            res = res_all[None, a:b]
             mu = mu + res[..., :2]
             Lp = Lp + res[..., 2:]
         mu_out[a:b] = mu[0]

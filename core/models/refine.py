@@ -98,14 +98,54 @@ class MotionRefiner(nn.Module):
         whole sequence.  Up to `chunk` frames this is exactly the unchunked result."""
         if mfcc.dim() != 4 or mfcc.shape[2:] != (self.window, self.n_mfcc):
             raise ValueError(f"mfcc must be (B, T, {self.window}, {self.n_mfcc}), got {tuple(mfcc.shape)}")
+        h, _ = self.lstm(self.forward_features(mfcc, chunk))
+        return self.head(h)
+
+    def forward_blocked(self, rows, T: int, block: int, chunk: int | None = None) -> torch.Tensor:
+        """forward() on one sequence of T frames read `block` frames at a time: rows(a, b)
+        gives the MFCC windows of frames a..b-1 as (1, b - a, window, n_mfcc).  Each LSTM
+        direction runs over the blocks in its own order with its state carried from block
+        to block, layer after layer, so the residuals (1, T, K, 5) are the whole-sequence
+        BiLSTM's (float rounding aside) for any weights; what is held is the per-frame
+        features and states (D + 2 * lstm_hidden floats a frame), never a block's encoder
+        activations beyond `chunk` frames."""
+        block = max(1, int(block))
+        spans = [(a, min(T, a + block)) for a in range(0, T, block)]
+        x = torch.cat([self.forward_features(rows(a, b), chunk) for a, b in spans], dim=1)
+        H, L = self.lstm.hidden_size, self.lstm.num_layers
+        for layer in range(L):
+            out = x.new_empty(1, T, 2 * H)
+            for reverse in (False, True):
+                lstm = self._direction(layer, reverse).to(x.device)
+                state = None
+                for a, b in (reversed(spans) if reverse else spans):
+                    seg = x[:, a:b].flip(1) if reverse else x[:, a:b]
+                    o, state = lstm(seg, state)
+                    out[:, a:b, H * reverse:H * (reverse + 1)] = o.flip(1) if reverse else o
+            x = out
+        return torch.cat([self.head(x[:, a:b]) for a, b in spans], dim=1)
+
+    def forward_features(self, mfcc: torch.Tensor, chunk: int | None = None) -> torch.Tensor:
+        """The audio encoder's per-frame features (B, T, D) of MFCC windows (B, T, W, M),
+        `chunk` frames at a time."""
         B, T = mfcc.shape[:2]
         W, M = self.window, self.n_mfcc
         step = T if not chunk or chunk >= T else int(chunk)
         x = (mfcc - self.mfcc_mean) / self.mfcc_std
         feats = [self.encoder(x[:, a:a + step].reshape(-1, 1, W, M)).view(B, -1, self.encoder.out_dim)
                  for a in range(0, T, step)]
-        h, _ = self.lstm(feats[0] if len(feats) == 1 else torch.cat(feats, dim=1))
-        return self.head(h)
+        return feats[0] if len(feats) == 1 else torch.cat(feats, dim=1)
+
+    def _direction(self, layer: int, reverse: bool) -> nn.LSTM:
+        """One direction of one layer of the BiLSTM as a unidirectional nn.LSTM that
+        shares its weights (forward_blocked carries each direction's state separately)."""
+        sfx = f"_l{layer}" + ("_reverse" if reverse else "")
+        one = nn.LSTM(self.lstm.input_size if layer == 0 else 2 * self.lstm.hidden_size,
+                      self.lstm.hidden_size, batch_first=True, bias=self.lstm.bias)
+        for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+            if hasattr(self.lstm, name + sfx):
+                setattr(one, name + "_l0", getattr(self.lstm, name + sfx))
+        return one
 
     def loss(self, mfcc: torch.Tensor, target_residual: torch.Tensor) -> torch.Tensor:
         """L1 between the predicted and the target residuals (B, T, K, 5), in units of

@@ -264,13 +264,11 @@ def test_another_drift_anchor_only_without_refinement(tiny_model):
 
 
 def test_motion_in_blocks_agrees_with_the_whole_sequence(monkeypatch, one_thread):
-    """Issue 19: beyond one block the motion stage runs block by block with margins.
-    On the shipped model: without refinement (VQ decoder with code margins, the drift
-    anchor's sum carried from block to block, also the plain sum of anchor 0) every
-    frame within float error of the whole sequence; the refinement's BiLSTM reads
-    REFINE_MARGIN frames beyond each block, and its error shrinks as the margin grows
-    (the default margin's error on 10 minutes is in the README); resampling in blocks
-    gives the same numbers."""
+    """Issue 19: beyond one block the motion stage runs block by block.  On the shipped
+    model, with and without refinement (VQ decoder with code margins, the drift anchor's
+    sum and the refinement's BiLSTM carrying their states from block to block, also the
+    plain sum of anchor 0), every frame within float error of the whole sequence, also
+    at the seams; resampling in blocks gives the same numbers."""
     from core import audio as audio_mod
     from core import motion as M
     from core.images import load_reference
@@ -279,26 +277,19 @@ def test_motion_in_blocks_agrees_with_the_whole_sequence(monkeypatch, one_thread
     model = load_model(helpers.SAMPLE_MODEL)
     r = FrameRenderer(model, load_reference(os.path.join(ROOT, "samples", "speaker.png"),
                                             model.cfg.image_size)[0])
-    default_margin = M.REFINE_MARGIN
-    n = 2 * default_margin + 500        # blocks of 400 frames even with the default margin
+    n = 1300                            # blocks of 400 frames and a short last one
     mfcc, codes = audio_mod.motion_inputs(speechlike(n / 25 + 0.5), n, model.cfg)
-    monkeypatch.setattr(M, "REFINE_MARGIN", 96)
 
     def run(opts, block=None):
         return M.predict_motion(model, mfcc, codes, r.mu0, r.Lp0, opts, block=block)
-    for opts in (GenerateOptions(refine=False), GenerateOptions(refine=False, anchor_s=0.0)):
+    for opts in (GenerateOptions(refine=False), GenerateOptions(refine=False, anchor_s=0.0),
+                 GenerateOptions()):
         whole, blocked = run(opts), run(opts, block=400)
         assert torch.equal(whole.codes_mu, blocked.codes_mu)
         assert (whole.mu - blocked.mu).abs().max() < 1e-5 and (whole.Lp - blocked.Lp).abs().max() < 1e-5
     ref = run(GenerateOptions())
-    errs = []
-    # how far the BiLSTM's state reaches is the model's: the shipped model's error was
-    # 0.031 / 0.022 / 0.015 at margins 16 / 96 / 512 and 8e-6 at the default 1024
-    for margin in (96, default_margin):
-        monkeypatch.setattr(M, "REFINE_MARGIN", margin)
-        got = run(GenerateOptions(), block=400)
-        errs.append(max(float((got.mu - ref.mu).abs().max()), float((got.Lp - ref.Lp).abs().max())))
-    assert errs[1] < 5e-3 and errs[1] < 0.6 * errs[0], errs
+    plain = run(GenerateOptions(refine=False))
+    assert (ref.mu - plain.mu).abs().max() > 1e-3       # the refinement is there to agree on
     mu, Lp = resample_motion(ref, 1500, 37.5)
     monkeypatch.setattr(M, "_RESAMPLE_BLOCK", 97)
     mu2, Lp2 = resample_motion(ref, 1500, 37.5)

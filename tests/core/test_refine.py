@@ -109,3 +109,27 @@ def test_refiner_normalisation_units():
     r.set_normalisation(mean, std, res)
     torch.testing.assert_close(r(mfcc * std + mean), base * 1e-3)
     torch.testing.assert_close(r.loss(mfcc * std + mean, target * 1e-3), base_loss)
+
+
+@pytest.mark.parametrize("layers", [1, 2])
+def test_blocked_refiner_is_the_whole_sequence_for_any_weights(layers):
+    """forward_blocked carries each LSTM direction's state across blocks, so random
+    weights (whose state may reach arbitrarily far) give the whole-sequence residuals,
+    block sizes that divide T or not; the features are encoded chunk by chunk."""
+    import dataclasses
+    cfg = tiny()
+    cfg = dataclasses.replace(cfg, refine=dataclasses.replace(cfg.refine, lstm_layers=layers))
+    torch.manual_seed(layers)
+    ref = MotionRefiner(cfg).eval()
+    torch.nn.init.normal_(ref.out.weight, std=0.3)      # residuals big enough to compare
+    T = 150
+    mfcc = torch.randn(1, T, cfg.audio.mfcc_window, cfg.audio.n_mfcc)
+    with torch.no_grad():
+        whole = ref(mfcc)
+        for block in (40, 50, 149, 500):
+            got = ref.forward_blocked(lambda a, b: mfcc[:, a:b], T, block, chunk=16)
+            assert got.shape == whole.shape
+            assert (got - whole).abs().max() < 1e-5 * whole.abs().max(), block
+        # a state that is not carried would differ: the check above can fail
+        cut = torch.cat([ref(mfcc[:, :50]), ref(mfcc[:, 50:])], 1)
+        assert (cut - whole).abs().max() > 1e-3 * whole.abs().max()
