@@ -159,15 +159,20 @@ def _write_png(path, img):
 # --------------------------------------------------------------------------- peak
 def peak_kernels(device) -> dict:
     """name -> (fn, flops): per precision (fp32, bf16; fp16 too on a GPU) a large matmul and
-    a large 3x3 convolution, contiguous and channels-last ("bf16_conv3x3_channels_last")."""
+    a large 3x3 convolution, contiguous and channels-last ("bf16_conv3x3_channels_last").
+    A CPU without bf16 hardware emulates bf16 some 50x slower than its fp32, so there its
+    bf16 kernels are smaller (matmul 1/64, convolution 1/32 of the FLOPs: the rate, not
+    the time, is what is reported)."""
     import torch
     import torch.nn.functional as F
     gpu = device.type == "cuda"
-    n = 8192 if gpu else 2048
-    shape = (32, 256, 64, 64) if gpu else (2, 256, 64, 64)
-    conv_flops = 2.0 * shape[0] * 256 * 256 * 9 * shape[2] * shape[3]
+    emulated = not gpu and not _cpu_bf16()
     out = {}
     for name, dtype in [("fp32", torch.float32), ("bf16", torch.bfloat16)] + ([("fp16", torch.float16)] if gpu else []):
+        small = emulated and name == "bf16"
+        n = 8192 if gpu else (512 if small else 2048)
+        shape = (32, 256, 64, 64) if gpu else ((1, 256, 16, 16) if small else (2, 256, 64, 64))
+        conv_flops = 2.0 * shape[0] * 256 * 256 * 9 * shape[2] * shape[3]
         a = torch.randn(n, n, device=device).to(dtype)
         b = torch.randn(n, n, device=device).to(dtype)
         x = torch.randn(*shape, device=device).to(dtype)
@@ -890,8 +895,8 @@ def main(argv: list[str]) -> int:
         stages = tuple(x for x in a.train_stages.split(",") if x)
         if not stages or any(x not in TRAIN_BENCH_BATCH for x in stages):
             raise AngieInputError(f"--train-stages '{a.train_stages}': choose from motion, vq, gpt")
-        r = train_bench(configs, device=a.device, threads=a.threads, image_size=a.image_size, reps=a.reps,
-                        log=log, stages=stages)
+        r = train_bench(configs, precisions=train_bench_precisions(a.precision, a.device, log), device=a.device,
+                        threads=a.threads, image_size=a.image_size, reps=a.reps, log=log, stages=stages)
         keys = ("train_steps_per_s", "train_speedup_bf16", "train_utilisation")
         print(json.dumps({k: r[k] for k in keys}, indent=1, default=float))
         bad = [v for c in r["train_steps_per_s"].values() for st in c.values() for v in st.values()
@@ -973,6 +978,19 @@ def _train_step_fn(stage: str, cfg, device, precision: str):
         opt.step()
         return float(loss.detach())
     return step
+
+
+def train_bench_precisions(precision: str, device: str, log=print) -> tuple:
+    """--train's precisions: one when asked for; auto: fp32 and bf16, but fp32 alone on a
+    CPU without bf16 hardware (it emulates bf16 some 50x slower, minutes per step at 128 px:
+    ask for --precision bf16 to time it anyway)."""
+    if precision != "auto":
+        return (precision,)
+    from ..runtime import resolve_device
+    if resolve_device(device).type == "cpu" and not _cpu_bf16():
+        log("bench --train: this CPU has no bf16 hardware: fp32 only (--precision bf16 times bf16)")
+        return ("fp32",)
+    return ("fp32", "bf16")
 
 
 def train_bench(configs=("tiny", "paper"), precisions=("fp32", "bf16"), device="auto", threads=None,

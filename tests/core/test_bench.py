@@ -65,21 +65,41 @@ def test_bench_fp32_on_request(tmp_path):
 
 
 def test_train_bench_reports_steps_per_second_per_stage_and_precision(tmp_path):
-    out = tmp_path / "train.json"
-    # the gpt stage has a test of its own (below)
-    assert bench.main(["--train", "--config", "tiny", "--reps", "1", "--device", "cpu",
-                       "--train-stages", "motion,vq", "--json", str(out)]) == 0
-    r = json.loads(out.read_text())
+    # both precisions on any CPU (bf16 is correct everywhere, only slow without the
+    # hardware, where auto times fp32 alone); the gpt stage has a test of its own (below)
+    from core.render import cpu_has_bf16
+    hw = cpu_has_bf16()
+    r = bench.train_bench(("tiny",), precisions=("fp32", "bf16"), device="cpu", reps=1,
+                          log=lambda s: None, stages=("motion", "vq"))
     sps = r["train_steps_per_s"]["tiny@64"]
     for stage in ("motion", "vq"):
         for p in ("fp32", "bf16"):
             assert math.isfinite(sps[stage][p]) and sps[stage][p] > 0
-            assert 0 < r["train_utilisation"]["tiny@64"][stage][p] < 2
+            # against an emulated bf16's peak (no bf16 hardware) autocast's fp32 ops exceed it
+            assert 0 < r["train_utilisation"]["tiny@64"][stage][p] < (2 if p == "fp32" or hw else 1e3)
             # same weights and batch: the first losses agree within bf16's rounding
         la, lb = (r["loss_first_step"]["tiny@64"][stage][p] for p in ("fp32", "bf16"))
         assert abs(la - lb) <= 0.05 * abs(la) + 1e-6
         assert r["train_gflop_per_step"]["tiny@64"][stage] > 0
     assert r["train_speedup_bf16"]["tiny@64"]["motion"] > 0
+
+
+def test_train_bench_precisions_follow_the_hardware(monkeypatch):
+    """auto: fp32 and bf16 where the CPU has bf16 hardware, fp32 alone where it would
+    emulate bf16; an explicit precision is timed alone; the peak kernels of an emulated
+    bf16 are smaller (the rate is reported, the time would be minutes)."""
+    from core.render import cpu_has_bf16
+    logged = []
+    expect = ("fp32", "bf16") if cpu_has_bf16() else ("fp32",)
+    assert bench.train_bench_precisions("auto", "cpu", logged.append) == expect
+    assert bool(logged) == (not cpu_has_bf16())
+    assert bench.train_bench_precisions("bf16", "cpu") == ("bf16",)
+    for hardware in (True, False):
+        monkeypatch.setattr(bench, "_cpu_bf16", lambda h=hardware: h)
+        k = bench.peak_kernels(torch.device("cpu"))
+        ratio = k["bf16_matmul"][1] / k["fp32_matmul"][1]
+        assert ratio == (1.0 if hardware else 1 / 64)
+        assert k["bf16_conv3x3"][1] / k["fp32_conv3x3"][1] == (1.0 if hardware else 1 / 32)
 
 
 def test_train_bench_times_the_gpt_stage_when_asked(tmp_path):
