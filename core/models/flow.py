@@ -95,7 +95,8 @@ class FlowPredictor(nn.Module):
         mask = F.softmax(mask_logits, dim=1)
         flow = torch.einsum("bkhw,bkhwi->bhwi", mask, motions)
         occlusion = torch.sigmoid(occ_logits)
-        return {"flow": flow, "mask": mask, "mask_logits": mask_logits, "occlusion": occlusion}
+        return {"flow": flow, "mask": mask, "mask_logits": mask_logits, "occlusion": occlusion,
+                "occlusion_logits": occ_logits}
 
     def forward(self, source_image: torch.Tensor, driving_regions: dict, source_regions: dict) -> dict:
         return self.forward_prepared(self.prepare_source(source_image, source_regions), driving_regions)

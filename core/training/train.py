@@ -224,9 +224,10 @@ class MotionStage(nn.Module):
     """Region predictor + flow + generator with MRAA's training losses."""
 
     def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
-                 heatmap_weight: float = 0.0, mask_weight: float = 0.0):
+                 heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
+        self.occlusion_weight = float(occlusion_weight)
         self.part_weight = float(part_weight)
         self.heatmap_weight = float(heatmap_weight)
         self.mask_weight = float(mask_weight)
@@ -272,6 +273,10 @@ class MotionStage(nn.Module):
         l1 = (pred.detach() - driving).abs().mean()
         out = {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
                "eq_affine": eq_affine.detach(), "l1": l1}
+        if self.occlusion_weight > 0:
+            bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"])
+            loss = loss + self.occlusion_weight * bce
+            out["occlusion"] = bce.detach()
         if parts is not None:
             from .parts import part_heatmap_loss, part_prior_loss
             prior = 0.5 * (part_prior_loss(src["mu"], parts[0]) + part_prior_loss(drv["mu"], parts[1]))
@@ -288,6 +293,29 @@ class MotionStage(nn.Module):
                 loss = loss + self.mask_weight * ce
                 out["part_mask"] = ce.detach()
         return loss, out
+
+
+#: mean absolute RGB error (0..1, at the occlusion map's resolution) above which the warped
+#: source counts as wrong there: occlusion_target_loss's target is 0 (to be inpainted)
+OCCLUSION_TAU = 0.1
+
+
+def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, driving: torch.Tensor,
+                          flow: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy of the occlusion map (logits (B, 1, h, w)) against where the
+    source warped by the (detached) flow shows the driving frame: 1 where they agree
+    within OCCLUSION_TAU, 0 where they do not (a limb that moved away leaves its old
+    place in the warp, and the map is to hand that place to the generator's decoder).
+    Without it the map saturated at 1 everywhere (min 0.984 on the shipped small model),
+    every frame was the warped source, and a moved arm left a ghost behind."""
+    from ..regions import warp
+    h, w = occ_logits.shape[2:]
+    with torch.no_grad():
+        warped = warp(source, flow.detach().float())
+        err = F.adaptive_avg_pool2d(warped, (h, w)) - F.adaptive_avg_pool2d(driving, (h, w))
+        err = err.abs().mean(1, keepdim=True)
+        target = (err < OCCLUSION_TAU).to(occ_logits.dtype)
+    return F.binary_cross_entropy_with_logits(occ_logits, target)
 
 
 def trajectory_l1(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -937,18 +965,19 @@ class MotionRun(StageRun):
     stage = "motion"
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
-                                          "part_mask")
+                                          "part_mask", "occlusion_target")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
-                 part_heatmap: float = 0.0, part_mask: float = 0.0, **kw):
+                 part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0, **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
-        `part_prior_steps`: the first steps they act on (0: every step)."""
+        `part_prior_steps`: the first steps they act on (0: every step);
+        `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map)."""
         super().__init__(*args, **kw)
-        if min(part_prior, part_prior_steps, part_heatmap, part_mask) < 0:
-            raise AngieInputError("--part-prior, --part-heatmap, --part-mask and --part-prior-steps "
-                                  "must not be negative")
+        if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target) < 0:
+            raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps and "
+                                  "--occlusion-target must not be negative")
         for name, w in (("--part-heatmap", part_heatmap), ("--part-mask", part_mask)):
             if w > 0 and part_prior <= 0:
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
@@ -957,7 +986,8 @@ class MotionRun(StageRun):
         self.part_heatmap, self.part_mask = float(part_heatmap), float(part_mask)
         self.opts["part_prior"] = self.part_prior
         self.opts["part_prior_steps"] = self.part_prior_steps
-        for k in ("part_heatmap", "part_mask"):    # absent at 0: older checkpoints resume
+        self.occlusion_target = float(occlusion_target)
+        for k in ("part_heatmap", "part_mask", "occlusion_target"):   # absent at 0: older checkpoints resume
             if getattr(self, k) > 0:
                 self.opts[k] = getattr(self, k)
         self.part_matrix = self.segments = None
@@ -965,7 +995,8 @@ class MotionRun(StageRun):
     @classmethod
     def options_from_args(cls, a) -> dict:
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
-                "part_heatmap": a.part_heatmap, "part_mask": a.part_mask}
+                "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
+                "occlusion_target": a.occlusion_target}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1010,7 +1041,8 @@ class MotionRun(StageRun):
                 names = vn
             self.part_matrix = part_matrix(names, self.cfg.num_regions)
             self.segments = segment_matrix(names, self.cfg.num_regions)
-        module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask)
+        module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask,
+                             self.occlusion_target)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
@@ -1368,6 +1400,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: weight of the part prior's mask term, a cross-entropy giving "
                         "the pixels near part k's bone to region k's motion in the flow's masks "
                         "(with --part-prior; default 0: off)")
+    p.add_argument("--occlusion-target", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of a cross-entropy teaching the occlusion map where the "
+                        "warped source disagrees with the driving frame, for the generator to fill "
+                        "(any footage; default 0: MRAA's unsupervised map, which saturated at 1)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")

@@ -409,3 +409,41 @@ def test_stage_options_apply_with_stage_as_with_all():
     assert T._stage_opts(a, "vq", tiny())[:2] == (9, T.DEFAULT_BATCH["vq"])
     a = T._parser().parse_args(["--all", *base])
     assert T._stage_opts(a, "motion", tiny())[:2] == (5, 3)
+
+
+def test_the_occlusion_target_is_zero_where_the_warp_shows_the_wrong_picture():
+    """A square that moved: with the identity flow the warped source shows it at its old
+    place and not at its new one, so both places get target 0 and the rest 1; a map that
+    agrees costs little, the saturated map of 1 everywhere costs much more."""
+    from core.regions import make_grid
+    src = torch.zeros(1, 3, 32, 32)
+    drv = torch.zeros(1, 3, 32, 32)
+    src[..., 4:12, 4:12] = 1.0
+    drv[..., 4:12, 20:28] = 1.0
+    flow = make_grid(32, 32, src.device, src.dtype)[None]
+    target = torch.ones(1, 1, 16, 16)
+    target[..., 2:6, 2:6] = 0
+    target[..., 2:6, 10:14] = 0
+    agree = T.occlusion_target_loss(20.0 * (2 * target - 1), src, drv, flow)
+    saturated = T.occlusion_target_loss(torch.full((1, 1, 16, 16), 20.0), src, drv, flow)
+    assert float(agree) < 1e-6 and float(saturated) > 1.0
+    # a flow that brings the square to its new place makes the warp right there: only the
+    # old place (whose pixels the flow leaves where they were) stays wrong
+    moved = flow.clone()
+    moved[:, :, 20:28, 0] -= 16 * 2 / 32          # 16 pixels, grid units of pixel centres
+    target[..., 2:6, 10:14] = 1
+    assert float(T.occlusion_target_loss(20.0 * (2 * target - 1), src, drv, moved)) < 1e-6
+
+
+def test_the_occlusion_target_term_teaches_the_map_and_is_a_resumable_option(data, run_dirs):
+    """--occlusion-target: the stage trains with the term (its loss part is logged, it
+    falls), and the checkpoint keeps the option (resuming with another weight is refused,
+    as for every stage option)."""
+    d, cfg = data
+    run = run_dirs / "occ"
+    r = _stage("motion", d, cfg, run, 24, batch=2, lr=1e-3, occlusion_target=1.0)
+    occ = [p["occlusion"] for p in r["parts"]]
+    assert np.mean(occ[-4:]) < np.mean(occ[:4]), occ
+    from core.errors import AngieInputError
+    with pytest.raises(AngieInputError, match="occlusion_target"):
+        _stage("motion", d, cfg, run, 30, batch=2, lr=1e-3, occlusion_target=2.0)
