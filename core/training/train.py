@@ -224,10 +224,12 @@ class MotionStage(nn.Module):
     """Region predictor + flow + generator with MRAA's training losses."""
 
     def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
-                 heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0):
+                 heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0,
+                 warp_weight: float = 0.0):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
         self.occlusion_weight = float(occlusion_weight)
+        self.warp_weight = float(warp_weight)
         self.part_weight = float(part_weight)
         self.heatmap_weight = float(heatmap_weight)
         self.mask_weight = float(mask_weight)
@@ -273,6 +275,10 @@ class MotionStage(nn.Module):
         l1 = (pred.detach() - driving).abs().mean()
         out = {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
                "eq_affine": eq_affine.detach(), "l1": l1}
+        if self.warp_weight > 0:
+            wl = warp_l1(source, driving, flow_out["flow"], flow_out["occlusion_logits"].shape[2:])
+            loss = loss + self.warp_weight * wl
+            out["warp"] = wl.detach()
         if self.occlusion_weight > 0:
             bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"])
             loss = loss + self.occlusion_weight * bce
@@ -316,6 +322,16 @@ def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, drivin
         err = err.abs().mean(1, keepdim=True)
         target = (err < OCCLUSION_TAU).to(occ_logits.dtype)
     return F.binary_cross_entropy_with_logits(occ_logits, target)
+
+
+def warp_l1(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size) -> torch.Tensor:
+    """L1 between the source warped by the flow and the driving frame, both averaged down
+    to the flow's `size`: a signal to the flow (masks, regions) wherever it is wrong, also
+    where the occlusion map has handed the pixels to the decoder and the reconstruction
+    no longer reaches the flow."""
+    from ..regions import warp
+    warped = warp(source, flow)
+    return (F.adaptive_avg_pool2d(warped, size) - F.adaptive_avg_pool2d(driving, size)).abs().mean()
 
 
 def trajectory_l1(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -965,19 +981,21 @@ class MotionRun(StageRun):
     stage = "motion"
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
-                                          "part_mask", "occlusion_target")
+                                          "part_mask", "occlusion_target", "warp_l1")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
-                 part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0, **kw):
+                 part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0,
+                 warp_l1: float = 0.0, **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
         `part_prior_steps`: the first steps they act on (0: every step);
-        `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map)."""
+        `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map);
+        `warp_l1`: weight of warp_l1 (0: off)."""
         super().__init__(*args, **kw)
-        if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target) < 0:
-            raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps and "
-                                  "--occlusion-target must not be negative")
+        if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1) < 0:
+            raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps, "
+                                  "--occlusion-target and --warp-l1 must not be negative")
         for name, w in (("--part-heatmap", part_heatmap), ("--part-mask", part_mask)):
             if w > 0 and part_prior <= 0:
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
@@ -986,8 +1004,8 @@ class MotionRun(StageRun):
         self.part_heatmap, self.part_mask = float(part_heatmap), float(part_mask)
         self.opts["part_prior"] = self.part_prior
         self.opts["part_prior_steps"] = self.part_prior_steps
-        self.occlusion_target = float(occlusion_target)
-        for k in ("part_heatmap", "part_mask", "occlusion_target"):   # absent at 0: older checkpoints resume
+        self.occlusion_target, self.warp_l1 = float(occlusion_target), float(warp_l1)
+        for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1"):   # absent at 0: older ckpts resume
             if getattr(self, k) > 0:
                 self.opts[k] = getattr(self, k)
         self.part_matrix = self.segments = None
@@ -996,7 +1014,7 @@ class MotionRun(StageRun):
     def options_from_args(cls, a) -> dict:
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
                 "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
-                "occlusion_target": a.occlusion_target}
+                "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1042,7 +1060,7 @@ class MotionRun(StageRun):
             self.part_matrix = part_matrix(names, self.cfg.num_regions)
             self.segments = segment_matrix(names, self.cfg.num_regions)
         module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask,
-                             self.occlusion_target)
+                             self.occlusion_target, self.warp_l1)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
@@ -1404,6 +1422,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: weight of a cross-entropy teaching the occlusion map where the "
                         "warped source disagrees with the driving frame, for the generator to fill "
                         "(any footage; default 0: MRAA's unsupervised map, which saturated at 1)")
+    p.add_argument("--warp-l1", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of an L1 between the source warped by the flow and the "
+                        "driving frame (the flow learns where the occlusion map hides it; default 0)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")

@@ -447,3 +447,22 @@ def test_the_occlusion_target_term_teaches_the_map_and_is_a_resumable_option(dat
     from core.errors import AngieInputError
     with pytest.raises(AngieInputError, match="occlusion_target"):
         _stage("motion", d, cfg, run, 30, batch=2, lr=1e-3, occlusion_target=2.0)
+
+
+def test_the_warp_l1_reaches_the_flow_where_the_warp_is_wrong():
+    """warp_l1: 0 for a flow that brings the moved square to its place, positive for the
+    identity flow, and its gradient reaches the flow (what the occlusion map takes from
+    the reconstruction there)."""
+    from core.regions import make_grid
+    src = torch.zeros(1, 3, 32, 32)
+    drv = torch.zeros(1, 3, 32, 32)
+    src[..., 4:12, 4:12] = 1.0
+    drv[..., 4:12, 20:28] = 1.0
+    flow = make_grid(32, 32, src.device, src.dtype)[None].clone().requires_grad_(True)
+    wrong = T.warp_l1(src, drv, flow, (16, 16))
+    wrong.backward()
+    assert float(wrong.detach()) > 0.05 and float(flow.grad.abs().sum()) > 0
+    moved = flow.detach().clone()
+    moved[:, :, 20:28, 0] -= 16 * 2 / 32
+    moved[:, :, 4:12, 0] += 16 * 2 / 32        # and the background over the square's old place
+    assert float(T.warp_l1(src, drv, moved, (16, 16))) < 1e-6
