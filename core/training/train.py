@@ -1470,8 +1470,9 @@ def main(argv: list[str]) -> int:
             raise AngieInputError("--threads must be at least 1")
         torch.set_num_threads(a.threads)
     if a.init_model:
+        # --all trains neither the pose extractor nor, from MODEL, the fgd autoencoder
         check_init_model(a.init_model, cfg, [s for s in (STAGE_ORDER if a.all else (a.stage,))
-                                             if s != "fgd"])
+                                             if s not in ("fgd", "pose")])
         check_run_init(a.out, a.init_model)
     dist = Dist(a.device)
     try:

@@ -200,6 +200,14 @@ def test_fine_tuning_starts_from_the_model_and_keeps_to_it(trained, footage, tmp
     with pytest.raises(AngieInputError, match="fine-tuned from 'presenter.safetensors'.*trained from scratch"):
         T.check_run_init(str(tmp_path / "ft"), None)
     T.check_run_init(str(tmp_path / "ft"), str(model))              # the same model: fine
+    # `train --all --init-from` a complete model (it has no pose extractor, which --all
+    # does not train) gets past the check, to the next thing it needs: the data
+    from core.checkpoint import peek
+    assert "pose" not in peek(str(model))[1]
+    with pytest.raises(AngieInputError) as e:
+        T.main(["--all", "--config", footage["cfg"], "--data", str(tmp_path / "nodata"),
+                "--out", str(tmp_path / "r3"), "--init-from", str(model)])
+    assert "lacks the trained stage" not in str(e.value) and "nodata" in str(e.value), str(e.value)
 
 
 def test_a_footage_list_trains_on_parts_and_on_a_separate_sound(footage, tmp_path):
