@@ -1412,7 +1412,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: the part prior acts on the first N steps only (default 0: all)")
     p.add_argument("--part-heatmap", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of the part prior's heatmap term, a KL pulling region "
-                        "k's heatmap to a small Gaussian at part k's centre (with --part-prior; "
+                        "k's heatmap to Gaussians along part k's bone (with --part-prior; "
                         "default 0: the L1 on the means only)")
     p.add_argument("--part-mask", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of the part prior's mask term, a cross-entropy giving "
