@@ -275,12 +275,14 @@ class MotionStage(nn.Module):
         l1 = (pred.detach() - driving).abs().mean()
         out = {"perceptual": perc.detach(), "eq_shift": eq_shift.detach(),
                "eq_affine": eq_affine.detach(), "l1": l1}
+        err = None                  # the warp's error, warped once for both terms
         if self.warp_weight > 0:
-            wl = warp_l1(source, driving, flow_out["flow"], flow_out["occlusion_logits"].shape[2:])
+            err = warp_error(source, driving, flow_out["flow"], flow_out["occlusion_logits"].shape[2:])
+            wl = warp_l1(source, driving, flow_out["flow"], None, err=err)
             loss = loss + self.warp_weight * wl
             out["warp"] = wl.detach()
         if self.occlusion_weight > 0:
-            bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"])
+            bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"], err=err)
             loss = loss + self.occlusion_weight * bce
             out["occlusion"] = bce.detach()
         if parts is not None:
@@ -306,32 +308,36 @@ class MotionStage(nn.Module):
 OCCLUSION_TAU = 0.1
 
 
+def warp_error(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size) -> torch.Tensor:
+    """|source warped by the flow - driving frame|, both averaged down to `size` (h, w):
+    (B, 3, h, w), differentiable in the flow; what occlusion_target_loss and warp_l1 read."""
+    from ..regions import warp
+    return (F.adaptive_avg_pool2d(warp(source, flow), size) - F.adaptive_avg_pool2d(driving, size)).abs()
+
+
 def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, driving: torch.Tensor,
-                          flow: torch.Tensor) -> torch.Tensor:
+                          flow: torch.Tensor, err: torch.Tensor | None = None) -> torch.Tensor:
     """Binary cross-entropy of the occlusion map (logits (B, 1, h, w)) against where the
     source warped by the (detached) flow shows the driving frame: 1 where they agree
     within OCCLUSION_TAU, 0 where they do not (a limb that moved away leaves its old
     place in the warp, and the map is to hand that place to the generator's decoder).
-    Without it the map saturated at 1 everywhere (min 0.984 on the shipped small model),
-    every frame was the warped source, and a moved arm left a ghost behind."""
-    from ..regions import warp
-    h, w = occ_logits.shape[2:]
+    Without it the map saturated at 1 everywhere (min 0.96-0.98 on held-out frames of the
+    shipped small model), every frame was the warped source, and a moved arm left a ghost
+    behind.  `err`: warp_error at the map's size, when the caller has it already."""
     with torch.no_grad():
-        warped = warp(source, flow.detach().float())
-        err = F.adaptive_avg_pool2d(warped, (h, w)) - F.adaptive_avg_pool2d(driving, (h, w))
-        err = err.abs().mean(1, keepdim=True)
-        target = (err < OCCLUSION_TAU).to(occ_logits.dtype)
+        if err is None:
+            err = warp_error(source, driving, flow.detach().float(), occ_logits.shape[2:])
+        target = (err.detach().mean(1, keepdim=True) < OCCLUSION_TAU).to(occ_logits.dtype)
     return F.binary_cross_entropy_with_logits(occ_logits, target)
 
 
-def warp_l1(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size) -> torch.Tensor:
+def warp_l1(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size,
+            err: torch.Tensor | None = None) -> torch.Tensor:
     """L1 between the source warped by the flow and the driving frame, both averaged down
     to the flow's `size`: a signal to the flow (masks, regions) wherever it is wrong, also
     where the occlusion map has handed the pixels to the decoder and the reconstruction
-    no longer reaches the flow."""
-    from ..regions import warp
-    warped = warp(source, flow)
-    return (F.adaptive_avg_pool2d(warped, size) - F.adaptive_avg_pool2d(driving, size)).abs().mean()
+    no longer reaches the flow.  `err`: warp_error, when the caller has it already."""
+    return (warp_error(source, driving, flow, size) if err is None else err).mean()
 
 
 def trajectory_l1(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
