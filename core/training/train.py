@@ -225,8 +225,9 @@ class MotionStage(nn.Module):
 
     def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
                  heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0,
-                 warp_weight: float = 0.0):
+                 warp_weight: float = 0.0, occlusion_tolerance: int = 0):
         super().__init__()
+        self.occlusion_tolerance = int(occlusion_tolerance)
         from ..models.hourglass import AntiAliasInterpolation2d
         self.occlusion_weight = float(occlusion_weight)
         self.warp_weight = float(warp_weight)
@@ -282,7 +283,8 @@ class MotionStage(nn.Module):
             loss = loss + self.warp_weight * wl
             out["warp"] = wl.detach()
         if self.occlusion_weight > 0:
-            bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"], err=err)
+            bce = occlusion_target_loss(flow_out["occlusion_logits"], source, driving, flow_out["flow"], err=err,
+                                        tolerance=self.occlusion_tolerance)
             loss = loss + self.occlusion_weight * bce
             out["occlusion"] = bce.detach()
         if parts is not None:
@@ -315,20 +317,50 @@ def warp_error(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, 
     return (F.adaptive_avg_pool2d(warp(source, flow), size) - F.adaptive_avg_pool2d(driving, size)).abs()
 
 
-def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, driving: torch.Tensor,
-                          flow: torch.Tensor, err: torch.Tensor | None = None) -> torch.Tensor:
-    """Binary cross-entropy of the occlusion map (logits (B, 1, h, w)) against where the
-    source warped by the (detached) flow shows the driving frame: 1 where they agree
-    within OCCLUSION_TAU, 0 where they do not (a limb that moved away leaves its old
-    place in the warp, and the map is to hand that place to the generator's decoder).
-    Without it the map saturated at 1 everywhere (min 0.96-0.98 on held-out frames of the
-    shipped small model), every frame was the warped source, and a moved arm left a ghost
-    behind.  `err`: warp_error at the map's size, when the caller has it already."""
+def occlusion_target(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size,
+                     err: torch.Tensor | None = None, tolerance: int = 0) -> torch.Tensor:
+    """Where the source warped by the (detached) flow shows the driving frame, at `size`:
+    (B, 1, h, w), 1 where they agree within OCCLUSION_TAU, 0 where they do not (a limb
+    that moved away leaves its old place in the warp, and the map is to hand that place
+    to the generator's decoder).  `err`: warp_error at `size`, when the caller has it.
+    `tolerance` (map pixels): a pixel agrees when the warp shows the driving pixel
+    anywhere within that distance, so a hand the flow carries a pixel or two short stays
+    warped rather than handed to the decoder, which draws a small part as a smear; a
+    ghost wider than the tolerance still disagrees."""
     with torch.no_grad():
-        if err is None:
-            err = warp_error(source, driving, flow.detach().float(), occ_logits.shape[2:])
-        target = (err.detach().mean(1, keepdim=True) < OCCLUSION_TAU).to(occ_logits.dtype)
-    return F.binary_cross_entropy_with_logits(occ_logits, target)
+        if tolerance > 0:
+            e = _shifted_error(source, driving, flow.detach().float(), size, tolerance)
+        else:
+            if err is None:
+                err = warp_error(source, driving, flow.detach().float(), size)
+            e = err.detach().mean(1, keepdim=True)
+        return (e < OCCLUSION_TAU).float()
+
+
+def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, driving: torch.Tensor,
+                          flow: torch.Tensor, err: torch.Tensor | None = None,
+                          tolerance: int = 0) -> torch.Tensor:
+    """Binary cross-entropy of the occlusion map (logits (B, 1, h, w)) against
+    occlusion_target.  Without it the map saturated at 1 everywhere (min 0.96-0.98 on
+    held-out frames of the shipped small model), every frame was the warped source, and
+    a moved arm left a ghost behind."""
+    target = occlusion_target(source, driving, flow, occ_logits.shape[2:], err, tolerance)
+    return F.binary_cross_entropy_with_logits(occ_logits, target.to(occ_logits.dtype))
+
+
+def _shifted_error(source, driving, flow, size, r: int) -> torch.Tensor:
+    """min over shifts |d| <= r (map pixels, each axis) of the mean RGB error between the
+    shifted warped source and the driving frame at `size`: (B, 1, h, w)."""
+    from ..regions import warp
+    w = F.pad(F.adaptive_avg_pool2d(warp(source, flow), size), (r, r, r, r), mode="replicate")
+    d = F.adaptive_avg_pool2d(driving, size)
+    h, wd = d.shape[2:]
+    best = None
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            e = (w[..., dy:dy + h, dx:dx + wd] - d).abs().mean(1, keepdim=True)
+            best = e if best is None else torch.minimum(best, e)
+    return best
 
 
 def warp_l1(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size,
@@ -987,31 +1019,41 @@ class MotionRun(StageRun):
     stage = "motion"
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
-                                          "part_mask", "occlusion_target", "warp_l1")
+                                          "part_mask", "occlusion_target", "warp_l1",
+                                          "occlusion_tolerance")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
                  part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0,
-                 warp_l1: float = 0.0, **kw):
+                 warp_l1: float = 0.0, occlusion_tolerance: int = 0, **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
         `part_prior_steps`: the first steps they act on (0: every step);
         `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map);
-        `warp_l1`: weight of warp_l1 (0: off)."""
-        super().__init__(*args, **kw)
-        if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1) < 0:
+        `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: that of
+        occlusion_target_loss, in map pixels (0: the pixel itself)."""
+        # the options are checked before the run opens its data
+        if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
+               occlusion_tolerance) < 0:
             raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps, "
-                                  "--occlusion-target and --warp-l1 must not be negative")
+                                  "--occlusion-target, --occlusion-tolerance and --warp-l1 must "
+                                  "not be negative")
+        if occlusion_tolerance > 0 and occlusion_target <= 0:
+            raise AngieInputError("--occlusion-tolerance is a setting of the occlusion target; give "
+                                  "--occlusion-target a weight too (e.g. --occlusion-target 1)")
         for name, w in (("--part-heatmap", part_heatmap), ("--part-mask", part_mask)):
             if w > 0 and part_prior <= 0:
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
                                       "a weight too (e.g. --part-prior 10)")
+        super().__init__(*args, **kw)
         self.part_prior, self.part_prior_steps = float(part_prior), int(part_prior_steps)
         self.part_heatmap, self.part_mask = float(part_heatmap), float(part_mask)
         self.opts["part_prior"] = self.part_prior
         self.opts["part_prior_steps"] = self.part_prior_steps
         self.occlusion_target, self.warp_l1 = float(occlusion_target), float(warp_l1)
-        for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1"):   # absent at 0: older ckpts resume
+        self.occlusion_tolerance = int(occlusion_tolerance)
+        # absent at 0: older ckpts resume
+        for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1", "occlusion_tolerance"):
             if getattr(self, k) > 0:
                 self.opts[k] = getattr(self, k)
         self.part_matrix = self.segments = None
@@ -1020,7 +1062,8 @@ class MotionRun(StageRun):
     def options_from_args(cls, a) -> dict:
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
                 "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
-                "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1}
+                "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1,
+                "occlusion_tolerance": a.occlusion_tolerance}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1066,7 +1109,7 @@ class MotionRun(StageRun):
             self.part_matrix = part_matrix(names, self.cfg.num_regions)
             self.segments = segment_matrix(names, self.cfg.num_regions)
         module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask,
-                             self.occlusion_target, self.warp_l1)
+                             self.occlusion_target, self.warp_l1, self.occlusion_tolerance)
         params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
@@ -1428,6 +1471,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: weight of a cross-entropy teaching the occlusion map where the "
                         "warped source disagrees with the driving frame, for the generator to fill "
                         "(any footage; default 0: MRAA's unsupervised map, which saturated at 1)")
+    p.add_argument("--occlusion-tolerance", type=int, default=0, metavar="PIXELS",
+                   help="motion stage: with --occlusion-target, the warped source counts as showing a "
+                        "driving pixel when it does so within this many pixels of the occlusion map "
+                        "(a part carried slightly short stays warped, not repainted; default 0)")
     p.add_argument("--warp-l1", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of an L1 between the source warped by the flow and the "
                         "driving frame (the flow learns where the occlusion map hides it; default 0)")

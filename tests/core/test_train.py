@@ -435,6 +435,33 @@ def test_the_occlusion_target_is_zero_where_the_warp_shows_the_wrong_picture():
     assert float(T.occlusion_target_loss(20.0 * (2 * target - 1), src, drv, moved)) < 1e-6
 
 
+def test_the_occlusion_tolerance_keeps_a_part_carried_short_and_still_finds_the_ghost():
+    """A square the flow carries 2 pixels (one map pixel) short of its new place: without
+    tolerance its leading edge gets target 0 (the decoder would repaint it); with a
+    tolerance of 1 map pixel the whole new place is kept (1), while the old place, wider
+    than the tolerance, stays 0 inside."""
+    from core.regions import make_grid
+    src = torch.zeros(1, 3, 32, 32)
+    drv = torch.zeros(1, 3, 32, 32)
+    src[..., 4:12, 4:12] = 1.0
+    drv[..., 4:12, 20:28] = 1.0
+    short = make_grid(32, 32, src.device, src.dtype)[None].clone()
+    short[:, :, 20:28, 0] -= 14 * 2 / 32          # 14 of the 16 pixels
+    exact = T.occlusion_target(src, drv, short, (16, 16))
+    kept = T.occlusion_target(src, drv, short, (16, 16), tolerance=1)
+    assert float(exact[..., 2:6, 10:14].min()) == 0.0          # the edge carried short
+    assert float(kept[..., 2:6, 10:14].min()) == 1.0
+    assert float(kept[..., 3:5, 3:5].max()) == 0.0 and float(exact[..., 2:6, 2:6].max()) == 0.0
+    assert float(kept[..., :, 15].min()) == 1.0 and float(kept[..., 15, :].min()) == 1.0
+    # the loss reads the same target
+    logits = 20.0 * (2 * kept - 1)
+    assert float(T.occlusion_target_loss(logits, src, drv, short, tolerance=1)) < 1e-6
+    assert float(T.occlusion_target_loss(logits, src, drv, short)) > 0.5
+    from core.errors import AngieInputError
+    with pytest.raises(AngieInputError, match="--occlusion-target"):
+        T.MotionRun.__init__(object.__new__(T.MotionRun), occlusion_tolerance=1)
+
+
 def test_the_occlusion_target_term_teaches_the_map_and_is_a_resumable_option(data, run_dirs):
     """--occlusion-target: the stage trains with the term (its loss part is logged, it
     falls), and the checkpoint keeps the option (resuming with another weight is refused,
