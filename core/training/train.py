@@ -1030,8 +1030,8 @@ class MotionRun(StageRun):
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
         `part_prior_steps`: the first steps they act on (0: every step);
         `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map);
-        `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: that of
-        occlusion_target_loss, in map pixels (0: the pixel itself)."""
+        `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: the
+        occlusion target's tolerance, in map pixels (0: the pixel itself)."""
         # the options are checked before the run opens its data
         if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
                occlusion_tolerance) < 0:
