@@ -1020,24 +1020,29 @@ class MotionRun(StageRun):
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
                                           "part_mask", "occlusion_target", "warp_l1",
-                                          "occlusion_tolerance")
+                                          "occlusion_tolerance", "color_jitter")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
                  part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0,
-                 warp_l1: float = 0.0, occlusion_tolerance: int = 0, **kw):
+                 warp_l1: float = 0.0, occlusion_tolerance: int = 0, color_jitter: float = 0.0,
+                 **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
         `part_prior_steps`: the first steps they act on (0: every step);
         `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map);
         `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: the
-        occlusion target's tolerance, in map pixels (0: the pixel itself)."""
+        occlusion target's tolerance, in map pixels (0: the pixel itself); `color_jitter`:
+        the strength of augment.jitter_colors on each frame pair (0: none; MRAA 0.1)."""
         # the options are checked before the run opens its data
         if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
-               occlusion_tolerance) < 0:
+               occlusion_tolerance, color_jitter) < 0:
             raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps, "
-                                  "--occlusion-target, --occlusion-tolerance and --warp-l1 must "
-                                  "not be negative")
+                                  "--occlusion-target, --occlusion-tolerance, --warp-l1 and "
+                                  "--color-jitter must not be negative")
+        if color_jitter >= 1:
+            raise AngieInputError(f"--color-jitter {color_jitter}: the strength is a fraction "
+                                  "below 1 (MRAA trains with 0.1)")
         if occlusion_tolerance > 0 and occlusion_target <= 0:
             raise AngieInputError("--occlusion-tolerance is a setting of the occlusion target; give "
                                   "--occlusion-target a weight too (e.g. --occlusion-target 1)")
@@ -1052,8 +1057,10 @@ class MotionRun(StageRun):
         self.opts["part_prior_steps"] = self.part_prior_steps
         self.occlusion_target, self.warp_l1 = float(occlusion_target), float(warp_l1)
         self.occlusion_tolerance = int(occlusion_tolerance)
+        self.color_jitter = float(color_jitter)
         # absent at 0: older ckpts resume
-        for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1", "occlusion_tolerance"):
+        for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1", "occlusion_tolerance",
+                  "color_jitter"):
             if getattr(self, k) > 0:
                 self.opts[k] = getattr(self, k)
         self.part_matrix = self.segments = None
@@ -1063,7 +1070,7 @@ class MotionRun(StageRun):
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
                 "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
                 "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1,
-                "occlusion_tolerance": a.occlusion_tolerance}
+                "occlusion_tolerance": a.occlusion_tolerance, "color_jitter": a.color_jitter}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1119,7 +1126,10 @@ class MotionRun(StageRun):
         prior = self._prior_on(step)
         got = self.ds.frame_pairs(rng, self.batch, with_joints=prior)
         tps = RandomTPS(self.batch, dev, gen, **TPS)
-        batch = (frames_to_tensor(got[0], dev), frames_to_tensor(got[1], dev), tps)
+        from .augment import jitter_colors
+        pair = jitter_colors((frames_to_tensor(got[0], dev), frames_to_tensor(got[1], dev)),
+                             self.color_jitter, gen)
+        batch = (*pair, tps)
         if prior:
             from .parts import part_points, part_targets
             parts = tuple(part_targets(j, self.part_matrix, dev) for j in got[2:])
@@ -1475,6 +1485,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="motion stage: with --occlusion-target, the warped source counts as showing a "
                         "driving pixel when it does so within this many pixels of the occlusion map "
                         "(a part carried slightly short stays warped, not repainted; default 0)")
+    p.add_argument("--color-jitter", type=float, default=0.0, metavar="STRENGTH",
+                   help="motion stage: jitter brightness, contrast, saturation and hue of each frame "
+                        "pair by up to this fraction (MRAA's augmentation: 0.1; default 0: none)")
     p.add_argument("--warp-l1", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of an L1 between the source warped by the flow and the "
                         "driving frame (the flow learns where the occlusion map hides it; default 0)")

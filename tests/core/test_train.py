@@ -462,6 +462,47 @@ def test_the_occlusion_tolerance_keeps_a_part_carried_short_and_still_finds_the_
         T.MotionRun.__init__(object.__new__(T.MotionRun), occlusion_tolerance=1)
 
 
+def test_color_jitter_changes_a_pair_alike_and_keeps_gray_gray():
+    """augment.jitter_colors: the source and driving frame of a sample get the same
+    draw, samples get different ones, values stay in [0, 1]; a gray picture stays gray
+    (hue and saturation act on chroma only); a vanishing strength is the identity (the
+    YIQ round trip is exact); strength 0 draws nothing; a seed gives the same frames."""
+    from core.training.augment import jitter_colors
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(4, 3, 16, 16, generator=g).contiguous(memory_format=torch.channels_last)
+    a, b = jitter_colors((x, x.clone()), 0.1, torch.Generator().manual_seed(0))
+    assert torch.equal(a, b) and a.is_contiguous(memory_format=torch.channels_last)
+    assert 0 <= float(a.min()) and float(a.max()) <= 1
+    change = (a - x).abs().mean((1, 2, 3))
+    assert float(change.min()) > 1e-3 and float(change.max()) < 0.2
+    assert len({round(float(c), 6) for c in change}) == 4
+    again = jitter_colors((x,), 0.1, torch.Generator().manual_seed(0))[0]
+    assert torch.equal(again, a)
+    gray = torch.rand(4, 1, 16, 16, generator=g).expand(-1, 3, -1, -1) * 0.5 + 0.25
+    out = jitter_colors((gray,), 0.1, torch.Generator().manual_seed(1))[0]
+    assert float((out - out[:, :1]).abs().max()) < 1e-5
+    assert float((jitter_colors((x,), 1e-7, torch.Generator().manual_seed(1))[0] - x).abs().max()) < 1e-5
+    g0 = torch.Generator().manual_seed(5)
+    assert jitter_colors((x,), 0.0, g0)[0] is x and torch.equal(g0.get_state(),
+                                                                torch.Generator().manual_seed(5).get_state())
+
+
+def test_color_jitter_trains_and_is_a_resumable_option(data, run_dirs):
+    """--color-jitter: stage 1 trains with it (a finite loss every step), the checkpoint keeps
+    it (resuming with another strength is refused), and a strength of 1 or more is
+    refused before any work."""
+    d, cfg = data
+    run = run_dirs / "jitter"
+    r = _stage("motion", d, cfg, run, 8, batch=2, lr=1e-3, color_jitter=0.1)
+    assert len(r["history"]) == 8 and np.isfinite(r["history"]).all()
+    from core.errors import AngieInputError
+    with pytest.raises(AngieInputError, match="color_jitter"):
+        _stage("motion", d, cfg, run, 10, batch=2, lr=1e-3, color_jitter=0.2)
+    with pytest.raises(AngieInputError, match="--color-jitter 1.5"):
+        _stage("motion", d, cfg, run_dirs / "j2", 4, batch=2, color_jitter=1.5)
+    assert not (run_dirs / "j2").exists()
+
+
 def test_the_occlusion_target_term_teaches_the_map_and_is_a_resumable_option(data, run_dirs):
     """--occlusion-target: the stage trains with the term (its loss part is logged, it
     falls), and the checkpoint keeps the option (resuming with another weight is refused,
