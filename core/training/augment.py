@@ -14,6 +14,7 @@ import torch
 _RGB2YIQ = torch.tensor([[0.299, 0.587, 0.114],
                          [0.596, -0.274, -0.322],
                          [0.211, -0.523, 0.312]])
+_YIQ2RGB = torch.linalg.inv(_RGB2YIQ)
 
 
 def _gray(x: torch.Tensor) -> torch.Tensor:
@@ -31,8 +32,7 @@ def jitter_colors(frames: tuple[torch.Tensor, ...], strength: float,
     u = (torch.rand(b, 4, generator=gen, device=gen.device) * 2 - 1) * strength
     u = u.to(frames[0].device, frames[0].dtype).view(b, 4, 1, 1)
     bright, contrast, sat, hue = 1 + u[:, 0:1], 1 + u[:, 1:2], 1 + u[:, 2:3], u[:, 3:4] * 2 * math.pi
-    m = _RGB2YIQ.to(frames[0])
-    inv = torch.linalg.inv(m)
+    m, inv = _RGB2YIQ.to(frames[0]), _YIQ2RGB.to(frames[0])
     # the batches' layout is kept (stage 1 trains channels-last)
     fmt = (torch.channels_last if frames[0].is_contiguous(memory_format=torch.channels_last)
            else torch.contiguous_format)

@@ -227,9 +227,9 @@ class MotionStage(nn.Module):
                  heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0,
                  warp_weight: float = 0.0, occlusion_tolerance: int = 0):
         super().__init__()
-        self.occlusion_tolerance = int(occlusion_tolerance)
         from ..models.hourglass import AntiAliasInterpolation2d
         self.occlusion_weight = float(occlusion_weight)
+        self.occlusion_tolerance = int(occlusion_tolerance)
         self.warp_weight = float(warp_weight)
         self.part_weight = float(part_weight)
         self.heatmap_weight = float(heatmap_weight)
@@ -310,11 +310,17 @@ class MotionStage(nn.Module):
 OCCLUSION_TAU = 0.1
 
 
+def _pooled_warp(source, driving, flow, size):
+    """(source warped by the flow, driving frame), both averaged down to `size` (h, w)."""
+    from ..regions import warp
+    return F.adaptive_avg_pool2d(warp(source, flow), size), F.adaptive_avg_pool2d(driving, size)
+
+
 def warp_error(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size) -> torch.Tensor:
     """|source warped by the flow - driving frame|, both averaged down to `size` (h, w):
     (B, 3, h, w), differentiable in the flow; what occlusion_target_loss and warp_l1 read."""
-    from ..regions import warp
-    return (F.adaptive_avg_pool2d(warp(source, flow), size) - F.adaptive_avg_pool2d(driving, size)).abs()
+    w, d = _pooled_warp(source, driving, flow, size)
+    return (w - d).abs()
 
 
 def occlusion_target(source: torch.Tensor, driving: torch.Tensor, flow: torch.Tensor, size,
@@ -351,9 +357,8 @@ def occlusion_target_loss(occ_logits: torch.Tensor, source: torch.Tensor, drivin
 def _shifted_error(source, driving, flow, size, r: int) -> torch.Tensor:
     """min over shifts |d| <= r (map pixels, each axis) of the mean RGB error between the
     shifted warped source and the driving frame at `size`: (B, 1, h, w)."""
-    from ..regions import warp
-    w = F.pad(F.adaptive_avg_pool2d(warp(source, flow), size), (r, r, r, r), mode="replicate")
-    d = F.adaptive_avg_pool2d(driving, size)
+    w, d = _pooled_warp(source, driving, flow, size)
+    w = F.pad(w, (r, r, r, r), mode="replicate")
     h, wd = d.shape[2:]
     best = None
     for dy in range(2 * r + 1):
