@@ -15,8 +15,9 @@
 3. `python -m core train --all --config PRESET` (small: `--stage motion` on the version-3
    data first) with the recipe's step counts, seed 0,
    the trainer's default learning rates, the paper's VQ loss plus the trajectory L1 (see
-   VQ_TRAJ_WEIGHT) and, for `small`, the part prior (core/training/parts.py) throughout
-   stage 1;
+   VQ_TRAJ_WEIGHT) and, for `small`, stage 1's terms on every step (the recipe's
+   `motion_terms`: the part prior of core/training/parts.py, the occlusion target and
+   colour jitter);
 4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
    to samples/models/angie-PRESET.safetensors (<= 25 MB);
 5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
@@ -47,13 +48,16 @@ if ROOT not in sys.path:          # the ship step reads the model's header with 
 # `motion_synth_version`: the footage stage 1 learns from, when it is not `synth_version`'s
 # (small: the version-3 pictures, which version 4 keeps, with its speech replaced by
 # synthesized speech for the stages that learn from the sound).
-# small's stage 1: 5000 steps with the part prior's heatmap and mask terms, the measured
-# direction of README "What limits the arms' travel" (not yet run end to end in one go).
+# `motion_terms`: stage 1's training terms (train's --part-prior ... options).  small: the
+# part prior with its heatmap and mask terms (README "What limits the arms' travel"),
+# the occlusion target and colour jitter (README "Longer, with colour jitter ..."), the
+# terms of the shipped model's fine-tuning; from nothing in one go this is not yet run.
 RECIPES = {
     "small": {"synth_version": 4, "motion_synth_version": 3, "size": 128, "looks": "train",
-              "part_prior": 10.0, "part_heatmap": 1.0, "part_mask": 1.0,
+              "motion_terms": {"part-prior": 10.0, "part-heatmap": 1.0, "part-mask": 1.0,
+                               "occlusion-target": 1.0, "color-jitter": 0.1},
               "steps": {"motion": 5000, "vq": 3000, "gpt": 1500, "fgd": 600}},
-    "tiny": {"synth_version": 2, "size": 64, "looks": None, "part_prior": 0.0,
+    "tiny": {"synth_version": 2, "size": 64, "looks": None, "motion_terms": {},
              "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
 }
 STAGES = ("motion", "vq", "gpt", "fgd")
@@ -204,17 +208,15 @@ def main(argv=None) -> int:
                                     "--config", a.preset, "--seed", str(SEED)], env)
     settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STAGES}, "batch": BATCH, "lr": LR,
                 "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED,
-                "preset": a.preset, "part_prior": recipe["part_prior"],
-                "part_heatmap": recipe.get("part_heatmap", 0.0), "part_mask": recipe.get("part_mask", 0.0),
+                "preset": a.preset, "motion_terms": recipe["motion_terms"],
                 "footage": {tag or "all": v for tag, v in versions.items()}}
     drop_stale_run(work, runs, settings)
     train = [py, "-m", "core", "train", "--all", "--config", a.preset, "--data", data, "--out", runs,
              "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
-             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT),
-             "--part-prior", str(recipe["part_prior"]),
-             "--part-heatmap", str(recipe.get("part_heatmap", 0.0)),
-             "--part-mask", str(recipe.get("part_mask", 0.0))]
+             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
+    for opt, w in recipe["motion_terms"].items():
+        train += [f"--{opt}", str(w)]
     for s, lr in LR.items():
         train += [f"--lr-{s}", str(lr)]
     for s in STAGES:
