@@ -5,6 +5,7 @@ Details: docs/ARCHITECTURE.md, "core/training/data.py".
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import hashlib
 import json
 import math
@@ -771,6 +772,23 @@ def load_index(data_dir: str) -> dict:
     return idx
 
 
+def parse_video_weights(specs) -> tuple:
+    """`--video-weight PATTERN=W` values -> ((pattern, w), ...), W a number above 0."""
+    out = []
+    for spec in specs or ():
+        pattern, eq, w = str(spec).rpartition("=")
+        try:
+            weight = float(w)
+        except ValueError:
+            weight = float("nan")
+        if not eq or not pattern or not (weight > 0 and math.isfinite(weight)):
+            raise AngieInputError(f"--video-weight '{spec}': give PATTERN=WEIGHT, a video id, "
+                                  "speaker or look (wildcards allowed) and a weight above 0, "
+                                  "e.g. --video-weight 'olive_navy_dots=3'")
+        out.append((pattern, weight))
+    return tuple(out)
+
+
 def frames_to_tensor(frames, device=None):
     """uint8 (..., S, S, 3) numpy -> float32 torch (N, 3, S, S) in [0, 1]."""
     import torch
@@ -822,6 +840,31 @@ class ClipDataset:
         self.clips = [(vi, s) for vi, v in enumerate(self.videos)
                       for s in clip_starts(v["n_frames"], self.T, self.stride)]
         self._arrays: dict[int, tuple] = {}
+        self.clip_p = None           # frame_pairs' clip probabilities (weigh_videos); None: uniform
+
+    def weigh_videos(self, weights) -> dict:
+        """Draw the clips of some videos more (or less) often in frame_pairs: `weights` is
+        ((pattern, w), ...) from parse_video_weights; a video matches a pattern (fnmatch)
+        by its id, its speaker or its look, and the weights of every pattern it matches
+        multiply.  -> {video id: weight} of the videos whose weight is not 1."""
+        if not weights:
+            self.clip_p = None
+            return {}
+        w_video = np.ones(len(self.videos))
+        for pattern, w in weights:
+            hit = [vi for vi, v in enumerate(self.videos)
+                   if any(fnmatch.fnmatchcase(str(v.get(k, "")), pattern) for k in ("id", "speaker", "look"))]
+            if not hit:
+                names = sorted({str(v.get(k)) for v in self.videos for k in ("speaker", "look") if v.get(k)})
+                raise AngieInputError(
+                    f"--video-weight '{pattern}={w:g}': no {self.split} video of '{self.data_dir}' has "
+                    f"an id, speaker or look matching '{pattern}'; speakers and looks there: "
+                    f"{', '.join(names[:12]) or '(none named)'}")
+            w_video[hit] *= w
+        p = np.array([w_video[vi] for vi, _ in self.clips], np.float64)
+        self.clip_p = p / p.sum()
+        return {self.videos[vi]["id"]: float(w_video[vi]) for vi in range(len(self.videos))
+                if w_video[vi] != 1.0}
 
     def __len__(self) -> int:
         return len(self.clips)
@@ -875,11 +918,14 @@ class ClipDataset:
 
     def frame_pairs(self, rng: np.random.Generator, n: int, with_joints: bool = False):
         """n (source, driving) uint8 frame pairs, each from one random clip (uniform over
-        clips, then two frames uniform within it) -> two arrays (n, S, S, 3); with
+        clips, or as weigh_videos set, then two frames uniform within it) -> two arrays (n, S, S, 3); with
         `with_joints` also their 2D joints, two arrays (n, J, 2) (the same draws of rng)."""
         if not self.clips:
             raise AngieInputError(f"dataset '{self.data_dir}' has no {self.split} clips")
-        ci = rng.integers(0, len(self.clips), size=n)
+        if self.clip_p is None:
+            ci = rng.integers(0, len(self.clips), size=n)
+        else:
+            ci = rng.choice(len(self.clips), size=n, p=self.clip_p)
         fi = rng.integers(0, self.T, size=(n, 2))
         src, drv, jsrc, jdrv = [], [], [], []
         for c, (a, b) in zip(ci, fi):

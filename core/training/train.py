@@ -1025,12 +1025,12 @@ class MotionRun(StageRun):
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
                                           "part_mask", "occlusion_target", "warp_l1",
-                                          "occlusion_tolerance", "color_jitter")
+                                          "occlusion_tolerance", "color_jitter", "video_weights")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
                  part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0,
                  warp_l1: float = 0.0, occlusion_tolerance: int = 0, color_jitter: float = 0.0,
-                 **kw):
+                 video_weights=(), **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
@@ -1038,7 +1038,9 @@ class MotionRun(StageRun):
         `occlusion_target`: weight of occlusion_target_loss (0: MRAA's unsupervised map);
         `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: the
         occlusion target's tolerance, in map pixels (0: the pixel itself); `color_jitter`:
-        the strength of augment.jitter_colors on each frame pair (0: none; MRAA 0.1)."""
+        the strength of augment.jitter_colors on each frame pair (0: none; MRAA 0.1);
+        `video_weights`: ((pattern, w), ...) or `--video-weight` strings: clips of the
+        matching videos are drawn w times as often (ClipDataset.weigh_videos)."""
         # the options are checked before the run opens its data
         if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
                occlusion_tolerance, color_jitter) < 0:
@@ -1055,7 +1057,12 @@ class MotionRun(StageRun):
             if w > 0 and part_prior <= 0:
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
                                       "a weight too (e.g. --part-prior 10)")
+        from .data import parse_video_weights
+        self.video_weights = parse_video_weights(
+            [w if isinstance(w, str) else f"{w[0]}={w[1]}" for w in video_weights])
         super().__init__(*args, **kw)
+        if self.video_weights:
+            self.opts["video_weights"] = [list(w) for w in self.video_weights]
         self.part_prior, self.part_prior_steps = float(part_prior), int(part_prior_steps)
         self.part_heatmap, self.part_mask = float(part_heatmap), float(part_mask)
         self.opts["part_prior"] = self.part_prior
@@ -1075,7 +1082,8 @@ class MotionRun(StageRun):
         return {"part_prior": a.part_prior, "part_prior_steps": a.part_prior_steps,
                 "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
                 "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1,
-                "occlusion_tolerance": a.occlusion_tolerance, "color_jitter": a.color_jitter}
+                "occlusion_tolerance": a.occlusion_tolerance, "color_jitter": a.color_jitter,
+                "video_weights": a.video_weight or ()}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1100,6 +1108,14 @@ class MotionRun(StageRun):
     def lr_factor(self, step: int) -> float:
         # MRAA's milestones (60 and 90 of 100 epochs)
         return 0.1 ** sum(step >= int(m * self.steps) for m in (0.6, 0.9))
+
+    def _dataset(self):
+        ds = super()._dataset()
+        weighted = ds.weigh_videos(self.video_weights)
+        if weighted and self.dist.main:
+            _log(f"train motion: {len(weighted)} of {len(ds.videos)} training videos drawn with "
+                 "weights " + ", ".join(sorted({f'{w:g}' for w in weighted.values()})))
+        return ds
 
     def setup(self, model):
         vgg = VGG19Features.from_file(self.vgg19).to(self.dist.device) if self.vgg19 else None
@@ -1493,6 +1509,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--color-jitter", type=float, default=0.0, metavar="STRENGTH",
                    help="motion stage: jitter brightness, contrast, saturation and hue of each frame "
                         "pair by up to this fraction (MRAA's augmentation: 0.1; default 0: none)")
+    p.add_argument("--video-weight", action="append", default=None, metavar="PATTERN=W",
+                   help="motion stage: draw the frame pairs of the training videos whose id, speaker "
+                        "or look matches PATTERN (wildcards allowed) W times as often; repeatable, "
+                        "the weights of every matching pattern multiply (default: all alike)")
     p.add_argument("--warp-l1", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of an L1 between the source warped by the flow and the "
                         "driving frame (the flow learns where the occlusion map hides it; default 0)")

@@ -503,6 +503,48 @@ def test_color_jitter_trains_and_is_a_resumable_option(data, run_dirs):
     assert not (run_dirs / "j2").exists()
 
 
+def test_video_weights_draw_the_matching_videos_more_often_and_are_a_resumable_option(data, run_dirs):
+    """--video-weight PATTERN=W: frame_pairs draws the matching videos' clips W times as
+    often (a huge weight on one video: every pair comes from it); a pattern that matches
+    no video, or a weight that is not above 0, is refused naming it; stage 1 trains with
+    weights and keeps them in its checkpoint (resuming with others is refused)."""
+    from core.errors import AngieInputError
+    from core.training.data import ClipDataset, parse_video_weights
+    d, cfg = data
+    ds = ClipDataset(d, "train")
+    speakers = sorted({v["speaker"] for v in ds.videos})
+    assert len(speakers) >= 2
+    n_of = {sp: sum(ds.videos[vi]["speaker"] == sp for vi, _ in ds.clips) for sp in speakers}
+    got = ds.weigh_videos(parse_video_weights([f"{speakers[1]}=4"]))
+    assert set(got.values()) == {4.0} and len(got) == sum(v["speaker"] == speakers[1] for v in ds.videos)
+    rng = np.random.default_rng(0)
+    ci = rng.choice(len(ds.clips), size=20000, p=ds.clip_p)
+    share = np.mean([ds.videos[ds.clips[c][0]]["speaker"] == speakers[1] for c in ci])
+    expect = 4 * n_of[speakers[1]] / (4 * n_of[speakers[1]] + sum(n for sp, n in n_of.items() if sp != speakers[1]))
+    assert abs(share - expect) < 0.02, (share, expect)
+    # all the weight on one video: its frames are the only ones drawn
+    vid = ds.videos[-1]["id"]
+    ds.weigh_videos(parse_video_weights([f"{vid}=1e12"]))
+    src, drv = ds.frame_pairs(np.random.default_rng(1), 6)
+    frames = np.asarray(ds.arrays(len(ds.videos) - 1)[0])
+    for f in (*src, *drv):
+        assert (frames == f).all(axis=(1, 2, 3)).any()
+    ds.weigh_videos(())
+    assert ds.clip_p is None
+    with pytest.raises(AngieInputError, match="nobody_here"):
+        ds.weigh_videos(parse_video_weights(["nobody_here=2"]))
+    for bad in ("speaker_1", "speaker_1=0", "=2", "speaker_1=x"):
+        with pytest.raises(AngieInputError, match="PATTERN=WEIGHT"):
+            parse_video_weights([bad])
+    run = run_dirs / "weights"
+    r = _stage("motion", d, cfg, run, 4, batch=2, lr=1e-3, video_weights=(f"{speakers[0]}=3",))
+    assert len(r["history"]) == 4 and np.isfinite(r["history"]).all()
+    with pytest.raises(AngieInputError, match="video_weights"):
+        _stage("motion", d, cfg, run, 6, batch=2, lr=1e-3, video_weights=(f"{speakers[0]}=2",))
+    with pytest.raises(AngieInputError, match="nobody_here"):
+        _stage("motion", d, cfg, run_dirs / "w2", 4, batch=2, video_weights=("nobody_here=2",))
+
+
 def test_the_occlusion_target_term_teaches_the_map_and_is_a_resumable_option(data, run_dirs):
     """--occlusion-target: the stage trains with the term (its loss part is logged, it
     falls), and the checkpoint keeps the option (resuming with another weight is refused,
