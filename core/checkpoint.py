@@ -304,7 +304,8 @@ def model_info(path) -> dict:
     only; raises the one-line AngieInputError of peek):
     {"path", "name", "preset", "footage_seconds", "footage_files", "trained_at",
     "init_from", "trained_by", "stages", "num_regions", "image_size", "steps",
-    "region_parts"}.
+    "region_parts", "lineage"}; `lineage` is a fine-tuned file's list of the runs that made
+    it, one line each (the header's JSON list of strings), else None.
     Files not written by `train-speaker` (the sample model, `train --all`) give the file
     name as name, the config's name as preset and None for what they do not record."""
     path = os.fspath(path)
@@ -320,7 +321,13 @@ def model_info(path) -> dict:
         steps = json.loads(meta.get("steps", "null"))
     except ValueError:
         steps = None
-    return {"path": path, "region_parts": region_parts(meta, cfg.num_regions),
+    try:
+        lineage = json.loads(meta.get("lineage", "null"))
+    except ValueError:
+        lineage = None
+    if not (isinstance(lineage, list) and all(isinstance(x, str) for x in lineage)):
+        lineage = None
+    return {"path": path, "lineage": lineage, "region_parts": region_parts(meta, cfg.num_regions),
             "name": meta.get("name") or os.path.splitext(os.path.basename(path))[0],
             "preset": meta.get("preset") or cfg.name,
             "footage_seconds": number("footage_seconds", float),

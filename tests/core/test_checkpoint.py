@@ -78,6 +78,17 @@ def test_round_trip(tmp_path):
     assert entries["gpt.tok.weight"][0] == "BF16" and entries["vq.mask"][0] == "BOOL"
 
 
+def test_model_info_reads_a_fine_tuned_files_lineage_from_the_header(tmp_path):
+    """`lineage` (a JSON list of strings in the header, as the shipped sample model keeps
+    it) comes back as a list; absent or malformed, None."""
+    from core.checkpoint import model_info
+    runs = ["stage 1 of model A", "B: +750 motion steps"]
+    for extra, want in (({"lineage": json.dumps(runs)}, runs), ({}, None),
+                        ({"lineage": "not json"}, None), ({"lineage": json.dumps({"a": 1})}, None)):
+        p = save_checkpoint(tmp_path / "m.safetensors", tiny(), tensors(), ["region"], extra=extra)
+        assert model_info(p)["lineage"] == want
+
+
 def test_the_same_checkpoint_gives_the_same_bytes(tmp_path):
     """The safetensors writer emits metadata in hash order (it changed from save to save);
     save_checkpoint sorts it, so the same tensors and metadata give byte-equal files that
