@@ -1039,8 +1039,8 @@ class MotionRun(StageRun):
         `warp_l1`: weight of warp_l1 (0: off); `occlusion_tolerance`: the
         occlusion target's tolerance, in map pixels (0: the pixel itself); `color_jitter`:
         the strength of augment.jitter_colors on each frame pair (0: none; MRAA 0.1);
-        `video_weights`: ((pattern, w), ...) or `--video-weight` strings: clips of the
-        matching videos are drawn w times as often (ClipDataset.weigh_videos)."""
+        `video_weights`: `--video-weight` strings PATTERN=W: clips of the matching
+        videos are drawn W times as often (ClipDataset.weigh_videos)."""
         # the options are checked before the run opens its data
         if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
                occlusion_tolerance, color_jitter) < 0:
@@ -1058,8 +1058,7 @@ class MotionRun(StageRun):
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
                                       "a weight too (e.g. --part-prior 10)")
         from .data import parse_video_weights
-        self.video_weights = parse_video_weights(
-            [w if isinstance(w, str) else f"{w[0]}={w[1]}" for w in video_weights])
+        self.video_weights = parse_video_weights(video_weights)
         super().__init__(*args, **kw)
         if self.video_weights:
             self.opts["video_weights"] = [list(w) for w in self.video_weights]
