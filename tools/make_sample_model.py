@@ -48,14 +48,16 @@ if ROOT not in sys.path:          # the ship step reads the model's header with 
 # `motion_synth_version`: the footage stage 1 learns from, when it is not `synth_version`'s
 # (small: the version-3 pictures, which version 4 keeps, with its speech replaced by
 # synthesized speech for the stages that learn from the sound).
-# `motion_terms`: stage 1's training terms (train's --part-prior ... options).  small: the
-# part prior with its heatmap and mask terms (README "What limits the arms' travel"),
-# the occlusion target and colour jitter (README "Longer, with colour jitter ..."), the
-# terms of the shipped model's fine-tuning; from nothing in one go this is not yet run.
+# `motion_terms`: stage 1's training terms (train's --part-prior ... options; a list is a
+# repeatable option).  small: the terms of the shipped model's last fine-tuning
+# (docs/MODEL_HISTORY.md, "Looks 1 and 5 weighted"): the part prior at 30 with its
+# heatmap and mask terms, the occlusion target, colour jitter, and the two looks whose
+# raised hands it missed drawn three times as often.
 RECIPES = {
     "small": {"synth_version": 4, "motion_synth_version": 3, "size": 128, "looks": "train",
-              "motion_terms": {"part-prior": 10.0, "part-heatmap": 1.0, "part-mask": 1.0,
-                               "occlusion-target": 1.0, "color-jitter": 0.1},
+              "motion_terms": {"part-prior": 30.0, "part-heatmap": 1.0, "part-mask": 1.0,
+                               "occlusion-target": 1.0, "color-jitter": 0.1,
+                               "video-weight": ["umber_red=3", "olive_navy_dots=3"]},
               "steps": {"motion": 5000, "vq": 3000, "gpt": 1500, "fgd": 600}},
     "tiny": {"synth_version": 2, "size": 64, "looks": None, "motion_terms": {},
              "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
@@ -216,7 +218,8 @@ def main(argv=None) -> int:
              "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
              "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
     for opt, w in recipe["motion_terms"].items():
-        train += [f"--{opt}", str(w)]
+        for v in (w if isinstance(w, list) else [w]):     # a list: a repeatable option
+            train += [f"--{opt}", str(v)]
     for s, lr in LR.items():
         train += [f"--lr-{s}", str(lr)]
     for s in STAGES:

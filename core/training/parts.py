@@ -7,7 +7,7 @@ in the regions' grid units ([-1, 1]).  Two optional terms: `part_heatmap_loss` p
 heatmap towards Gaussians along the part's bone (the L1 alone let a hand's region spread
 over the forearm and torso, its mean travelling a third of the hand's way), and
 `part_mask_loss` gives the flow's masks the pixels near a bone to that part's region
-(README, "What limits the arms' travel").  Regions beyond the parts stay unsupervised.
+(docs/MODEL_HISTORY.md, "What limits the arms' travel").  Regions beyond the parts stay unsupervised.
 """
 from __future__ import annotations
 
@@ -134,7 +134,7 @@ def part_mask_loss(mask_logits: torch.Tensor, points: torch.Tensor,
     `part_points`; a one-point part is a disk): such a pixel should
     move with its nearest part's region.  Without it the masks of a briefly trained
     stage 1 gave every pixel to the torso and background regions, so the hands' regions
-    moved and the frames did not (README, "What limits the arms' travel").  0 when no
+    moved and the frames did not (docs/MODEL_HISTORY.md, "What limits the arms' travel").  0 when no
     pixel is near a bone."""
     from ..regions import make_grid
     b, _, h, w = mask_logits.shape
