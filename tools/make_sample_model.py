@@ -58,7 +58,7 @@ RECIPES = {
               "motion_terms": {"part-prior": 30.0, "part-heatmap": 1.0, "part-mask": 1.0,
                                "occlusion-target": 1.0, "color-jitter": 0.1,
                                "video-weight": ["umber_red=3", "olive_navy_dots=3"]},
-              "steps": {"motion": 5000, "vq": 3000, "gpt": 1500, "fgd": 600}},
+              "steps": {"motion": 4500, "vq": 3000, "gpt": 1500, "fgd": 600}},
     "tiny": {"synth_version": 2, "size": 64, "looks": None, "motion_terms": {},
              "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
 }
@@ -98,6 +98,24 @@ def drop_stale_run(work: str, runs: str, settings: dict) -> bool:
     with open(path, "w", encoding="utf-8") as f:
         json.dump(settings, f, indent=1, sort_keys=True)
     return stale
+
+
+def train_args(preset: str, data: str, runs: str, steps: dict, device: str = "auto",
+               threads: int = 2) -> list:
+    """The arguments of `python -m core train --all` for PRESET's recipe (STEPS: steps per
+    stage); a list in the recipe's `motion_terms` is a repeatable option."""
+    args = ["--all", "--config", preset, "--data", data, "--out", runs, "--seed", str(SEED),
+            "--device", device, "--threads", str(threads), "--ckpt-every", "100",
+            "--refine-batch", str(REFINE["batch"]), "--refine-frames", str(REFINE["frames"]),
+            "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
+    for opt, w in RECIPES[preset]["motion_terms"].items():
+        for v in (w if isinstance(w, list) else [w]):
+            args += [f"--{opt}", str(v)]
+    for s, lr in LR.items():
+        args += [f"--lr-{s}", str(lr)]
+    for s in STAGES:
+        args += [f"--steps-{s}", str(steps[s]), f"--batch-{s}", str(BATCH[s])]
+    return args
 
 
 def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float, preset: str) -> dict:
@@ -213,17 +231,8 @@ def main(argv=None) -> int:
                 "preset": a.preset, "motion_terms": recipe["motion_terms"],
                 "footage": {tag or "all": v for tag, v in versions.items()}}
     drop_stale_run(work, runs, settings)
-    train = [py, "-m", "core", "train", "--all", "--config", a.preset, "--data", data, "--out", runs,
-             "--seed", str(SEED), "--device", a.device, "--threads", str(a.threads),
-             "--ckpt-every", "100", "--refine-batch", str(REFINE["batch"]),
-             "--refine-frames", str(REFINE["frames"]), "--vq-traj-weight", str(VQ_TRAJ_WEIGHT)]
-    for opt, w in recipe["motion_terms"].items():
-        for v in (w if isinstance(w, list) else [w]):     # a list: a repeatable option
-            train += [f"--{opt}", str(v)]
-    for s, lr in LR.items():
-        train += [f"--lr-{s}", str(lr)]
-    for s in STAGES:
-        train += [f"--steps-{s}", str(getattr(a, f"steps_{s}")), f"--batch-{s}", str(BATCH[s])]
+    train = [py, "-m", "core", "train", *train_args(a.preset, data, runs, settings["steps"],
+                                                    a.device, a.threads)]
     if "-motion" in versions:      # stage 1 on its own footage; --all then skips it as trained
         motion = [*train[:4], "--stage", "motion", *train[5:]]
         motion[motion.index("--data") + 1] = data + "-motion"
