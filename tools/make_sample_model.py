@@ -58,10 +58,20 @@ RECIPES = {
               "motion_terms": {"part-prior": 30.0, "part-heatmap": 1.0, "part-mask": 1.0,
                                "occlusion-target": 1.0, "color-jitter": 0.1,
                                "video-weight": ["umber_red=3", "olive_navy_dots=3"]},
-              "steps": {"motion": 4500, "vq": 3000, "gpt": 1500, "fgd": 600}},
+              "steps": {"motion": 4500, "vq": 3000, "gpt": 1500, "fgd": 600},
+              "budget": {"minutes": 120, "floor": {"motion": 1000, "gpt": 400},
+                         # the reference run (AMD EPYC, 2 cores, fp32): stage 1 at 0.955
+                         # steps/s; after it, vq (region extraction included) 479 s, gpt
+                         # 1500 steps at 1.21 steps/s, fgd and ship about 60 s
+                         "ref_motion_steps_per_s": 0.955, "ref_after_motion_s": 1790.0,
+                         "ref_after_gpt_s": 60.0}},
+    # tiny: fixed steps (a rerun gives the earlier tiny model byte for byte)
     "tiny": {"synth_version": 2, "size": 64, "looks": None, "motion_terms": {},
-             "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}},
+             "steps": {"motion": 1000, "vq": 3000, "gpt": 1500, "fgd": 600}, "budget": None},
 }
+#: the steps of the speed probes (`train --stop-after`): few enough to stay before the
+#: motion stage's first learning-rate drop (60 % of its steps) at the floor
+PROBE = {"motion": 40, "gpt": 20}
 STAGES = ("motion", "vq", "gpt", "fgd")
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
 # The trainer's default learning rates (MRAA's motion lr 2e-4); the VQ adds the
@@ -118,6 +128,28 @@ def train_args(preset: str, data: str, runs: str, steps: dict, device: str = "au
     return args
 
 
+def fit_steps(target: int, steps_per_s: float, seconds_left: float, reserve_s: float,
+              floor: int) -> int:
+    """The steps of a stage that fit in `seconds_left - reserve_s` at the measured speed:
+    at most the recipe's `target`, at least `floor` (below it the model is not worth
+    making; the run then goes over its budget and says so)."""
+    n = int(max(seconds_left - reserve_s, 0.0) * steps_per_s)
+    return max(int(floor), min(int(target), n))
+
+
+def read_speed(runs: str, stage: str) -> float:
+    """Steps per second of the last stretch of `stage` (train's STAGE/speed.json)."""
+    path = os.path.join(runs, stage, "speed.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            v = float(json.load(f)["steps_per_s"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"make_sample_model: no speed measured for {stage} ({path}: {e})") from None
+    if not v > 0:
+        raise SystemExit(f"make_sample_model: {path} holds no usable speed ({v})")
+    return v
+
+
 def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float, preset: str) -> dict:
     """Copy the trained model into SHIP_DIR/models and cut the demo speech and picture
     from the first held-out clip; -> what was shipped."""
@@ -156,6 +188,55 @@ def ship_sample(ship_dir: str, runs: str, data: str, demo_seconds: float, preset
     return info
 
 
+def planned_steps(a, recipe, runs, steps, t_all, train_cmd, env, step) -> dict:
+    """Train stage 1, vq and gpt within the budget: stage 1 and gpt each begin with a speed
+    probe (`train --stop-after`, which the stage then continues exactly), and take the
+    recipe's steps or as many as fit.  Stage 1 reserves for the rest the reference run's
+    time scaled by this machine's stage-1 speed; gpt then takes what is actually left.
+    The plan is kept in RUN/plan.json, so a resumed run keeps its step counts."""
+    b = recipe["budget"]
+    deadline = t_all + 60.0 * a.budget_minutes
+    path = os.path.join(runs, "plan.json")
+    try:
+        with open(path, encoding="utf-8") as f:
+            plan = json.load(f)
+    except (OSError, ValueError):
+        plan = {}
+
+    def keep():
+        os.makedirs(runs, exist_ok=True)
+        with open(path, "w", encoding="utf-8") as f:
+            json.dump(plan, f, indent=1, sort_keys=True)
+
+    def fit(stage, reserve_s):
+        if stage not in plan:
+            step(f"probe-{stage}", run, train_cmd(stage, steps, "--stop-after", str(PROBE[stage])), env)
+            speed = read_speed(runs, stage)
+            left = deadline - time.monotonic()
+            n = fit_steps(steps[stage], speed, left, reserve_s(speed), b["floor"][stage])
+            plan[stage] = n
+            plan[f"{stage}_steps_per_s"] = round(speed, 4)
+            plan[f"{stage}_minutes_left"] = round(left / 60, 1)
+            keep()
+            print(f"make_sample_model: {stage} at {speed:.3f} steps/s; {left / 60:.1f} of the "
+                  f"{a.budget_minutes:g} minutes left: {n} steps (recipe {steps[stage]}, floor "
+                  f"{b['floor'][stage]})", file=sys.stderr, flush=True)
+        return {**steps, stage: plan[stage]}
+
+    ref = b["ref_motion_steps_per_s"]
+    # the stages after stage 1 take the reference's time, scaled by this machine's speed
+    s = fit("motion", lambda v: b["ref_after_motion_s"] * ref / v)
+    step("train-motion", run, train_cmd("motion", s), env)
+    s = {**s, "vq": steps["vq"]}
+    step("train-vq", run, train_cmd("vq", s), env)
+    motion_speed = plan["motion_steps_per_s"]
+    s = fit("gpt", lambda v: b["ref_after_gpt_s"] * ref / motion_speed)
+    step("train-gpt", run, train_cmd("gpt", s), env)
+    plan.update({k: v for k, v in s.items() if k not in plan})
+    keep()
+    return plan
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", choices=tuple(RECIPES), default="small")
@@ -170,12 +251,24 @@ def main(argv=None) -> int:
         p.add_argument(f"--steps-{s}", type=int, default=None,
                        help="default: the recipe's ("
                             + ", ".join(f"{k} {r['steps'][s]}" for k, r in RECIPES.items()) + ")")
+    p.add_argument("--budget-minutes", type=float, default=None,
+                   help="the whole run's wall-clock budget: stage 1's and the gpt stage's steps "
+                        "are the recipe's or as many as this machine's measured speed fits in it "
+                        "(default: the recipe's: small 120, tiny none; 0: the recipe's steps "
+                        "whatever they take)")
     p.add_argument("--device", default="auto")
     p.add_argument("--ship-dir", default=os.path.join(ROOT, "samples"),
                    help="where models/angie-PRESET.safetensors, speech.wav, speaker.png go "
                         "(default samples/)")
     a = p.parse_args(argv)
     recipe = RECIPES[a.preset]
+    if a.budget_minutes is None:
+        a.budget_minutes = (recipe["budget"] or {}).get("minutes", 0)
+    if a.budget_minutes < 0 or (a.budget_minutes and not recipe["budget"]):
+        raise SystemExit(f"make_sample_model: --budget-minutes {a.budget_minutes:g}: "
+                         + ("give a positive number of minutes, or 0 for the recipe's steps"
+                            if a.budget_minutes < 0 else
+                            f"the {a.preset} recipe trains fixed steps (give 0 or leave it out)"))
     for s in STAGES:
         if getattr(a, f"steps_{s}") is None:
             setattr(a, f"steps_{s}", recipe["steps"][s])
@@ -226,23 +319,42 @@ def main(argv=None) -> int:
                                       "--clip-seconds", "20", *looks], env)
         step("prepare" + tag, run, [py, "-m", "core", "prepare", "--src", folder, "--out", prepared,
                                     "--config", a.preset, "--seed", str(SEED)], env)
-    settings = {"steps": {s: getattr(a, f"steps_{s}") for s in STAGES}, "batch": BATCH, "lr": LR,
+    steps = {s: getattr(a, f"steps_{s}") for s in STAGES}
+    settings = {"steps": steps, "batch": BATCH, "lr": LR,
                 "vq_traj_weight": VQ_TRAJ_WEIGHT, "refine": REFINE, "seed": SEED,
                 "preset": a.preset, "motion_terms": recipe["motion_terms"],
-                "footage": {tag or "all": v for tag, v in versions.items()}}
+                "footage": {tag or "all": v for tag, v in versions.items()},
+                "budget_minutes": a.budget_minutes}
     drop_stale_run(work, runs, settings)
-    train = [py, "-m", "core", "train", *train_args(a.preset, data, runs, settings["steps"],
-                                                    a.device, a.threads)]
-    if "-motion" in versions:      # stage 1 on its own footage; --all then skips it as trained
-        motion = [*train[:4], "--stage", "motion", *train[5:]]
-        motion[motion.index("--data") + 1] = data + "-motion"
-        step("train-motion", run, motion, env)
-    step("train", run, train, env)
+    motion_data = data + "-motion" if "-motion" in versions else data
+
+    def train_cmd(stage, stage_steps, *more):
+        cmd = [py, "-m", "core", "train", *train_args(a.preset, data, runs, stage_steps, a.device,
+                                                      a.threads), *more]
+        if stage != "all":
+            cmd[4:5] = ["--stage", stage]
+            if stage == "motion":
+                cmd[cmd.index("--data") + 1] = motion_data
+        return cmd
+
+    if not a.budget_minutes:
+        if "-motion" in versions:      # stage 1 on its own footage; --all then skips it as trained
+            step("train-motion", run, train_cmd("motion", steps), env)
+        step("train", run, train_cmd("all", steps), env)
+    else:
+        plan = planned_steps(a, recipe, runs, steps, t_all, train_cmd, env, step)
+        times["plan"] = plan
+        steps = settings["steps"] = {s: plan[s] for s in STAGES}
+        step("train", run, train_cmd("all", steps), env)
 
     def ship():
         times["ship_info"] = ship_sample(a.ship_dir, runs, data, a.demo_seconds, a.preset)
     step("ship", ship)
     times["total"] = round(time.monotonic() - t_all, 1)
+    if a.budget_minutes and times["total"] > 60 * a.budget_minutes:
+        print(f"make_sample_model: {times['total'] / 60:.1f} min, over the {a.budget_minutes:g}-minute "
+              "budget: this machine trains the floors' steps slower than the budget allows "
+              "(times.json: plan)", file=sys.stderr)
     times["settings"] = {"minutes_per_speaker": a.minutes, **settings, "threads": a.threads}
     with open(os.path.join(work, "timings.json"), "w") as f:
         json.dump(times, f, indent=1)

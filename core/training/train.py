@@ -719,14 +719,17 @@ class StageRun:
     def __init__(self, cfg: ModelConfig, data: str, run: str, steps: int, batch: int,
                  lr: float | None, seed: int, dist: Dist, ckpt_every: int, vgg19: str | None = None,
                  stages_from: str | None = None, log_every: float = 10.0, precision: str = "auto",
-                 init_model: str | None = None, on_step=None, cancel=None, compile: bool = False):
+                 init_model: str | None = None, on_step=None, cancel=None, compile: bool = False,
+                 stop_after: int = 0):
         """`stages_from`: a model file holding the earlier stages (--from); `init_model`: a
         model whose weights of this stage the training starts from (--init-from, fine-
         tuning); `compile`: the image stage's step through torch.compile, eager if that
         fails (`_forward`); `on_step(done, steps, loss, seconds, done_here)` is called after every step
         (seconds and done_here: since this process started the stage);
         `cancel` (a threading.Event): when set, the run writes its checkpoint at the next
-        step boundary and raises Paused."""
+        step boundary and raises Paused; `stop_after`: likewise after that many steps (0:
+        never), the schedule staying that of `steps` (a probe whose run goes on exactly).
+        Every stretch of steps writes its speed to STAGE/speed.json (`speed`)."""
         self.precision = precision
         self.compile = bool(compile)
         self.cfg, self.data, self.run = cfg, data, run
@@ -736,6 +739,9 @@ class StageRun:
         self.stages_from = stages_from
         self.init_model = init_model
         self.on_step, self.cancel = on_step, cancel
+        if stop_after < 0:
+            raise AngieInputError("--stop-after must not be negative")
+        self.stop_after = int(stop_after)
         self.log_every = log_every
         self.stage_dir = os.path.join(run, self.stage)
         self.ckpt_path = os.path.join(self.stage_dir, "ckpt.safetensors")
@@ -908,7 +914,19 @@ class StageRun:
         checkpoint keeps (unless it already holds exactly that)."""
         if step > start and step % self.ckpt_every != 0:
             self._save_ckpt(step)
+        self._write_speed(step - start)
         raise Paused(self.stage, step, self.steps)
+
+    def _write_speed(self, steps: int) -> None:
+        """STAGE/speed.json: the steps this process trained and their seconds (the step
+        loop alone: no start-up, no region extraction), for planning a run's steps by
+        the machine's measured speed (tools/make_sample_model.py)."""
+        if self.dist.main and steps > 0:
+            s = time.monotonic() - self._loop_t0
+            os.makedirs(self.stage_dir, exist_ok=True)
+            with open(os.path.join(self.stage_dir, "speed.json"), "w", encoding="utf-8") as f:
+                json.dump({"steps": int(steps), "seconds": round(s, 3),
+                           "steps_per_s": round(steps / max(s, 1e-9), 4)}, f)
 
     def _log_start(self, start: int) -> None:
         n = sum(p.numel() for p in self.opt.param_groups[0]["params"])
@@ -983,10 +1001,11 @@ class StageRun:
                 torch.manual_seed(seed)
 
     def _steps(self, start: int, inputs) -> dict:
-        t0 = last_log = time.monotonic()
+        t0 = last_log = self._loop_t0 = time.monotonic()
         history, parts_history = [], []
         for step in range(start, self.steps):
-            if self.cancel is not None and self.cancel.is_set():
+            if (self.cancel is not None and self.cancel.is_set()) or (
+                    self.stop_after and step >= self.stop_after):
                 self._pause(step, start)
             s, rng, gen, batch = inputs(step)
             torch.manual_seed(s)
@@ -1014,6 +1033,7 @@ class StageRun:
                 self._log_step(done, start, t0, lv, parts)
             if self.on_step is not None:
                 self.on_step(done, self.steps, lv, now - t0, done - start)
+        self._write_speed(self.steps - start)
         return {"steps": self.steps, "resumed_at": start, "history": history,
                 "parts": parts_history, "seconds": time.monotonic() - t0}
 
@@ -1461,6 +1481,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--vgg19", default=None, help="VGG19 weights (safetensors, torchvision layout) "
                    "for MRAA's perceptual loss; default: the download-free fallback")
     p.add_argument("--ckpt-every", type=int, default=500, help="checkpoint interval in steps (default 500)")
+    p.add_argument("--stop-after", type=int, default=0, metavar="K",
+                   help="with --stage motion, vq or gpt: stop after step K with a checkpoint, the "
+                        "learning-rate schedule staying that of the stage's --steps (a probe of the "
+                        "machine's speed: STAGE/speed.json); the command without it goes on exactly")
     p.add_argument("--from", dest="stages_from", default=None,
                    help="model file holding the earlier stages (default RUN/<stage>.safetensors)")
     p.add_argument("--init-from", dest="init_model", default=None, metavar="MODEL",
@@ -1544,10 +1568,13 @@ def run_stage(a, stage: str, cfg: ModelConfig, dist: Dist, **hooks) -> dict:
     steps, batch, lr = _stage_opts(a, stage, cfg)
     if a.ckpt_every < 1 or a.vq_reset_every < 1:
         raise AngieInputError("--ckpt-every and --vq-reset-every must be at least 1")
+    if a.stop_after and stage in ("fgd", "pose"):
+        raise AngieInputError(f"--stop-after: the {stage} stage has no resumable step loop; use it "
+                              "with --stage motion, vq or gpt")
     r = stage_run(stage, cfg, a.data, a.out, steps, batch, lr, a.seed, dist, a.ckpt_every,
                   vgg19=a.vgg19, stages_from=a.stages_from, log_every=a.log_every,
                   precision=a.precision, init_model=a.init_model if stage != "fgd" else None,
-                  compile=a.compile,
+                  compile=a.compile, stop_after=a.stop_after,
                   **hooks, **RUNS[stage].options_from_args(a))
     return r.execute()
 
@@ -1559,6 +1586,8 @@ def main(argv: list[str]) -> int:
         if a.threads < 1:
             raise AngieInputError("--threads must be at least 1")
         torch.set_num_threads(a.threads)
+    if a.stop_after and a.all:
+        raise AngieInputError("--stop-after goes with --stage motion, vq or gpt, not --all")
     if a.init_model:
         # --all trains neither the pose extractor nor, from MODEL, the fgd autoencoder
         check_init_model(a.init_model, cfg, [s for s in (STAGE_ORDER if a.all else (a.stage,))
@@ -1571,7 +1600,15 @@ def main(argv: list[str]) -> int:
         dist.barrier()
         if not a.all:
             t0 = time.monotonic()
-            run_stage(a, a.stage, cfg, dist)
+            try:
+                run_stage(a, a.stage, cfg, dist)
+            except Paused as p:
+                if not a.stop_after or p.step < a.stop_after:
+                    raise
+                if dist.main:
+                    _log(f"train {a.stage}: stopped after step {p.step} of {p.steps} (--stop-after); "
+                         "the same command without --stop-after goes on from there")
+                return 0
             if dist.main:
                 _log(f"train {a.stage}: done in {_fmt_time(time.monotonic() - t0)}")
             return 0

@@ -163,6 +163,39 @@ def test_resume_after_kill_9_equals_a_straight_run(data, run_dirs):
         assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5, rtol=0), k
 
 
+def test_stop_after_is_a_probe_that_the_run_continues_exactly(data, run_dirs):
+    """`--stop-after K` (make_sample_model's speed probe): K steps under the schedule of the
+    full --steps, a checkpoint and STAGE/speed.json, no final file; the same command without
+    it goes on to the weights of a straight run (motion: its LR drops at 60 and 90 %)."""
+    import json
+    d, cfg = data
+    straight, probed = run_dirs / "straight-stop", run_dirs / "probed"
+    r = subprocess.run(_train_cmd("motion", d, cfg, straight, 6), env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run(_train_cmd("motion", d, cfg, probed, 6, "--stop-after", "2"), env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "stopped after step 2 of 6" in r.stderr
+    assert not os.path.exists(probed / "motion.safetensors")
+    speed = json.loads((probed / "motion" / "speed.json").read_text())
+    assert speed["steps"] == 2 and speed["seconds"] > 0 and speed["steps_per_s"] > 0
+    r = subprocess.run(_train_cmd("motion", d, cfg, probed, 6), env=_env(),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "at step 2" in r.stderr
+    assert json.loads((probed / "motion" / "speed.json").read_text())["steps"] == 4
+    a, b = _weights(straight / "motion.safetensors"), _weights(probed / "motion.safetensors")
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5, rtol=0), k
+    # a stage without a resumable loop, and --all, are refused with a line naming the fix
+    for bad in (["--stage", "fgd"], ["--all"]):
+        cmd = _train_cmd("motion", d, cfg, probed, 6, "--stop-after", "2")
+        cmd[cmd.index("--stage"):cmd.index("--stage") + 2] = bad
+        r = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=300)
+        assert r.returncode != 0 and "--stop-after" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
 def test_ddp_two_gloo_ranks_end_identical(data, run_dirs):
     """torchrun, 2 CPU processes, gloo: --all through every stage (VQ dead-code reset every
     step), the ranks end each stage with identical weights and buffers."""
