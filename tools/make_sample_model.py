@@ -18,6 +18,9 @@
    VQ_TRAJ_WEIGHT) and, for `small`, stage 1's terms on every step (the recipe's
    `motion_terms`: the part prior of core/training/parts.py, the occlusion target and
    colour jitter);
+   The small recipe has a wall-clock budget (--budget-minutes, default 120): stage 1 and
+   gpt begin with a speed probe (`train --stop-after`) and train the recipe's steps or as
+   many as this machine fits (`planned_steps`; RUN/plan.json, timings.json "plan");
 4. copies RUN/model.safetensors (stages motion, vq, gpt and fgd, the FGD autoencoder)
    to samples/models/angie-PRESET.safetensors (<= 25 MB);
 5. exports samples/speech.wav (16-bit PCM, 16 kHz, the first --demo-seconds of the first
@@ -43,8 +46,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:          # the ship step reads the model's header with core/
     sys.path.insert(0, ROOT)
 
-# One recipe per preset the sample model has been made at.  small: the step counts are
-# chosen so the whole run takes at most about 120 minutes on a 2-core CPU (README).
+# One recipe per preset the sample model has been made at.  small: the step counts are the
+# most a run trains; its budget lowers stage 1's and gpt's to what the machine's measured
+# speed fits in 120 minutes (on the reference 2-core CPU the recipe's counts fit).
 # `motion_synth_version`: the footage stage 1 learns from, when it is not `synth_version`'s
 # (small: the version-3 pictures, which version 4 keeps, with its speech replaced by
 # synthesized speech for the stages that learn from the sound).
@@ -72,6 +76,9 @@ RECIPES = {
 #: the steps of the speed probes (`train --stop-after`): few enough to stay before the
 #: motion stage's first learning-rate drop (60 % of its steps) at the floor
 PROBE = {"motion": 40, "gpt": 20}
+#: the share of a probe's speed the plan counts on: the first budgeted run's gpt probe
+#: read 0.757 steps/s and the stage then averaged 0.65 (host load drifts)
+SPEED_MARGIN = 0.9
 STAGES = ("motion", "vq", "gpt", "fgd")
 BATCH = {"motion": 4, "vq": 32, "gpt": 32, "fgd": 32}
 # The trainer's default learning rates (MRAA's motion lr 2e-4); the VQ adds the
@@ -213,7 +220,8 @@ def planned_steps(a, recipe, runs, steps, t_all, train_cmd, env, step) -> dict:
             step(f"probe-{stage}", run, train_cmd(stage, steps, "--stop-after", str(PROBE[stage])), env)
             speed = read_speed(runs, stage)
             left = deadline - time.monotonic()
-            n = fit_steps(steps[stage], speed, left, reserve_s(speed), b["floor"][stage])
+            n = fit_steps(steps[stage], SPEED_MARGIN * speed, left, reserve_s(speed),
+                          b["floor"][stage])
             plan[stage] = n
             plan[f"{stage}_steps_per_s"] = round(speed, 4)
             plan[f"{stage}_minutes_left"] = round(left / 60, 1)

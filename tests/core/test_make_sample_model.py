@@ -104,11 +104,12 @@ def test_the_budget_plan_probes_then_trains_what_fits(tmp_path, monkeypatch):
     plan = m.planned_steps(a, recipe, runs, steps, t0, train_cmd, {}, fake_step)
     b = recipe["budget"]
     reserve = b["ref_after_motion_s"] * b["ref_motion_steps_per_s"] / 0.8
-    assert plan["motion"] == int((90 * 60 - reserve) * 0.8)
+    k = m.SPEED_MARGIN                                 # the plan counts on a share of the probe
+    assert plan["motion"] == int((90 * 60 - reserve) * k * 0.8)
     assert b["floor"]["motion"] < plan["motion"] < steps["motion"]
     # gpt: what is left after stage 1 and vq really took, less fgd and shipping
     left = 90 * 60 - plan["motion"] / 0.8 - 480
-    assert plan["gpt"] == int((left - b["ref_after_gpt_s"] * b["ref_motion_steps_per_s"] / 0.8) * 0.6)
+    assert plan["gpt"] == int((left - b["ref_after_gpt_s"] * b["ref_motion_steps_per_s"] / 0.8) * k * 0.6)
     assert b["floor"]["gpt"] < plan["gpt"] < steps["gpt"]
     names = [n for n, _ in calls]
     assert names == ["probe-motion", "train-motion", "train-vq", "probe-gpt", "train-gpt"]
