@@ -215,30 +215,30 @@ def planned_steps(a, recipe, runs, steps, t_all, train_cmd, env, step) -> dict:
         with open(path, "w", encoding="utf-8") as f:
             json.dump(plan, f, indent=1, sort_keys=True)
 
-    def fit(stage, reserve_s):
+    def fit(stage, current, reserve_s):
+        """`current` with `stage`'s planned steps (probed and planned once)."""
         if stage not in plan:
-            step(f"probe-{stage}", run, train_cmd(stage, steps, "--stop-after", str(PROBE[stage])), env)
+            step(f"probe-{stage}", run, train_cmd(stage, current, "--stop-after", str(PROBE[stage])), env)
             speed = read_speed(runs, stage)
             left = deadline - time.monotonic()
-            n = fit_steps(steps[stage], SPEED_MARGIN * speed, left, reserve_s(speed),
+            n = fit_steps(current[stage], SPEED_MARGIN * speed, left, reserve_s(speed),
                           b["floor"][stage])
             plan[stage] = n
             plan[f"{stage}_steps_per_s"] = round(speed, 4)
             plan[f"{stage}_minutes_left"] = round(left / 60, 1)
             keep()
             print(f"make_sample_model: {stage} at {speed:.3f} steps/s; {left / 60:.1f} of the "
-                  f"{a.budget_minutes:g} minutes left: {n} steps (recipe {steps[stage]}, floor "
+                  f"{a.budget_minutes:g} minutes left: {n} steps (recipe {current[stage]}, floor "
                   f"{b['floor'][stage]})", file=sys.stderr, flush=True)
-        return {**steps, stage: plan[stage]}
+        return {**current, stage: plan[stage]}
 
     ref = b["ref_motion_steps_per_s"]
     # the stages after stage 1 take the reference's time, scaled by this machine's speed
-    s = fit("motion", lambda v: b["ref_after_motion_s"] * ref / v)
+    s = fit("motion", steps, lambda v: b["ref_after_motion_s"] * ref / v)
     step("train-motion", run, train_cmd("motion", s), env)
-    s = {**s, "vq": steps["vq"]}
     step("train-vq", run, train_cmd("vq", s), env)
     motion_speed = plan["motion_steps_per_s"]
-    s = fit("gpt", lambda v: b["ref_after_gpt_s"] * ref / motion_speed)
+    s = fit("gpt", s, lambda v: b["ref_after_gpt_s"] * ref / motion_speed)
     step("train-gpt", run, train_cmd("gpt", s), env)
     plan.update({k: v for k, v in s.items() if k not in plan})
     keep()
