@@ -56,8 +56,26 @@ VARIANTS = (
 )
 
 
-def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, seed: int, dev) -> dict:
-    """{variant name: [motion (T, K, 5) per clip]}, every clip starting from its GT first frame."""
+def check_decoding(decoding: dict | None) -> dict:
+    """The GPT decoding of an evaluation, complete and checked (the names of `infer`)."""
+    d = {"sampling": "top1", "temperature": 1.0, "top_k": None, **(decoding or {})}
+    if set(d) != {"sampling", "temperature", "top_k"}:
+        extra = sorted(set(d) - {"sampling", "temperature", "top_k"})
+        raise AngieInputError(f"unknown decoding setting(s): {', '.join(extra)}")
+    if d["sampling"] not in ("top1", "sample"):
+        raise AngieInputError(f"--sampling '{d['sampling']}' is not top1 or sample")
+    if not d["temperature"] > 0:
+        raise AngieInputError(f"--temperature must be above 0 (got {d['temperature']})")
+    if d["top_k"] is not None and d["top_k"] < 1:
+        raise AngieInputError(f"--top-k must be at least 1 (got {d['top_k']})")
+    return d
+
+
+def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, seed: int, dev,
+                  decoding: dict | None = None) -> dict:
+    """{variant name: [motion (T, K, 5) per clip]}, every clip starting from its GT first frame.
+    `decoding`: the GPT's code choice as in `infer` (sampling, temperature, top_k); the
+    default is the paper's top-1."""
     from ..motion import predict_motion
     from ..options import GenerateOptions
     M_mu, M_L = model.vq.quant_mu.M, model.vq.quant_L.M
@@ -69,7 +87,8 @@ def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, se
         mu0, Lp0 = g[:, :2], g[:, 2:]
         angie_codes = None
         for v in VARIANTS:
-            opts = GenerateOptions(seed=seed, refine=v.refine, anchor_s=v.anchor_s, device=str(dev))
+            opts = GenerateOptions(seed=seed, refine=v.refine, anchor_s=v.anchor_s, device=str(dev),
+                                   **(decoding or {}))
             j = perm[i] if v.mismatched else i
             codes = None
             if v.codes == "angie":
@@ -553,7 +572,8 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
              train_fgd_ae: bool = False, fgd_ae_path: str | None = None,
              fgd_steps: int = FGD_STEPS, noquant_steps: int = NOQUANT_STEPS,
              pairs: int = STAGE1_PAIRS, device: str = "auto", pose_path: str | None = None,
-             unseen_data: str | None = None, pose_clips: int = 0, pose_rows=None) -> dict:
+             unseen_data: str | None = None, pose_clips: int = 0, pose_rows=None,
+             decoding: dict | None = None) -> dict:
     from ..audio import pool_to_codes
     from ..training.data import ClipDataset, frames_to_tensor
     from ..models.angie import load_model
@@ -561,6 +581,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
 
     if split not in ("test", "all"):
         raise AngieInputError(f"--split '{split}' is not test or all")
+    decoding = check_decoding(decoding)
     dev = resolve_device(device)
     torch.manual_seed(seed)
     t_start = time.monotonic()
@@ -602,7 +623,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
 
     # --- generated motion -------------------------------------------------------------
     perm = derangement(ds.clips, T, np.random.default_rng(seed + 7))
-    rows_motion = generate_rows(model, gt, mfcc, onset_codes, perm, seed, dev)
+    rows_motion = generate_rows(model, gt, mfcc, onset_codes, perm, seed, dev, decoding)
 
     # --- w/o quantization -------------------------------------------------------------
     rows_motion["ANGIE w/o quantization"] = _noquant_rows(train_ds, motion, gt, mfcc, onset, T, K,
@@ -675,7 +696,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
         "noquant": f"ContinuousRegressor trained here on {len(train_ds.videos)} "
                    f"{train_ds.split} videos of DATA, {noquant_steps} steps, seed {seed}",
         "audio_onsets": n_beats, "model": os.path.abspath(model_path),
-        "data": os.path.abspath(data), "seed": seed, "config": cfg.name,
+        "data": os.path.abspath(data), "seed": seed, "config": cfg.name, "decoding": decoding,
         "bc": {"sigma_s": Mx.BC_SIGMA, "drop": Mx.BEAT_DROP, "smooth_frames": Mx.SPEED_SMOOTH_FRAMES},
         "diversity": {"pairs": 400, "seeds": 5},
         "seconds": round(time.monotonic() - t_start, 1),
@@ -712,6 +733,11 @@ def main(argv: list[str]) -> int:
                    "over the split, for the frame-space metrics (default 0: all)")
     p.add_argument("--pose-rows", default=None, help="comma-separated rows to render for the "
                    "frame-space metrics (default: every row; GT is always measured)")
+    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
+                   help="the GPT's code choice, as in `infer`: top1 (the paper, default) or "
+                        "seeded sampling (--seed)")
+    p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
+    p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads of torch (default: torch's choice; 1 is often fastest "
@@ -733,7 +759,8 @@ def main(argv: list[str]) -> int:
         if bad:
             raise AngieInputError(f"--pose-rows: unknown row '{bad[0]}'; rows: {', '.join(ROWS)}")
     res = evaluate(a.model, a.data, a.split, a.seed, a.train_fgd_ae, a.fgd_ae, a.fgd_steps,
-                   a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips, only)
+                   a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips, only,
+                   {"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
     print(f"{res['clips']} {res['split']} clips ({res['videos']} videos) of {res['clip_frames']} "
           f"frames; FGD autoencoder: {res['fgd_ae']}\n")
     print(markdown_table(res["rows"]))

@@ -145,3 +145,31 @@ def test_eval_refuses_bad_split_sizes(tiny_model, dataset):
     from core.errors import AngieInputError
     with pytest.raises(AngieInputError):
         E.evaluate(tiny_model, dataset, "train")
+
+
+def test_eval_decoding_is_infer_s(tiny_model, dataset, tmp_path):
+    """`--sampling sample` changes the rows the GPT writes, not the ones given codes of
+    their own; it is recorded, seeded (the same run twice is the same), and bad settings
+    are refused before any work."""
+    from core.checkpoint import save_checkpoint
+    from core.config import tiny
+    from core.errors import AngieInputError
+    from core.models.motion_ae import MotionAutoencoder
+    torch.manual_seed(5)
+    ae_file = str(tmp_path / "fgd.safetensors")
+    save_checkpoint(ae_file, tiny(), MotionAutoencoder(tiny()).state_for_file(), ["fgd"])
+    kw = dict(seed=1, fgd_ae_path=ae_file, noquant_steps=5, pairs=2, device="cpu")
+    top1 = E.evaluate(tiny_model, dataset, "test", **kw)
+    hot = {"sampling": "sample", "temperature": 3.0, "top_k": None}
+    sampled = E.evaluate(tiny_model, dataset, "test", decoding=hot, **kw)
+    again = E.evaluate(tiny_model, dataset, "test", decoding=hot, **kw)
+    assert top1["decoding"] == {"sampling": "top1", "temperature": 1.0, "top_k": None}
+    assert sampled["decoding"] == hot
+    assert sampled["rows"]["ANGIE"]["FGD"] != top1["rows"]["ANGIE"]["FGD"]
+    for row in ("GT", "random codes", "ANGIE w/o quantization"):
+        assert sampled["rows"][row] == top1["rows"][row], row
+    assert again["rows"] == sampled["rows"]
+    for bad, word in (({"temperature": 0.0}, "--temperature"), ({"top_k": 0}, "--top-k"),
+                      ({"sampling": "beam"}, "--sampling"), ({"beam": 4}, "beam")):
+        with pytest.raises(AngieInputError, match=word):
+            E.evaluate(tiny_model, "/nonexistent", "test", decoding=bad)
