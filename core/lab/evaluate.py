@@ -71,6 +71,19 @@ def check_decoding(decoding: dict | None) -> dict:
     return d
 
 
+def add_decoding_args(p: argparse.ArgumentParser) -> None:
+    """`--sampling`, `--temperature`, `--top-k` of an evaluation command (infer's names)."""
+    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
+                   help="the GPT's code choice, as in `infer`: top1 (the paper, default) or "
+                        "seeded sampling (--seed)")
+    p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
+    p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")
+
+
+def decoding_from_args(a: argparse.Namespace) -> dict:
+    return check_decoding({"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
+
+
 def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, seed: int, dev,
                   decoding: dict | None = None) -> dict:
     """{variant name: [motion (T, K, 5) per clip]}, every clip starting from its GT first frame.
@@ -733,11 +746,7 @@ def main(argv: list[str]) -> int:
                    "over the split, for the frame-space metrics (default 0: all)")
     p.add_argument("--pose-rows", default=None, help="comma-separated rows to render for the "
                    "frame-space metrics (default: every row; GT is always measured)")
-    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
-                   help="the GPT's code choice, as in `infer`: top1 (the paper, default) or "
-                        "seeded sampling (--seed)")
-    p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
-    p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")
+    add_decoding_args(p)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None,
                    help="CPU threads of torch (default: torch's choice; 1 is often fastest "
@@ -760,7 +769,7 @@ def main(argv: list[str]) -> int:
             raise AngieInputError(f"--pose-rows: unknown row '{bad[0]}'; rows: {', '.join(ROWS)}")
     res = evaluate(a.model, a.data, a.split, a.seed, a.train_fgd_ae, a.fgd_ae, a.fgd_steps,
                    a.noquant_steps, a.pairs, a.device, a.pose, a.unseen_data, a.pose_clips, only,
-                   {"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
+                   decoding_from_args(a))
     print(f"{res['clips']} {res['split']} clips ({res['videos']} videos) of {res['clip_frames']} "
           f"frames; FGD autoencoder: {res['fgd_ae']}\n")
     print(markdown_table(res["rows"]))

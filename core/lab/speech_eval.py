@@ -190,6 +190,7 @@ def train_voice_clips(data: str, limit: int) -> list[str]:
 
 
 def main(argv=None) -> int:
+    from .evaluate import add_decoding_args, decoding_from_args
     p = argparse.ArgumentParser(prog="python -m core eval-speech", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True)
     p.add_argument("--image", required=True, help="the reference picture")
@@ -202,7 +203,9 @@ def main(argv=None) -> int:
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--json", default=None)
+    add_decoding_args(p)
     a = p.parse_args(argv)
+    decoding = decoding_from_args(a)
     import torch
 
     from ..images import load_reference
@@ -219,7 +222,7 @@ def main(argv=None) -> int:
         from .pose import load_pose
         pose_net = load_pose(a.pose, dev)
     groups = {"train voices": train_voice_clips(a.data, a.train_clips), **make_unheard(a.out)}
-    opts = GenerateOptions(seed=a.seed, device=a.device)
+    opts = GenerateOptions(seed=a.seed, device=a.device, **decoding)
     results = {}
     for group, paths in groups.items():
         results[group] = []
@@ -241,5 +244,5 @@ def main(argv=None) -> int:
         with open(a.json, "w", encoding="utf-8") as f:
             json.dump({"summary": summary, "clips": {g: [os.path.abspath(x) for x in v] for g, v in groups.items()},
                        "model": os.path.abspath(a.model), "image": os.path.abspath(a.image),
-                       "pause_min_s": PAUSE_MIN_S, "silence_db": SILENCE_DB}, f, indent=1)
+                       "decoding": decoding, "pause_min_s": PAUSE_MIN_S, "silence_db": SILENCE_DB}, f, indent=1)
     return 0

@@ -48,3 +48,13 @@ def test_without_the_synthesizers_it_says_which_package(monkeypatch, tmp_path):
     monkeypatch.setattr(synth_speech.shutil, "which", lambda tool: None)
     with pytest.raises(AngieInputError, match="apt-get install espeak-ng flite"):
         S.make_unheard(str(tmp_path))
+
+
+def test_a_bad_decoding_is_refused_before_the_model_loads(tmp_path):
+    args = ["--model", str(tmp_path / "absent.safetensors"), "--image", "x.png", "--data", "d",
+            "--out", str(tmp_path / "o"), "--sampling", "sample"]
+    with pytest.raises(AngieInputError, match="--temperature must be above 0"):
+        S.main(args + ["--temperature", "0"])
+    with pytest.raises(AngieInputError, match="--top-k must be at least 1"):
+        S.main(args + ["--top-k", "0"])
+    assert not (tmp_path / "o").exists()
