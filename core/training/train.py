@@ -797,8 +797,8 @@ class StageRun:
                                       f"'{self.cfg.name}'; train every stage with the same --config")
             model.load_state_dict(m.stage_state([need]), strict=False)
         if self.init_model:
-            # fine-tuning: this stage starts from the init model's weights (and buffers; the
-            # normalisation buffers are measured on this run's data again in setup)
+            # fine-tuning: this stage starts from the init model's weights and buffers (its
+            # normalisations too: setup measures them only for a stage trained from scratch)
             check_init_model(self.init_model, self.cfg, [self.stage])
             m = load_model(self.init_model, stages_required=[self.stage])
             model.load_state_dict(m.stage_state([self.stage]), strict=False)
@@ -1232,7 +1232,9 @@ class VQRun(_OnMotionRun):
         return {"vq_reset_every": a.vq_reset_every, "vq_traj_weight": a.vq_traj_weight}
 
     def setup(self, model):
-        model.vq.set_normalisation(*delta_std(self._motion(model), self.ds))
+        motion = self._motion(model)
+        if not self.init_model:     # a fine-tuned codebook keeps the units it was learned in
+            model.vq.set_normalisation(*delta_std(motion, self.ds))
         module = VQStage(model, self.vq_traj_weight)
         return module, torch.optim.Adam(list(module.parameters()), lr=self.lr)
 
@@ -1275,8 +1277,12 @@ class GPTRun(_OnMotionRun):
         model.vq.eval()
         for p in model.vq.parameters():
             p.requires_grad_(False)
-        model.refine.set_normalisation(*self._refine_normalisation(model))
-        model.gpt.set_normalisation(*ref_stats(motion, self.ds))
+        if not self.init_model:
+            # from scratch only: fine-tuned weights keep the units they were learned in
+            # (measured again on new footage, the shipped model lost a third of its motion
+            # in speech within 300 steps; kept, it did not: docs/MODEL_HISTORY.md)
+            model.refine.set_normalisation(*self._refine_normalisation(model))
+            model.gpt.set_normalisation(*ref_stats(motion, self.ds))
         module = GPTStage(model)
         return module, torch.optim.Adam(list(module.parameters()), lr=self.lr)
 

@@ -210,6 +210,50 @@ def test_fine_tuning_starts_from_the_model_and_keeps_to_it(trained, footage, tmp
     assert "lacks the trained stage" not in str(e.value) and "nodata" in str(e.value), str(e.value)
 
 
+NORMALISATIONS = ("vq.scale_mu", "vq.scale_L", "gpt.ref_mean", "gpt.ref_std",
+                  "refine.mfcc_mean", "refine.mfcc_std", "refine.res_scale")
+
+
+def test_fine_tuning_keeps_the_models_normalisations(trained, footage, tmp_path):
+    """The vq and gpt stages fine-tuned from a model keep its normalisation buffers (the
+    units its weights were learned in) instead of measuring them on the new footage; a
+    stage trained from scratch measures them."""
+    import torch
+
+    from core.checkpoint import RESERVED_KEYS, load_checkpoint, save_checkpoint
+    from core.config import load_config
+    from core.models.angie import load_model
+    from core.training import train as T
+    r0, run, model = trained
+    assert r0.returncode == 0, r0.stderr
+    cfg, tensors, meta = load_checkpoint(str(model))
+    for k in NORMALISATIONS:        # units no measurement on the footage would give
+        tensors[k] = tensors[k] * 1.7 + 0.3
+    shifted = str(tmp_path / "shifted.safetensors")
+    save_checkpoint(shifted, cfg, tensors, meta["stages"].split(","),
+                    {k: v for k, v in meta.items() if k not in RESERVED_KEYS})
+    cfg = load_config(footage["cfg"])
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for init, out in ((shifted, "ft"), (None, "scratch")):
+            (tmp_path / out).mkdir()
+            for stage in ("vq", "gpt"):
+                T.stage_run(stage, cfg, str(run / "data"), str(tmp_path / out), 1, 2, 1e-12, 5,
+                            T.Dist("cpu"), ckpt_every=1000, log_every=1e9, stages_from=shifted,
+                            init_model=init).execute()
+    finally:
+        torch.set_num_threads(n)
+    for out, kept in (("ft", True), ("scratch", False)):
+        got = {}
+        for stage in ("vq", "gpt"):
+            got.update(load_model(str(tmp_path / out / f"{stage}.safetensors"),
+                                  stages_required=[stage]).stage_state([stage]))
+        for k in NORMALISATIONS:
+            same = torch.allclose(got[k], tensors[k], rtol=1e-6, atol=1e-7)
+            assert same == kept, (out, k)
+
+
 def test_a_footage_list_trains_on_parts_and_on_a_separate_sound(footage, tmp_path):
     """--footage-list (what the add-on writes for trimmed movie strips and the sound strips
     beside them): a part of a video with its own sound, and a silent video paired with a
