@@ -23,7 +23,7 @@ from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
 from .motion_file import encode_exact, frame_values
 from .infer import progress_printer
-from .options import MAX_SECONDS, GenerateOptions
+from .options import MAX_SECONDS, GenerateOptions, add_decoding_args
 from .regions_file import RegionsFile, read_regions
 
 
@@ -432,9 +432,7 @@ def motion_parser():
     _common(p, "exactly this many frames (default: cover the audio or the video)")
     p.add_argument("--fps", default="25")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sampling", choices=("top1", "sample"), default="top1")
-    p.add_argument("--temperature", type=float, default=1.0)
-    p.add_argument("--top-k", type=int, default=None)
+    add_decoding_args(p)
     p.add_argument("--no-refine", dest="refine", action="store_false")
     p.add_argument("--anchor-s", type=float, default=None)
     p.add_argument("--format", dest="fmt", choices=("png", "exr"), default="png",

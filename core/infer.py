@@ -25,7 +25,7 @@ from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
 from .lifeline import Lifeline
 from .motion import audio_frames_needed, output_frames, predict_motion, resample_motion
-from .options import MAX_SECONDS, GenerateOptions
+from .options import MAX_SECONDS, GenerateOptions, add_decoding_args
 from .render import FrameRenderer, resolve_precision, stream_frames
 from .runtime import release_memory, resolve_device, setup_worker
 
@@ -256,10 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=None, help="exactly this many frames (default: cover the audio)")
     p.add_argument("--format", dest="fmt", choices=("png", "exr"), default="png")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
-                   help="top1: most probable code (the paper); sample: seeded sampling")
-    p.add_argument("--temperature", type=float, default=1.0)
-    p.add_argument("--top-k", type=int, default=None)
+    add_decoding_args(p)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--batch-size", type=int, default=None,
                    help="frames per network batch (default: by device; another may move a pixel by 1/255)")

@@ -32,3 +32,12 @@ class GenerateOptions:
     freeze: tuple = ()                  # regions held at the reference pose
     precision: str = "auto"             # "auto" (render.resolve_precision: by the hardware), "fp32", "bf16", "fp16"
 
+
+
+def add_decoding_args(p) -> None:
+    """`--sampling`, `--temperature`, `--top-k` (the GPT's code choice) of a command that
+    generates motion: infer, direct, and the lab's evaluations."""
+    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
+                   help="top1: most probable code (the paper); sample: seeded sampling (--seed)")
+    p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
+    p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")

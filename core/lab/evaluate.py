@@ -71,15 +71,6 @@ def check_decoding(decoding: dict | None) -> dict:
     return d
 
 
-def add_decoding_args(p: argparse.ArgumentParser) -> None:
-    """`--sampling`, `--temperature`, `--top-k` of an evaluation command (infer's names)."""
-    p.add_argument("--sampling", choices=("top1", "sample"), default="top1",
-                   help="the GPT's code choice, as in `infer`: top1 (the paper, default) or "
-                        "seeded sampling (--seed)")
-    p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
-    p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")
-
-
 def decoding_from_args(a: argparse.Namespace) -> dict:
     return check_decoding({"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
 
@@ -746,6 +737,7 @@ def main(argv: list[str]) -> int:
                    "over the split, for the frame-space metrics (default 0: all)")
     p.add_argument("--pose-rows", default=None, help="comma-separated rows to render for the "
                    "frame-space metrics (default: every row; GT is always measured)")
+    from ..options import add_decoding_args
     add_decoding_args(p)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--threads", type=int, default=None,

@@ -190,7 +190,8 @@ def train_voice_clips(data: str, limit: int) -> list[str]:
 
 
 def main(argv=None) -> int:
-    from .evaluate import add_decoding_args, decoding_from_args
+    from ..options import add_decoding_args
+    from .evaluate import decoding_from_args
     p = argparse.ArgumentParser(prog="python -m core eval-speech", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True)
     p.add_argument("--image", required=True, help="the reference picture")
