@@ -147,7 +147,7 @@ def test_eval_refuses_bad_split_sizes(tiny_model, dataset):
         E.evaluate(tiny_model, dataset, "train")
 
 
-def test_eval_decoding_is_infer_s(tiny_model, dataset, tmp_path):
+def test_eval_decodes_as_infer_does(tiny_model, dataset, tmp_path):
     """`--sampling sample` changes the rows the GPT writes, not the ones given codes of
     their own; it is recorded, seeded (the same run twice is the same), and bad settings
     are refused before any work."""
