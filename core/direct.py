@@ -23,7 +23,7 @@ from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
 from .motion_file import encode_exact, frame_values
 from .infer import progress_printer
-from .options import MAX_SECONDS, GenerateOptions, add_decoding_args
+from .options import MAX_SECONDS, GenerateOptions, add_decoding_args, check_decoding
 from .regions_file import RegionsFile, read_regions
 
 
@@ -180,6 +180,7 @@ def motion_job(image_path, model_path, out, opts: GenerateOptions, audio_path=No
     if not 1 <= int(takes) <= 16:
         raise AngieInputError(f"--takes {takes} must be between 1 and 16")
     check_energy(opts.energy)
+    check_decoding(opts.sampling, opts.temperature, opts.top_k)
     if driving is not None:
         from .transfer import probe_driving
         probe_driving(driving)

@@ -25,7 +25,7 @@ from .errors import AngieCancelled, AngieInputError
 from .framerate import parse_fps
 from .lifeline import Lifeline
 from .motion import audio_frames_needed, output_frames, predict_motion, resample_motion
-from .options import MAX_SECONDS, GenerateOptions, add_decoding_args
+from .options import MAX_SECONDS, GenerateOptions, add_decoding_args, check_decoding
 from .render import FrameRenderer, resolve_precision, stream_frames
 from .runtime import release_memory, resolve_device, setup_worker
 
@@ -151,8 +151,7 @@ def run_job(audio_path, image_path, model_path, out_dir, opts: GenerateOptions,
     report = progress or (lambda *a: None)
     if opts.fmt not in ("png", "exr"):
         raise AngieInputError(f"format '{opts.fmt}' is not png or exr")
-    if opts.sampling not in ("top1", "sample"):
-        raise AngieInputError(f"sampling '{opts.sampling}' is not top1 or sample")
+    check_decoding(opts.sampling, opts.temperature, opts.top_k)
     device = resolve_device(opts.device)
     resolve_precision(device, opts.precision)       # an unknown precision fails before any work
     torch.manual_seed(opts.seed)

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from .errors import AngieInputError
+
 #: the longest audio a job takes (2 hours): the frames are streamed and the rendering's
 #: memory is flat in the length; the features' is not yet (README, "Long audio")
 MAX_SECONDS = 2 * 3600.0
@@ -41,3 +43,14 @@ def add_decoding_args(p) -> None:
                    help="top1: most probable code (the paper); sample: seeded sampling (--seed)")
     p.add_argument("--temperature", type=float, default=1.0, help="with --sampling sample")
     p.add_argument("--top-k", type=int, default=None, help="with --sampling sample")
+
+
+def check_decoding(sampling: str, temperature: float, top_k: int | None) -> None:
+    """Refuse a code choice the GPT cannot make, naming the flag (before any work)."""
+    if sampling not in ("top1", "sample"):
+        raise AngieInputError(f"--sampling '{sampling}' is not top1 or sample")
+    if not temperature > 0:         # also NaN; 0 would divide the logits by zero
+        raise AngieInputError(f"--temperature must be above 0 (got {temperature}); "
+                              "use --sampling top1 for the most probable codes")
+    if top_k is not None and top_k < 1:
+        raise AngieInputError(f"--top-k must be at least 1 (got {top_k}); leave it out to sample among all codes")

@@ -20,6 +20,7 @@ import torch.nn.functional as F
 from . import metrics as Mx
 from ..errors import AngieInputError
 from ..framerate import NATIVE_FPS
+from ..options import check_decoding as check_options_decoding
 
 ROWS = ("GT", "ANGIE", "ANGIE w/o refinement", "ANGIE w/o quantization", "random codes",
         "mismatched audio", "ANGIE w/o drift anchor", "ANGIE w/o reference condition")
@@ -56,23 +57,18 @@ VARIANTS = (
 )
 
 
-def check_decoding(decoding: dict | None) -> dict:
+def evaluation_decoding(decoding: dict | None) -> dict:
     """The GPT decoding of an evaluation, complete and checked (the names of `infer`)."""
     d = {"sampling": "top1", "temperature": 1.0, "top_k": None, **(decoding or {})}
     if set(d) != {"sampling", "temperature", "top_k"}:
         extra = sorted(set(d) - {"sampling", "temperature", "top_k"})
         raise AngieInputError(f"unknown decoding setting(s): {', '.join(extra)}")
-    if d["sampling"] not in ("top1", "sample"):
-        raise AngieInputError(f"--sampling '{d['sampling']}' is not top1 or sample")
-    if not d["temperature"] > 0:
-        raise AngieInputError(f"--temperature must be above 0 (got {d['temperature']})")
-    if d["top_k"] is not None and d["top_k"] < 1:
-        raise AngieInputError(f"--top-k must be at least 1 (got {d['top_k']})")
+    check_options_decoding(d["sampling"], d["temperature"], d["top_k"])
     return d
 
 
 def decoding_from_args(a: argparse.Namespace) -> dict:
-    return check_decoding({"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
+    return evaluation_decoding({"sampling": a.sampling, "temperature": a.temperature, "top_k": a.top_k})
 
 
 def generate_rows(model, gt: np.ndarray, mfcc: list, onset_codes: list, perm, seed: int, dev,
@@ -585,7 +581,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
 
     if split not in ("test", "all"):
         raise AngieInputError(f"--split '{split}' is not test or all")
-    decoding = check_decoding(decoding)
+    decoding = evaluation_decoding(decoding)
     dev = resolve_device(device)
     torch.manual_seed(seed)
     t_start = time.monotonic()

@@ -191,3 +191,28 @@ def test_driving_video_transfers_the_gestures_to_another_look(tmp_path, capsys):
         print(f"\ndriving transfer: the 3 most moving regions, mean error {err:.2f} px against "
               f"{still:.2f} px standing still, correlation {corr:.2f}")
     assert err < 0.8 * still and corr > 0.5
+
+
+@pytest.mark.parametrize("command", ["infer", "motion"])
+@pytest.mark.parametrize("flags, says", [
+    (["--sampling", "sample", "--temperature", "0"], "--temperature must be above 0 (got 0.0)"),
+    (["--sampling", "sample", "--temperature", "nan"], "--temperature must be above 0 (got nan)"),
+    (["--sampling", "sample", "--top-k", "0"], "--top-k must be at least 1 (got 0)"),
+    (["--top-k", "-3"], "--top-k must be at least 1 (got -3)"),
+])
+def test_a_code_choice_the_gpt_cannot_make_is_refused_before_any_work(
+        tmp_path, speech_wav, speaker_png, tiny_model, capfd, monkeypatch, command, flags, says):
+    """Temperature 0 would divide the logits by zero and top-k 0 keep no code: both
+    commands that run the GPT refuse them in one line naming the flag, before the model
+    is opened, and write nothing."""
+    import core.models.angie as angie
+
+    def load_model(*a, **k):
+        raise AssertionError("the model was opened")
+    monkeypatch.setattr(angie, "load_model", load_model)
+    out = tmp_path / ("out" if command == "infer" else "m.json")
+    assert run(command, "--audio", speech_wav, "--image", speaker_png, "--model", tiny_model,
+               "--out", out, *flags) == 2
+    err = [e for e in capfd.readouterr().err.splitlines() if e.startswith("angie:")]
+    assert len(err) == 1 and says in err[0], err
+    assert not os.listdir(tmp_path)
