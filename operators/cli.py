@@ -208,6 +208,12 @@ def cmd_generate(a) -> int:
         fps = parse_fps(a.fps) if a.fps else None
     except AngieInputError as e:
         raise CliError(str(e)) from None
+    # the panel's ranges: Blender would clamp a value outside them without a word
+    if not 0.01 <= a.temperature <= 10.0:
+        raise CliError(f"--temperature {a.temperature} must be between 0.01 and 10; "
+                       "use --sampling top1 for the most probable codes")
+    if not 0 <= a.top_k <= 4096:
+        raise CliError(f"--top-k {a.top_k} must be between 1 and 4096, or 0 to sample among all codes")
     image = _abs(a.image)
     if a.blend:
         blend = _abs(a.blend)

@@ -203,6 +203,15 @@ def test_cli_command_bad_input_is_one_line(fresh, media, tmp_path, capfd):
     assert err and err[-1].startswith("angie: error:") and "none.png" in err[-1]
     assert cli.cli_main(["nonsense"]) == 2
     assert cli.cli_main(["generate", "--image", media["png"]]) == 2
+    # a code choice outside the panel's ranges is refused, not clamped, before the scene changes
+    for flags, says in ((["--temperature", "0"], "--temperature 0.0 must be between 0.01 and 10"),
+                        (["--top-k", "-1"], "--top-k -1 must be between 1 and 4096")):
+        capfd.readouterr()
+        assert cli.cli_main(["generate", "--audio", media["wav"], "--image", media["png"],
+                             "--out", str(tmp_path / "o"), "--sampling", "sample", *flags]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert err and err[-1].startswith("angie: error:") and says in err[-1], err
+        assert not (tmp_path / "o").exists()
 
 
 def test_make_generate_end_to_end_25fps_with_render(fresh, media, tiny_model, tmp_path):
