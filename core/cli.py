@@ -1,4 +1,4 @@
-"""Command line: `python -m core {infer,synth,prepare,train,train-speaker,eval,bench,info,env,init-model,verify,stamp}`.
+"""Command line: `python -m core {infer,motion,render,synth,prepare,train,train-speaker,eval,...}`.
 
 Each subcommand lives in its module as `main(argv) -> int`; this file only dispatches
 and turns errors into one line (exit 2 for bad input, 1 for an internal error, 130

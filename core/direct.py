@@ -526,19 +526,29 @@ def infer_driving_main(argv) -> int:
     """`python -m core infer --driving VIDEO ...`: the motion of the video, then its frames,
     in one job folder (motion.json beside the frames)."""
     from .runtime import setup_worker
-    from .infer import build_parser, check_writers
+    from .infer import _parse_colors, build_parser, check_writers
     p = build_parser()
     for act in p._actions:            # the speech is not needed when a video drives
         if act.dest == "audio":
             act.required = False
     p.add_argument("--driving", required=True)
     a = p.parse_args(argv)
+    # what only speech-driven motion uses is refused, not silently ignored
+    unused = [flag for flag, given in (("--audio", a.audio is not None), ("--resume", a.resume),
+                                       ("--no-refine", not a.refine), ("--anchor-s", a.anchor_s is not None),
+                                       ("--sampling sample", a.sampling != "top1"),
+                                       ("--temperature", a.temperature != 1.0), ("--top-k", a.top_k is not None))
+              if given]
+    if unused:
+        raise AngieInputError(f"{', '.join(unused)} cannot be used with --driving (the motion is read from "
+                              "the video, not predicted from speech); leave {} out".format(
+                                  "it" if len(unused) == 1 else "them"))
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=a.frames, seed=a.seed, device=a.device,
                            batch_size=a.batch_size, fmt=a.fmt, overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,
                            max_seconds=a.max_seconds, precision=a.precision, watermark=a.watermark,
                            energy=check_energy(a.energy), freeze=parse_freeze(a.freeze),
-                           writers=check_writers(a.writers))
+                           overlay_colors=_parse_colors(a.overlay_colors), writers=check_writers(a.writers))
     as_json = a.progress == "json"
     cancel, line = _lifeline(a, as_json)
     setup_worker(a.threads)

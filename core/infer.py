@@ -247,7 +247,8 @@ def check_writers(n: int) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m core infer",
                                 description="Generate a co-speech gesture video from speech and one image.")
-    p.add_argument("--audio", required=True, help="speech file (wav, flac, mp3, ogg; any rate)")
+    p.add_argument("--audio", required=True, help="speech file (wav, flac, mp3, ogg; any rate); "
+                   "or, instead, --driving VIDEO: a video whose motion drives the picture")
     p.add_argument("--image", required=True, help="reference picture (png, jpg, exr, tif)")
     p.add_argument("--model", required=True, help="model file (.safetensors)")
     p.add_argument("--out", required=True, help="output folder (frames/, overlay/, regions.json)")

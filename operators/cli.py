@@ -91,11 +91,13 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--videos", nargs="+", help="videos of the speaker with sound (mp4, mov, mkv, ...)")
     src.add_argument("--folder", help="a folder of such videos")
     t.add_argument("--name", required=True, help="name of the model (its file name too)")
-    t.add_argument("--preset", choices=("tiny", "small", "paper"), default="tiny")
+    t.add_argument("--preset", choices=("tiny", "small", "paper"), default=env.SAMPLE_PRESET,
+                   help=f"network size (default {env.SAMPLE_PRESET}: the sample model's, as in the panel)")
     t.add_argument("--from", dest="start", default="sample",
-                   help="sample (fine-tune the sample model, default), scratch, or a model file")
+                   help="sample (fine-tune the sample model, default; needs its preset), scratch, "
+                        "or a model file of the preset")
     t.add_argument("--steps", type=int, default=0,
-                   help="steps of each stage (default 0: the preset's schedule; tiny: the sample model's)")
+                   help="steps of each stage (default 0: the preset's schedule, as train-speaker's)")
     t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     t.add_argument("--models-dir", default="", help="where the model goes (default: the add-on's user folder)")
     t.add_argument("--resume", action="store_true", help="continue the paused training of this name")

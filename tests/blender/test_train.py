@@ -168,6 +168,25 @@ def test_refusals_come_before_any_work(fresh, footage, tmp_path):
     assert not os.path.exists(os.path.join(m.runs_dir(), "y"))
 
 
+def test_the_command_line_trains_with_the_panels_preset_by_default(fresh, tmp_path, capfd):
+    """`blender -c angie train --folder DIR --name N` fine-tunes the sample model with its
+    preset, as the panel does (a tiny default refused the sample model first); another
+    preset with the sample model is refused in one line."""
+    cli = addon_module("operators.cli")
+    assert cli.build_parser().parse_args(["train", "--name", "n"]).preset == SAMPLE_PRESET
+    folder = tmp_path / "footage"
+    folder.mkdir()
+    (folder / "notes.mp4").write_text("a text file, not a movie")
+    label = SAMPLE_PRESET.capitalize()
+    # the default preset passes the plan: the worker checks the file and refuses it
+    for extra, says in (([], "usable"), (["--preset", "paper"], f"The sample model is a {label} model")):
+        capfd.readouterr()
+        assert cli.cli_main(["train", "--folder", str(folder), "--name", "n", *extra]) == 2
+        err = capfd.readouterr().err.strip().splitlines()
+        assert err and err[-1].startswith("angie: error:") and says in err[-1], err
+    assert not os.path.exists(os.path.join(_models().runs_dir(), "n"))
+
+
 def test_a_trimmed_movie_strip_and_the_sound_strip_beside_it_train_as_one_part(footage, tmp_path):
     """The speech recorded apart: a silent movie strip trimmed by 1 s, a selected sound
     strip beside it from frame 10.  The plan trains the part where both play, with the

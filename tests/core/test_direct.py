@@ -158,6 +158,34 @@ def _encode(path, frames, fps=25):
     return str(path)
 
 
+@pytest.mark.parametrize("flags, says", [
+    (["--resume"], "--resume cannot be used with --driving"),
+    (["--no-refine", "--top-k", "5"], "--no-refine, --top-k cannot be used with --driving"),
+    (["--audio", "x.wav"], "--audio cannot be used with --driving"),
+])
+def test_infer_driving_refuses_what_only_speech_uses(tmp_path, speaker_png, tiny_model, capfd, flags, says):
+    assert run("infer", "--driving", tmp_path / "v.mp4", "--image", speaker_png, "--model", tiny_model,
+               "--out", tmp_path / "o", *flags) == 2
+    err = [e for e in capfd.readouterr().err.splitlines() if e.startswith("angie:")]
+    assert len(err) == 1 and says in err[0], err
+    assert not os.listdir(tmp_path)
+
+
+def test_infer_driving_draws_the_overlay_in_the_colours_given(tmp_path, speaker_png, tiny_model):
+    """--overlay-colors reaches the driving job's overlay (it was parsed and dropped)."""
+    import OpenImageIO as oiio
+    rng = np.random.default_rng(0)
+    video = _encode(tmp_path / "v.mp4", rng.integers(0, 255, (4, 64, 64, 3), dtype=np.uint8))
+    colours = ";".join(["0,1,0,1"] * 10)
+    assert run("infer", "--driving", video, "--image", speaker_png, "--model", tiny_model,
+               "--out", tmp_path / "o", "--overlay-colors", colours) == 0
+    px = oiio.ImageInput.open(str(tmp_path / "o" / "overlay" / "frame_000001.png")).read_image("float")
+    drawn = px[..., 3] > 0.5                     # OpenImageIO reads the PNG premultiplied
+    assert drawn.sum() > 20
+    rgba = px[drawn]
+    assert np.all(rgba[:, 1] / rgba[:, 3] > 0.95) and np.all(rgba[:, [0, 2]] < 0.05)
+
+
 def test_driving_video_transfers_the_gestures_to_another_look(tmp_path, capsys):
     """The sample model (trained on the synthetic speakers): speaker 0 acts, speaker 1's
     first frame is the reference.  The regions the model sees in the rendered frames must
