@@ -545,6 +545,41 @@ def hand_speed_ratio(ds, motion: dict, region_parts) -> float | None:
     return float(np.concatenate(reg).mean()) / d if d > 0 else None
 
 
+def region_speed(clips: np.ndarray) -> np.ndarray:
+    """Mean speed of each region's mean (grid units per frame) over clips (N, T, K, >=2)."""
+    c = np.asarray(clips, np.float64)
+    return np.linalg.norm(np.diff(c[..., :2], axis=1), axis=-1).mean(axis=(0, 1))
+
+
+@torch.no_grad()
+def speed_budget(model, gt: np.ndarray, mfcc: list, onset_codes: list, rows_motion: dict, dev,
+                 region_parts=None) -> dict:
+    """Where the regions' speed goes before anything is rendered: each row's region speed
+    over GT's, overall and per region, for the VQ decoding of GT's own codes (the
+    codebook's ceiling), those codes plus the refinement, and ANGIE's codes without and
+    with it.  GPT codes about as fast as GT codes put the loss in the VQ, not the GPT."""
+    from ..motion import predict_motion
+    from ..options import GenerateOptions
+    from ..training.train import vq_streams
+    made: dict[str, list] = {"VQ of GT codes": [], "GT codes + refinement": []}
+    for i in range(len(gt)):
+        g = torch.from_numpy(np.ascontiguousarray(gt[i], np.float32)).to(dev)
+        codes = model.vq.encode_codes(*vq_streams(g[None, :, :, :2], g[None, :, :, 2:]))
+        for name, refine in (("VQ of GT codes", False), ("GT codes + refinement", True)):
+            m = predict_motion(model, mfcc[i], onset_codes[i], g[0, :, :2], g[0, :, 2:],
+                               GenerateOptions(refine=refine, device=str(dev)), codes=codes)
+            made[name].append(torch.cat([m.mu, m.Lp], -1).float().cpu().numpy())
+    base = region_speed(gt)
+    rows = {**made, "ANGIE w/o refinement": rows_motion["ANGIE w/o refinement"],
+            "ANGIE": rows_motion["ANGIE"]}
+    out = {"regions": list(region_parts) if region_parts else None, "rows": {}, "per_region": {}}
+    for name, r in rows.items():
+        s = region_speed(np.stack(r))
+        out["rows"][name] = _finite(float(s.sum() / base.sum())) if base.sum() > 0 else None
+        out["per_region"][name] = [_finite(float(v)) for v in s / np.maximum(base, 1e-12)]
+    return out
+
+
 def interval_table(iv: dict) -> str:
     lines = ["| paired difference (frame space) | value | 95 % interval over clips | excludes 0 |",
              "|---|---|---|---|"]
@@ -678,7 +713,9 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     stage1["amplitude_ratio"] = results["ANGIE"].get("amplitude_pose")
     # where the amplitude goes: the regions' own travel, then the ground truth's rendered
     from ..checkpoint import model_info
-    stage1["hand_speed_ratio"] = hand_speed_ratio(all_ds, motion, model_info(model_path).get("region_parts"))
+    parts = model_info(model_path).get("region_parts")
+    stage1["hand_speed_ratio"] = hand_speed_ratio(all_ds, motion, parts)
+    stage1["speed_budget"] = speed_budget(model, gt, mfcc, onset_codes, rows_motion, dev, parts)
     stage1["gt_rendered_amplitude_ratio"] = pose_info.get("GT rendered", {}).get("amplitude_pose")
     if pose_net is not None:
         from .pose import dataset_error
@@ -778,6 +815,9 @@ def main(argv: list[str]) -> int:
           f" (unseen looks {_fmt(m.get('pose_error_unseen_looks'), 4)})")
     print(f"where the amplitude goes: hand regions' speed / hands' {_fmt(m.get('hand_speed_ratio'))}; "
           f"ground truth's regions rendered, wrist speed / real {_fmt(m.get('gt_rendered_amplitude_ratio'))}")
+    sb = m.get("speed_budget") or {}
+    if sb.get("rows"):
+        print("region speed / GT's: " + "; ".join(f"{k} {_fmt(v)}" for k, v in sb["rows"].items()))
     if a.json:
         tmp = f"{a.json}.tmp-{os.getpid()}"
         folder = os.path.dirname(os.path.abspath(a.json))

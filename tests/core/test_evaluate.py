@@ -119,6 +119,11 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
     # where the amplitude goes: the ground truth rendered; no hand regions without a part prior
     assert m["gt_rendered_amplitude_ratio"] == res["pose"]["GT rendered"]["amplitude_pose"]
     assert m["hand_speed_ratio"] is None and "where the amplitude goes" in printed
+    sb = m["speed_budget"]
+    assert list(sb["rows"]) == ["VQ of GT codes", "GT codes + refinement", "ANGIE w/o refinement", "ANGIE"]
+    assert all(v is not None and v >= 0 for v in sb["rows"].values()), sb
+    assert all(len(v) == tiny().num_regions for v in sb["per_region"].values())
+    assert "region speed / GT's: VQ of GT codes" in printed
     assert m["keypoint_frames"]["split"] == "train videos -> test videos"
 
     # an autoencoder from a file (train.py's RUN/fgd.safetensors); the motion rows are
@@ -139,6 +144,36 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
     for k in ("L1", "region_distance", "keypoint_error"):
         assert again["motion"][k] == res["motion"][k]
     assert again["rows"]["ANGIE"]["FGD_pose"] is None and again["pose"]["extractor"] is None
+
+
+def test_region_speed_and_the_speed_budget(tiny_model):
+    """region_speed is the mean travel per frame of each region's mean; the budget's rows
+    are speeds over GT's: ANGIE's rows given as GT itself read 1, GT at half the travel 0.5
+    (per region too), and the VQ rows come from GT's own codes through the model."""
+    from core.audio import pool_to_codes
+    from core.models.angie import load_model
+    model = load_model(tiny_model, stages_required=("motion", "vq", "gpt"), device="cpu")
+    K, T = model.cfg.num_regions, model.cfg.clip_frames
+    t = np.arange(T, dtype=np.float64)
+    clip = np.zeros((T, K, 5))
+    clip[:, :, 0] = 0.01 * t[:, None] * (1 + np.arange(K))         # region k: 0.01 (k + 1) a frame
+    clip[:, :, 2] = 1.0
+    np.testing.assert_allclose(E.region_speed(clip[None]), 0.01 * (1 + np.arange(K)), rtol=1e-9)
+    rng = np.random.default_rng(0)
+    gt = (clip[None].repeat(2, 0) + rng.normal(0, 0.003, (2, T, K, 5))).astype(np.float32)
+    cfg = model.cfg
+    mfcc = [rng.normal(0, 1, (T, cfg.audio.mfcc_window, 12)).astype(np.float32) for _ in gt]
+    onset = [pool_to_codes(rng.normal(0, 1, (T, model.gpt.onset_dim)).astype(np.float32),
+                           cfg.vq.downsample) for _ in gt]
+    half = gt[:, :1] + 0.5 * (gt - gt[:, :1])
+    sb = E.speed_budget(model, gt, mfcc, onset, {"ANGIE": list(gt), "ANGIE w/o refinement": list(half)},
+                        torch.device("cpu"), ["p"] * K)
+    assert sb["rows"]["ANGIE"] == pytest.approx(1.0) and sb["rows"]["ANGIE w/o refinement"] == pytest.approx(0.5)
+    assert sb["per_region"]["ANGIE w/o refinement"] == pytest.approx([0.5] * K)
+    assert sb["regions"] == ["p"] * K
+    for name in ("VQ of GT codes", "GT codes + refinement"):
+        assert sb["rows"][name] is not None and sb["rows"][name] > 0
+        assert sb["rows"][name] != pytest.approx(1.0, abs=1e-3)        # decoded, not copied
 
 
 def test_eval_refuses_bad_split_sizes(tiny_model, dataset):
