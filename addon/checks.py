@@ -231,14 +231,17 @@ def freeze_text(settings, frozen=()) -> str:
     return ",".join(bad + [str(k) for k in ks])      # a typo reaches the worker, which names it
 
 
-def worker_options(settings, model_path: str, frozen=()) -> list[str]:
+def worker_options(settings, model_path: str, frozen=(), driving: bool = False) -> list[str]:
+    """The worker's options from the panel; `driving`: a movie strip drives the motion,
+    so the speech model's code choice is left out (the worker refuses it there)."""
     opts = ["--seed", str(int(settings.seed)),
-            "--sampling", "top1" if settings.sampling == "TOP1" else "sample",
-            "--temperature", f"{settings.temperature:.6g}",
             "--device", settings.device.lower(),
             "--precision", getattr(settings, "precision", "AUTO").lower()]
-    if settings.sampling == "SAMPLE" and settings.top_k > 0:
-        opts += ["--top-k", str(int(settings.top_k))]
+    if not driving:
+        opts += ["--sampling", "top1" if settings.sampling == "TOP1" else "sample",
+                 "--temperature", f"{settings.temperature:.6g}"]
+        if settings.sampling == "SAMPLE" and settings.top_k > 0:
+            opts += ["--top-k", str(int(settings.top_k))]
     if settings.overlay:
         opts += ["--overlay-width", f"{settings.overlay_width:.6g}"]
         if settings.overlay_labels:
@@ -329,7 +332,8 @@ def gather(context=None, sound_strip: str = "", check_env: bool = False, scene=N
         image_label=label, model=model, out_dir=out_dir, out_dir_given=out_given,
         fmt="exr" if settings.output_format == "EXR" else "png", fps=compat.fps_text(scene),
         frames=int(strip.frame_duration), python=python,
-        options=worker_options(settings, model, frozen_regions(scene, strip)), packed_audio=packed_audio,
+        options=worker_options(settings, model, frozen_regions(scene, strip), driving=bool(driving)),
+        packed_audio=packed_audio,
         packed_image=packed_image, driving=driving)
     return inputs, []
 

@@ -444,9 +444,25 @@ def motion_parser():
     return p
 
 
+def refuse_speech_only(a: argparse.Namespace) -> None:
+    """With --driving, the flags that only speech-driven motion reads are refused in one
+    line instead of being ignored (the motion is read from the video)."""
+    given = [flag for flag, on in (
+        ("--audio", getattr(a, "audio", None) is not None), ("--resume", getattr(a, "resume", False)),
+        ("--no-refine", not getattr(a, "refine", True)), ("--anchor-s", getattr(a, "anchor_s", None) is not None),
+        ("--sampling sample", getattr(a, "sampling", "top1") != "top1"),
+        ("--temperature", getattr(a, "temperature", 1.0) != 1.0), ("--top-k", getattr(a, "top_k", None) is not None),
+        ("--takes", getattr(a, "takes", 1) != 1)) if on]
+    if given:
+        raise AngieInputError(f"{', '.join(given)} cannot be used with --driving (the motion is read from the "
+                              f"video, not predicted from speech); leave {'it' if len(given) == 1 else 'them'} out")
+
+
 def motion_main(argv) -> int:
     from .runtime import setup_worker
     a = motion_parser().parse_args(argv)
+    if a.driving is not None:
+        refuse_speech_only(a)
     frames = None if a.frames is None else int(a.frames)
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=frames, seed=a.seed, sampling=a.sampling,
                            temperature=a.temperature, top_k=a.top_k, device=a.device, refine=a.refine,
@@ -533,16 +549,7 @@ def infer_driving_main(argv) -> int:
             act.required = False
     p.add_argument("--driving", required=True)
     a = p.parse_args(argv)
-    # what only speech-driven motion uses is refused, not silently ignored
-    unused = [flag for flag, given in (("--audio", a.audio is not None), ("--resume", a.resume),
-                                       ("--no-refine", not a.refine), ("--anchor-s", a.anchor_s is not None),
-                                       ("--sampling sample", a.sampling != "top1"),
-                                       ("--temperature", a.temperature != 1.0), ("--top-k", a.top_k is not None))
-              if given]
-    if unused:
-        raise AngieInputError(f"{', '.join(unused)} cannot be used with --driving (the motion is read from "
-                              "the video, not predicted from speech); leave {} out".format(
-                                  "it" if len(unused) == 1 else "them"))
+    refuse_speech_only(a)
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=a.frames, seed=a.seed, device=a.device,
                            batch_size=a.batch_size, fmt=a.fmt, overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,

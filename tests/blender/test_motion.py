@@ -359,10 +359,13 @@ def test_a_movie_strip_drives_the_gestures(job):
     assert movie.frame_duration == 30
     s = scene.angie
     s.driver, s.movie_strip, s.use_strip_subfolder = "MOVIE", "actor", True
+    # the panel's sampling is for speech: a movie-driven job runs whatever it says
+    s.sampling, s.temperature, s.top_k = "SAMPLE", 0.7, 5
     try:
         assert bpy.ops.angie.generate("EXEC_DEFAULT", True) == {"FINISHED"}
     finally:
         s.driver, s.movie_strip, s.use_strip_subfolder = "SOUND", "", False
+        s.sampling, s.temperature, s.top_k = "TOP1", 1.0, 0
     src = movie.get("angie_id")
     made = [g for g in generated(scene, "frames") if g.get("angie_source") == src]
     assert len(made) == 1

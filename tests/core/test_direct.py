@@ -163,8 +163,11 @@ def _encode(path, frames, fps=25):
     (["--no-refine", "--top-k", "5"], "--no-refine, --top-k cannot be used with --driving"),
     (["--audio", "x.wav"], "--audio cannot be used with --driving"),
 ])
-def test_infer_driving_refuses_what_only_speech_uses(tmp_path, speaker_png, tiny_model, capfd, flags, says):
-    assert run("infer", "--driving", tmp_path / "v.mp4", "--image", speaker_png, "--model", tiny_model,
+@pytest.mark.parametrize("command", ["infer", "motion"])
+def test_driving_refuses_what_only_speech_uses(tmp_path, speaker_png, tiny_model, capfd, flags, says, command):
+    if command == "motion" and "--resume" in flags:
+        flags, says = ["--takes", "3"], "--takes cannot be used with --driving"
+    assert run(command, "--driving", tmp_path / "v.mp4", "--image", speaker_png, "--model", tiny_model,
                "--out", tmp_path / "o", *flags) == 2
     err = [e for e in capfd.readouterr().err.splitlines() if e.startswith("angie:")]
     assert len(err) == 1 and says in err[0], err
