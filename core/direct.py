@@ -444,15 +444,17 @@ def motion_parser():
     return p
 
 
-def refuse_speech_only(a: argparse.Namespace) -> None:
-    """With --driving, the flags that only speech-driven motion reads are refused in one
-    line instead of being ignored (the motion is read from the video)."""
-    given = [flag for flag, on in (
-        ("--audio", getattr(a, "audio", None) is not None), ("--resume", getattr(a, "resume", False)),
-        ("--no-refine", not getattr(a, "refine", True)), ("--anchor-s", getattr(a, "anchor_s", None) is not None),
-        ("--sampling sample", getattr(a, "sampling", "top1") != "top1"),
-        ("--temperature", getattr(a, "temperature", 1.0) != 1.0), ("--top-k", getattr(a, "top_k", None) is not None),
-        ("--takes", getattr(a, "takes", 1) != 1)) if on]
+#: what only speech-driven motion reads: (argparse dest, the flag as the refusal names it)
+SPEECH_ONLY = (("audio", "--audio"), ("resume", "--resume"), ("refine", "--no-refine"),
+               ("anchor_s", "--anchor-s"), ("sampling", "--sampling sample"),
+               ("temperature", "--temperature"), ("top_k", "--top-k"), ("takes", "--takes"))
+
+
+def refuse_speech_only(a: argparse.Namespace, parser: argparse.ArgumentParser) -> None:
+    """With --driving, the flags that only speech-driven motion reads (given other than
+    the parser's default) are refused in one line instead of being ignored."""
+    given = [flag for dest, flag in SPEECH_ONLY
+             if hasattr(a, dest) and getattr(a, dest) != parser.get_default(dest)]
     if given:
         raise AngieInputError(f"{', '.join(given)} cannot be used with --driving (the motion is read from the "
                               f"video, not predicted from speech); leave {'it' if len(given) == 1 else 'them'} out")
@@ -460,9 +462,10 @@ def refuse_speech_only(a: argparse.Namespace) -> None:
 
 def motion_main(argv) -> int:
     from .runtime import setup_worker
-    a = motion_parser().parse_args(argv)
+    p = motion_parser()
+    a = p.parse_args(argv)
     if a.driving is not None:
-        refuse_speech_only(a)
+        refuse_speech_only(a, p)
     frames = None if a.frames is None else int(a.frames)
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=frames, seed=a.seed, sampling=a.sampling,
                            temperature=a.temperature, top_k=a.top_k, device=a.device, refine=a.refine,
@@ -549,7 +552,7 @@ def infer_driving_main(argv) -> int:
             act.required = False
     p.add_argument("--driving", required=True)
     a = p.parse_args(argv)
-    refuse_speech_only(a)
+    refuse_speech_only(a, p)
     opts = GenerateOptions(fps=parse_fps(a.fps), frames=a.frames, seed=a.seed, device=a.device,
                            batch_size=a.batch_size, fmt=a.fmt, overlay=a.overlay,
                            overlay_width=a.overlay_width, overlay_labels=a.overlay_labels,

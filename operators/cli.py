@@ -210,12 +210,15 @@ def cmd_generate(a) -> int:
         fps = parse_fps(a.fps) if a.fps else None
     except AngieInputError as e:
         raise CliError(str(e)) from None
-    # the panel's ranges: Blender would clamp a value outside them without a word
-    if not 0.01 <= a.temperature <= 10.0:
-        raise CliError(f"--temperature {a.temperature} must be between 0.01 and 10; "
+    # the panel's ranges (addon/properties.py): Blender would clamp a value outside them
+    rna = bpy.context.scene.angie.bl_rna.properties
+    t_lo, t_hi = rna["temperature"].hard_min, rna["temperature"].hard_max
+    if not t_lo - 1e-7 <= a.temperature <= t_hi:        # the property's float32 bound
+        raise CliError(f"--temperature {a.temperature} must be between {t_lo:.3g} and {t_hi:.3g}; "
                        "use --sampling top1 for the most probable codes")
-    if not 0 <= a.top_k <= 4096:
-        raise CliError(f"--top-k {a.top_k} must be between 1 and 4096, or 0 to sample among all codes")
+    if not rna["top_k"].hard_min <= a.top_k <= rna["top_k"].hard_max:
+        raise CliError(f"--top-k {a.top_k} must be between 1 and {rna['top_k'].hard_max}, "
+                       "or 0 to sample among all codes")
     image = _abs(a.image)
     if a.blend:
         blend = _abs(a.blend)
