@@ -350,7 +350,8 @@ def _row_metrics(ae, real_f, all_rows: dict, beats, seed: int) -> dict:
 # ------------------------------------------------------------------ frame space
 
 POSE_ROWS_EXTRA = "GT rendered"        # the GT motion through the generator (diagnostic)
-POSE_KEYS = ("FGD_pose", "BC_pose", "Diversity_pose", "Diversity_pose_std", "amplitude_pose")
+POSE_KEYS = ("FGD_pose", "BC_pose", "Diversity_pose", "Diversity_pose_std", "amplitude_pose",
+             "amplitude_pose_r_wrist", "amplitude_pose_l_wrist")
 #: the paired differences (metric, row a, row b: a - b) given 95 % bootstrap intervals over
 #: clips: the issue's targets and the paper's ablation directions
 POSE_PAIRS = (("FGD_pose", "ANGIE", "random codes"), ("FGD_pose", "ANGIE", "mismatched audio"),
@@ -430,7 +431,8 @@ def _frame_space(model, pose_net, ds, idx: list, rows: dict, beats: list, seed: 
         out[n] = {"FGD_pose": 0.0 if n == "GT" else Mx.frechet_distance(real_fs, f),
                   "BC_pose": Mx.mean_bc(cb, list(x), NATIVE_FPS),
                   "Diversity_pose": dm, "Diversity_pose_std": dsd,
-                  "amplitude_pose": Mx.amplitude_ratio(x, real, names)}
+                  "amplitude_pose": Mx.amplitude_ratio(x, real, names),
+                  **{f"amplitude_pose_{w}": Mx.amplitude_ratio(x, real, names, (w,)) for w in Mx.WRISTS}}
     halves = Mx.frechet_distance(real_fs[0::2], real_fs[1::2]) if len(real_fs) >= 4 else None
     info = {"clips": len(idx), "frames_per_row": int(sum(len(real[k]) for k in range(len(real)))),
             "precision": precision, "feature": f"pose_features: windows of {Mx.POSE_WINDOW} "
@@ -711,6 +713,8 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     kp = keypoint_metrics(data, cfg, motion, unseen)
     stage1.update(kp)
     stage1["amplitude_ratio"] = results["ANGIE"].get("amplitude_pose")
+    for w in Mx.WRISTS:
+        stage1[f"amplitude_ratio_{w}"] = results["ANGIE"].get(f"amplitude_pose_{w}")
     # where the amplitude goes: the regions' own travel, then the ground truth's rendered
     from ..checkpoint import model_info
     parts = model_info(model_path).get("region_parts")
@@ -811,7 +815,8 @@ def main(argv: list[str]) -> int:
     print()
     print(f"keypoint error (regions -> joints, fraction of the side): {_fmt(m.get('keypoint_error'), 4)}; "
           f"unseen looks: {_fmt(m.get('keypoint_error_unseen_looks'), 4)}; amplitude ratio: "
-          f"{_fmt(m.get('amplitude_ratio'))}; pose extractor error: {_fmt(m.get('pose_error'), 4)}"
+          f"{_fmt(m.get('amplitude_ratio'))} (right wrist {_fmt(m.get('amplitude_ratio_r_wrist'))}, left "
+          f"{_fmt(m.get('amplitude_ratio_l_wrist'))}); pose extractor error: {_fmt(m.get('pose_error'), 4)}"
           f" (unseen looks {_fmt(m.get('pose_error_unseen_looks'), 4)})")
     print(f"where the amplitude goes: hand regions' speed / hands' {_fmt(m.get('hand_speed_ratio'))}; "
           f"ground truth's regions rendered, wrist speed / real {_fmt(m.get('gt_rendered_amplitude_ratio'))}")

@@ -377,24 +377,30 @@ def pose_feature_scale(reference: np.ndarray) -> np.ndarray:
     return np.maximum(np.asarray(reference, np.float64).std(axis=0), POSE_SCALE_FLOOR)
 
 
-def wrist_speed(clips, names) -> float:
-    """Mean speed of the two wrists (fraction of the side per frame) over frames and clips
-    of joint clips (N, T, J, 2)."""
+#: the joints whose speed is the gesture amplitude
+WRISTS = ("r_wrist", "l_wrist")
+
+
+def wrist_speed(clips, names, wrists=WRISTS) -> float:
+    """Mean speed of the wrists (both by default; fraction of the side per frame) over
+    frames and clips of joint clips (N, T, J, 2)."""
     x = _joint_clips(clips)
     names = list(names)
-    idx = [names.index(n) for n in ("r_wrist", "l_wrist") if n in names]
+    idx = [names.index(n) for n in wrists if n in names]
     if not idx:
-        raise ValueError("wrist_speed needs joints named r_wrist / l_wrist")
+        raise ValueError(f"wrist_speed needs joints named {' / '.join(wrists)}")
     if x.shape[1] < 2:
         return 0.0
     return float(np.linalg.norm(np.diff(x[:, :, idx], axis=1), axis=-1).mean())
 
 
-def amplitude_ratio(generated, real, names) -> float:
+def amplitude_ratio(generated, real, names, wrists=WRISTS) -> float:
     """Gesture amplitude: mean wrist speed of the generated joint clips over that of the
-    real ones (1: as lively; 0: still); NaN when the real wrists never move."""
-    r = wrist_speed(real, names)
-    return wrist_speed(generated, names) / r if r > 0 else float("nan")
+    real ones (1: as lively; 0: still); NaN when the real wrists never move.  One wrist
+    (wrists=("l_wrist",)) tells an arm that moves too little from the other moving too
+    much, which the mean over both hides."""
+    r = wrist_speed(real, names, wrists)
+    return wrist_speed(generated, names, wrists) / r if r > 0 else float("nan")
 
 
 class KeypointRegression:

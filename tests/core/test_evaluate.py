@@ -116,6 +116,10 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
                 "pose_error_unseen_looks"):
         assert m[key] is not None and m[key] >= 0, key
     assert m["amplitude_ratio"] == res["rows"]["ANGIE"]["amplitude_pose"]
+    for w in ("r_wrist", "l_wrist"):      # each wrist's own, beside the mean of both
+        assert m[f"amplitude_ratio_{w}"] == res["rows"]["ANGIE"][f"amplitude_pose_{w}"]
+        assert res["rows"]["GT"][f"amplitude_pose_{w}"] in (1.0, None)
+    assert "right wrist" in printed
     # where the amplitude goes: the ground truth rendered; no hand regions without a part prior
     assert m["gt_rendered_amplitude_ratio"] == res["pose"]["GT rendered"]["amplitude_pose"]
     assert m["hand_speed_ratio"] is None and "where the amplitude goes" in printed

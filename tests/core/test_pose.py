@@ -94,6 +94,18 @@ def test_amplitude_ratio_and_pose_features():
     assert Mx.amplitude_ratio(still, real, names) == 0.0
     wide = 0.5 + 2.0 * (real - 0.5)
     assert Mx.amplitude_ratio(wide, real, names) == pytest.approx(2.0)
+    # one arm still, the other twice as fast: the mean over both wrists can read about
+    # 1; each wrist's own ratio says which arm is wrong
+    left, right = names.index("l_wrist"), names.index("r_wrist")
+    lopsided = real.copy()
+    lopsided[:, :, left] = real[:, :1, left]
+    lopsided[:, :, right] = 0.5 + 2.0 * (real[:, :, right] - 0.5)
+    assert Mx.amplitude_ratio(lopsided, real, names, ("l_wrist",)) == 0.0
+    assert Mx.amplitude_ratio(lopsided, real, names, ("r_wrist",)) == pytest.approx(2.0)
+    both = Mx.amplitude_ratio(lopsided, real, names)
+    assert 0.5 < both < 1.5
+    with pytest.raises(ValueError, match="no_such_joint"):
+        Mx.wrist_speed(real, names, ("no_such_joint",))
     f = Mx.pose_features(real, names)
     assert f.shape == (2 * 5, 4 * 13)              # windows of 32 every 16 in 96 frames
     scale = Mx.pose_feature_scale(f)
