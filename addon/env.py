@@ -233,6 +233,8 @@ def status_line(info: dict) -> str:
     where = info.get("location") or info.get("executable") or "?"
     py = info.get("python")
     extra = f", Python {py}" if py else ""
+    if info.get("mediapipe"):
+        extra += f", MediaPipe {info['mediapipe']}"
     return f"torch {torch_v} on {device}{extra}, in {where}"
 
 
@@ -282,7 +284,8 @@ def install_plan(base_python: str, env_dir: str, requirements: list[str], torch_
         steps.append(("Installing torch (large download)",
                       pip + ["--index-url", torch_index] + torch_reqs))
     if rest:
-        only_binary = ["--only-binary", "av"] if any(_req_name(r) == "av" for r in rest) else []
+        binary = [n for n in ("av", "mediapipe") if any(_req_name(r) == n for r in rest)]
+        only_binary = ["--only-binary", ",".join(binary)] if binary else []
         steps.append(("Installing the other dependencies", pip + only_binary + rest))
     steps.append(("Checking the environment", [py, "-s", "-m", "core", "env", "--json"]))
     return steps

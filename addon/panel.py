@@ -280,6 +280,8 @@ class SEQUENCER_PT_angie_train(_Base, bpy.types.Panel):
             col.prop(t, "init_model")
         col.prop(t, "steps")
         col.prop(t, "device")
+        if t.start != "SCRATCH":
+            col.prop(t, "body_parts")
         col.prop(t, "models_dir")
         row = layout.row()
         row.scale_y = 1.3

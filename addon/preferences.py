@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from . import compat, env, state
 
@@ -33,6 +33,12 @@ class ANGIE_AP_preferences(bpy.types.AddonPreferences):
         name="Torch Index URL", default="",
         description="Advanced: a package index for torch (empty: the PyTorch index of the "
                     "build above)")
+    install_pose: BoolProperty(
+        name="MediaPipe Pose",
+        description="Install MediaPipe too (about 100 MB more): Train Speaker Model's Body Parts "
+                    "finds the speaker's joints with it, so a fine-tune keeps the regions on "
+                    "head, arms and hands",
+        default=False)
 
     def draw(self, context):
         layout = self.layout
@@ -44,6 +50,7 @@ class ANGIE_AP_preferences(bpy.types.AddonPreferences):
             col = layout.column()
             col.prop(self, "torch_variant")
             col.prop(self, "torch_index_url")
+            col.prop(self, "install_pose")
             row = col.row()
             row.label(text=f"Location: {env.private_env_dir()}")
         python, why = env.worker_python()

@@ -81,6 +81,13 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
                                    "vq 3000, gpt 1500, about 40 min for 10 min of footage on a 2-core CPU; "
                                    "Small: the sample model's, motion 2500, vq 3000, gpt 1500)",
                        default=0, min=0, max=1000000)
+    body_parts: BoolProperty(
+        name="Body Parts (MediaPipe)",
+        description="Find the speaker's joints in the footage with MediaPipe Pose (install it: "
+                    "Preferences > Add-ons > ANGIE > MediaPipe Pose) so that a fine-tune keeps "
+                    "the model's part prior: regions stay on head, arms and hands and keep their "
+                    "names. Off: a fine-tune of such a model trains unsupervised regions",
+        default=False)
     models_dir: StringProperty(name="Models Folder",
                                description="Where the model goes (empty: the add-on's user folder)",
                                subtype="DIR_PATH", default="", options=compat.PATH_OPTIONS)

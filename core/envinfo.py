@@ -7,6 +7,16 @@ import os
 import sys
 
 
+def _version(dist: str) -> str | None:
+    """An installed distribution's version, without importing it (MediaPipe pulls in
+    opencv and jax: seconds, for a status line)."""
+    from importlib import metadata
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
 def describe() -> dict:
     import torch
     cuda = bool(torch.cuda.is_available())
@@ -18,6 +28,8 @@ def describe() -> dict:
         "python": sys.version.split()[0],
         "executable": sys.executable,
         "location": os.path.dirname(torch.__file__),
+        # `prepare --pose` / `train-speaker --pose`: the joints of real footage
+        "mediapipe": _version("mediapipe"),
     }
 
 

@@ -99,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=int, default=0,
                    help="steps of each stage (default 0: the preset's schedule, as train-speaker's)")
     t.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    t.add_argument("--body-parts", action="store_true",
+                   help="find the joints with MediaPipe (installed by the preference 'MediaPipe "
+                        "Pose') so a fine-tune keeps the model's part prior (the panel's Body Parts)")
     t.add_argument("--models-dir", default="", help="where the model goes (default: the add-on's user folder)")
     t.add_argument("--resume", action="store_true", help="continue the paused training of this name")
     t.add_argument("--worker-python", default=os.environ.get("ANGIE_WORKER_PYTHON") or None)
@@ -325,6 +328,7 @@ def cmd_train(a) -> int:
         return 0
     t = scene.angie.train
     t.name, t.preset, t.steps, t.device = a.name, a.preset, a.steps, a.device.upper()
+    t.body_parts = a.body_parts
     t.models_dir = _abs(a.models_dir) or ""
     if a.start in ("sample", "scratch"):
         t.start = a.start.upper()

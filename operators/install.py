@@ -33,6 +33,8 @@ def plan_for(prefs) -> list[tuple[str, list[str]]]:
     index = prefs.torch_index_url.strip() or env.TORCH_INDEXES.get(prefs.torch_variant,
                                                                     env.TORCH_INDEXES["CPU"])
     reqs = env.read_requirements(env.ADDON_DIR, "core")
+    if getattr(prefs, "install_pose", False):
+        reqs += env.read_requirements(env.ADDON_DIR, "pose")
     return env.install_plan(sys.executable, env.private_env_dir(), reqs, index)
 
 

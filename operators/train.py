@@ -145,6 +145,13 @@ def plan(scene) -> tuple[dict | None, list[str]]:
     init, why = _init_model(settings)
     if why:
         reasons.append(why)
+    pose = t.body_parts and t.start != "SCRATCH"
+    if pose and python:
+        info = env.peek_status(python).get("info") or {}
+        if info and not info.get("mediapipe"):        # unknown (not checked yet): the worker says
+            reasons.append("Body Parts needs MediaPipe in the worker environment: tick 'MediaPipe "
+                           "Pose' in Preferences > Add-ons > ANGIE and Install Dependencies, or "
+                           "untick Body Parts")
     name = t.name.strip()
     if not name:
         reasons.append("The model has no name; type one")
@@ -163,7 +170,9 @@ def plan(scene) -> tuple[dict | None, list[str]]:
     args = [*source, "--run", run_dir, "--model-out", model_out, "--name", name,
             "--config", t.preset, "--device", t.device.lower()]
     if init:
-        args += ["--init-from", init]
+        args += ["--init-from", init]     # its part prior too where the footage has joints
+    if pose:
+        args += ["--pose"]
     if t.steps > 0:         # else the preset's schedule (core/training/speaker.py RECIPE)
         for stage in ("motion", "vq", "gpt"):
             args += [f"--steps-{stage}", str(t.steps)]
@@ -199,7 +208,10 @@ class TrainRun:
             shutil.rmtree(job["run_dir"], ignore_errors=True)
             info = models.info(job["model_out"])
             what = info.label() if info else job["name"]
-            return True, one_line(f"Trained {what}: {job['model_out']}{skipped}")
+            # the init model's part prior was dropped for want of joints: say how to keep it
+            note = ("; its regions are unsupervised, no longer body parts (Body Parts with "
+                    "MediaPipe keeps them)" if (worker.done_event or {}).get("prior_note") else "")
+            return True, one_line(f"Trained {what}: {job['model_out']}{note}{skipped}")
         if result.status == "cancelled" or result.returncode == 130:
             ev = worker.paused_event or {}
             where = (f" at {ev['stage']} step {ev['step']} of {ev['total']}" if ev.get("step")

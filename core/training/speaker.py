@@ -72,10 +72,48 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--pose", action="store_true",
                    help="prepare with 2D joints by MediaPipe Pose (prepare --pose; needs mediapipe "
                         "0.10.21, `make env` builds .venv-pose), for --part-prior")
-    p.add_argument("--part-prior", type=float, default=0.0, metavar="WEIGHT",
+    p.add_argument("--part-prior", type=_prior_choice, default="auto", metavar="WEIGHT|auto",
                    help="motion stage: weight of the part prior (train --part-prior; needs joints: "
-                        "--pose for real footage); default 0: off")
+                        "--pose for real footage); 0: off; default auto: the --init-from model's "
+                        "own weight where every video has joints (its regions stay body parts), "
+                        "else off")
     return p
+
+
+def _prior_choice(text: str):
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is neither 'auto' nor a weight (a number >= 0, "
+                                         "0 for off)") from None
+
+
+def part_prior_of(choice, init_from: str | None, videos: list[dict]) -> tuple[float, str]:
+    """(weight, note) of this run's part prior.  A number is taken as given.  `auto`
+    continues the fine-tuned model's objective: its own prior weight (header `part_prior`)
+    when every prepared video has 2D joints, since a fine-tune without the prior lets the
+    regions drift off the body parts they are named after (the names are then dropped);
+    off from scratch or for a model trained without it.  The note says why, for the user."""
+    if choice != "auto":
+        return float(choice), ""
+    if not init_from:
+        return 0.0, ""
+    from ..checkpoint import read_header
+    try:
+        got = json.loads(read_header(init_from)[0].get("part_prior", "null")) or {}
+    except (AngieInputError, ValueError, OSError):
+        got = {}
+    w = float(got.get("weight", 0.0) or 0.0)
+    if w <= 0:
+        return 0.0, ""
+    missing = [v for v in videos if not v.get("joints")]
+    if not missing:
+        return w, f"part prior {w:g} as in {os.path.basename(init_from)}: the regions stay body parts"
+    return 0.0, (f"part prior off: {len(missing)} of {len(videos)} video(s) have no 2D joints (prepare "
+                 "them with --pose, MediaPipe), so the regions are unsupervised and lose their "
+                 "part names")
 
 
 # ----------------------------------------------------------------------------- vetting
@@ -279,8 +317,9 @@ def trained_at() -> str:
     return t.replace(microsecond=0).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
-def _train_args(a, cfg_path: str, data: str, out: str, cfg):
-    """The `python -m core train --all` options of this run (one parser for both)."""
+def _train_args(a, cfg_path: str, data: str, out: str, cfg, prior: float | None = None):
+    """The `python -m core train --all` options of this run (one parser for both);
+    `prior`: the part prior's weight (part_prior_of), else --part-prior's number."""
     from . import train as T
     rec = RECIPE.get(cfg.name, {})
     argv = ["--all", "--no-fgd", "--config", cfg_path, "--data", data, "--out", out,
@@ -300,8 +339,10 @@ def _train_args(a, cfg_path: str, data: str, out: str, cfg):
         argv += ["--vq-traj-weight", str(rec["vq_traj_weight"])]
     if a.init_from:
         argv += ["--init-from", a.init_from]
-    if a.part_prior:
-        argv += ["--part-prior", str(a.part_prior)]
+    if prior is None:
+        prior = 0.0 if a.part_prior == "auto" else a.part_prior
+    if prior:
+        argv += ["--part-prior", str(prior)]
     return T._parser().parse_args(argv)
 
 
@@ -363,8 +404,8 @@ def run(a, emit, cancel: threading.Event) -> dict:
         raise AngieInputError("--ckpt-every must be at least 1")
     if a.threads is not None and a.threads < 1:
         raise AngieInputError("--threads must be at least 1")
-    if a.part_prior < 0:
-        raise AngieInputError("--part-prior must not be negative")
+    if a.part_prior != "auto" and a.part_prior < 0:
+        raise AngieInputError(f"--part-prior {a.part_prior:g} must not be negative (0 is off)")
     if a.pose:
         from .joints2d import require
         require()
@@ -414,8 +455,11 @@ def run(a, emit, cancel: threading.Event) -> dict:
     _say(emit, f"train-speaker: prepare took {times['prepare']:.1f} s")
     videos = idx["videos"]
     footage_s = sum(v["n_frames"] for v in videos) / NATIVE_FPS
+    prior, prior_note = part_prior_of(a.part_prior, a.init_from, videos)
+    if prior_note:
+        emit.event("log", f"train-speaker: {prior_note}", message=prior_note)
     # ---- the stages
-    targs = _train_args(a, cfg_path, data_dir, train_dir, cfg)
+    targs = _train_args(a, cfg_path, data_dir, train_dir, cfg, prior)
     dist = T.Dist(a.device)
     init = T.init_digest(a.init_from)
     os.makedirs(train_dir, exist_ok=True)
@@ -427,7 +471,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
         name = f"train {st}"
         emit(name, None, None)
         final = os.path.join(train_dir, f"{st}.safetensors")
-        if T._stage_done(final, steps, st, train_dir, init) and _same_prior(final, st, a.part_prior):
+        if T._stage_done(final, steps, st, train_dir, init) and _same_prior(final, st, prior):
             _say(emit, f"train-speaker: {name}: already trained ({steps} steps); skipped")
             continue
         t0 = time.monotonic()
@@ -455,7 +499,8 @@ def run(a, emit, cancel: threading.Event) -> dict:
              "init_from": os.path.basename(a.init_from) if a.init_from else ""}
     T.assemble(train_dir, out, include_fgd=False, extra=extra)
     return {"out": out, "name": name, "footage_seconds": footage_s, "footage_files": len(videos),
-            "seconds": time.monotonic() - t_start, "times": times, "device": str(device)}
+            "seconds": time.monotonic() - t_start, "times": times, "device": str(device),
+            "part_prior": prior, "prior_note": prior_note}
 
 
 class Emitter:
@@ -514,8 +559,12 @@ def main(argv: list[str]) -> int:
         msg = (f"wrote {r['out']} ({r['name']}: {r['footage_files']} file(s), "
                f"{f'{fs / 60:.1f} min' if fs >= 120 else f'{fs:.1f} s'} of footage) in "
                f"{f'{el / 60:.1f} min' if el >= 120 else f'{el:.0f} s'}")
+        if r["prior_note"] and not r["part_prior"]:
+            msg += f"; {r['prior_note']}"         # a model worse at being directed: say so
         emit.event("done", f"train-speaker: {msg}", out=r["out"], message=msg, name=r["name"],
-                   footage_seconds=round(r["footage_seconds"], 2), footage_files=r["footage_files"])
+                   footage_seconds=round(r["footage_seconds"], 2), footage_files=r["footage_files"],
+                   part_prior=r["part_prior"],
+                   **({"prior_note": r["prior_note"]} if not r["part_prior"] and r["prior_note"] else {}))
         return 0
     finally:
         line.finished.set()

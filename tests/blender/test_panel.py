@@ -178,6 +178,15 @@ def test_install_plan_is_private_and_pinned(fresh):
         assert a[0] == py and a[1] == "-s"                     # only the private env's python
         assert "--user" not in a and "--target" not in a and not any(s in a for s in site)
     assert labels[-1].startswith("Checking")
+    assert not any("mediapipe" in a for a in rest)          # MediaPipe only when asked for
+    prefs.install_pose = True
+    try:
+        rest = next(a for lbl, a in install.plan_for(prefs) if "other" in lbl)
+        assert env.read_requirements(env.ADDON_DIR, "pose") == ["mediapipe==0.10.21"]
+        assert "mediapipe==0.10.21" in rest
+        assert rest[rest.index("--only-binary") + 1] == "av,mediapipe"   # never built from source
+    finally:
+        prefs.install_pose = False
     prefs.torch_variant = "CU128"
     t = next(a for lbl, a in install.plan_for(prefs) if "torch" in lbl)
     assert "https://download.pytorch.org/whl/cu128" in t
@@ -194,6 +203,8 @@ def test_check_environment_status_line(fresh, capsys):
     assert st["state"] == "ok"
     assert st["info"]["torch"] and st["info"]["location"]
     assert st["message"].startswith("torch ")
+    # the test worker (core's venv) has no MediaPipe: reported as such, not as an error
+    assert "mediapipe" in st["info"] and st["info"]["mediapipe"] is None
     # `blender -c angie env` prints the same status line
     cli = addon_module("operators.cli")
     assert cli.cli_main(["env", "--worker-python", WORKER_PYTHON]) == 0

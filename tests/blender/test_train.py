@@ -82,6 +82,8 @@ def test_training_from_movie_strips_makes_a_listed_model_in_the_user_folder(trai
     # finished: no run folder left, nothing paused
     assert not m.unfinished_runs() and not os.path.exists(os.path.join(m.runs_dir(), "presenter"))
     assert "Trained presenter" in trained["message"]
+    # footage without joints: the sample model's part prior could not be kept, and it says so
+    assert "no longer body parts" in trained["message"] and "part_prior" not in meta
 
 
 @needs_audio
@@ -166,6 +168,38 @@ def test_refusals_come_before_any_work(fresh, footage, tmp_path):
     msg = addon_module("addon.state").train.last_message
     assert "usable" in msg and "\n" not in msg, msg
     assert not os.path.exists(os.path.join(m.runs_dir(), "y"))
+
+
+def test_body_parts_asks_the_worker_for_mediapipe_joints(fresh, footage):
+    """Body Parts adds --pose (the joints that keep a fine-tune's part prior); a worker
+    environment known to lack MediaPipe is refused before any work, naming the preference."""
+    train, env = addon_module("operators.train"), addon_module("addon.env")
+    scene = _movie_scene([footage["talk"]], "parts")
+    job, reasons = train.plan(scene)
+    assert not reasons and "--pose" not in job["args"] and "--part-prior" not in job["args"]
+    scene.angie.train.body_parts = True
+    python = env.worker_python()[0]
+    with env._status_lock:
+        saved = env._status.get(python)
+        env._status[python] = {"state": "ok", "info": {"torch": "x", "mediapipe": "0.10.21"},
+                               "message": "", "key": env._python_key(python)}
+    try:
+        job, reasons = train.plan(scene)
+        assert not reasons and "--pose" in job["args"]
+        env._status[python]["info"]["mediapipe"] = None
+        _, reasons = train.plan(scene)
+        assert reasons == ["Body Parts needs MediaPipe in the worker environment: tick 'MediaPipe "
+                           "Pose' in Preferences > Add-ons > ANGIE and Install Dependencies, or "
+                           "untick Body Parts"]
+        scene.angie.train.start = "SCRATCH"         # nothing to keep: no joints asked for
+        job, reasons = train.plan(scene)
+        assert not reasons and "--pose" not in job["args"]
+    finally:
+        with env._status_lock:
+            if saved is None:
+                env._status.pop(python, None)
+            else:
+                env._status[python] = saved
 
 
 def test_the_command_line_trains_with_the_panels_preset_by_default(fresh, tmp_path, capfd):

@@ -189,6 +189,28 @@ def _part_heatmap_kl(run, data, cfg) -> float:
     return float(P.part_heatmap_loss(out["log_heatmap"], P.part_targets(ds.joints(0), m)))
 
 
+def test_a_speaker_fine_tune_keeps_the_init_models_part_prior(joint_data, tmp_path):
+    """train-speaker's default (--part-prior auto) on footage with joints trains the motion
+    stage with the init model's own prior, so the fine-tuned model still names its regions."""
+    from core.models.angie import Angie, save_model
+    data, cfg_path, cfg = joint_data
+    torch.manual_seed(0)
+    init = str(tmp_path / "init.safetensors")
+    save_model(Angie(cfg), init, extra={"part_prior": json.dumps({"weight": 10.0, "steps": 0}),
+                                        "region_parts": json.dumps([p for p, _ in P.PARTS])})
+    out = tmp_path / "speaker.safetensors"
+    r = run_core(["train-speaker", "--src", os.path.join(os.path.dirname(data), "synth"),
+                  "--run", tmp_path / "run", "--model-out", out, "--config", cfg_path,
+                  "--init-from", init, "--steps-motion", "2", "--steps-vq", "2", "--steps-gpt", "2",
+                  "--batch-motion", "2", "--batch-vq", "4", "--batch-gpt", "4", "--threads", "1"],
+                 env={"OMP_NUM_THREADS": "1"}, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "part prior 10 as in init.safetensors" in r.stderr
+    meta = read_header(str(out))[0]
+    assert json.loads(meta["part_prior"]) == {"weight": 10.0, "steps": 0}
+    assert json.loads(meta["region_parts"]) == [p for p, _ in P.PARTS]
+
+
 @pytest.mark.parametrize("term", ["--part-heatmap", "--part-mask"])
 def test_a_term_of_the_prior_without_the_prior_is_refused(joint_data, tmp_path, term):
     data, cfg_path, _ = joint_data

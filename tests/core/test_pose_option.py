@@ -111,7 +111,34 @@ def test_train_speaker_passes_the_part_prior_to_train(tmp_path):
     a = S._parser().parse_args(base + ["--part-prior", "10", "--pose"])
     assert a.pose and S._train_args(a, "c.json", "d", "o", cfg).part_prior == 10.0
     a = S._parser().parse_args(base)
-    assert not a.pose and S._train_args(a, "c.json", "d", "o", cfg).part_prior == 0.0
+    assert not a.pose and a.part_prior == "auto"
+    assert S._train_args(a, "c.json", "d", "o", cfg).part_prior == 0.0
+    assert S._train_args(a, "c.json", "d", "o", cfg, prior=30.0).part_prior == 30.0
+    with pytest.raises(SystemExit):
+        S._parser().parse_args(base + ["--part-prior", "strong"])
+
+
+def test_auto_part_prior_keeps_the_init_models_where_every_video_has_joints(tmp_path):
+    """A fine-tune continues its model's objective: the init model's prior weight when
+    every video has joints; off (with a note naming --pose) when one lacks them, from
+    scratch, or for a model trained without one; a number is taken as given."""
+    import json
+
+    import torch
+    from safetensors.torch import save_file
+    t = {"w": torch.zeros(2)}
+    with_prior, free = str(tmp_path / "p.safetensors"), str(tmp_path / "f.safetensors")
+    save_file(t, with_prior, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0})})
+    save_file(t, free, metadata={"format": "angie"})
+    joints, plain = {"joints": 1}, {"name": "talk.mp4"}
+    w, note = S.part_prior_of("auto", with_prior, [joints, joints])
+    assert w == 30.0 and "stay body parts" in note
+    w, note = S.part_prior_of("auto", with_prior, [joints, plain])
+    assert w == 0.0 and "1 of 2" in note and "--pose" in note and "lose their part names" in note
+    assert S.part_prior_of("auto", free, [joints]) == (0.0, "")
+    assert S.part_prior_of("auto", None, [joints]) == (0.0, "")
+    assert S.part_prior_of(0.0, with_prior, [joints]) == (0.0, "")
+    assert S.part_prior_of(5.0, free, [plain]) == (5.0, "")
 
 
 def test_a_motion_stage_of_another_part_prior_is_not_reused(tmp_path):

@@ -235,6 +235,17 @@ def test_core_never_imports_mediapipe_without_pose(footage, tmp_path):
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
 
 
+def test_env_reports_mediapipe_without_importing_it():
+    """The add-on's dependency check reads `core env --json`: MediaPipe's version (what
+    Body Parts needs) without the seconds its import takes."""
+    code = ("import sys, json; from core.envinfo import describe; d = describe(); "
+            "assert 'mediapipe' not in sys.modules; print(json.dumps(d))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["mediapipe"] == "0.10.21"
+
+
 def test_the_names_are_synths_and_the_head_top_follows_the_face():
     from core.lab.synth_draw import POINTS
     from core.training import joints2d as J
