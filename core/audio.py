@@ -4,8 +4,11 @@ Details: docs/ARCHITECTURE.md, "core/audio.py".
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import tempfile
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Optional
@@ -436,6 +439,80 @@ def _as_wave(wave) -> np.ndarray:
     return np.nan_to_num(w, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+_LIBROSA = None
+_LIBROSA_GUARD = threading.Lock()
+
+
+def jit_ready():
+    """librosa, with the numba kernels the features use compiled or loaded in this process.
+
+    librosa compiles its kernels on first use and caches the machine code on disk
+    (`cache=True`); two processes compiling at once leave a cache that makes every later
+    process crash with SIGSEGV (measured: three fresh processes, numba 0.61 and 0.68).  So
+    the first use in a process runs every kernel on a short wave while it holds an
+    exclusive lock beside the cache: one process compiles and writes, the others wait,
+    then load.  Afterwards the kernels are in memory and the disk cache is not touched."""
+    global _LIBROSA
+    if _LIBROSA is not None:
+        return _LIBROSA
+    with _LIBROSA_GUARD:
+        if _LIBROSA is None:
+            import librosa
+            with _cache_lock(librosa):
+                _LIBROSA = librosa              # first: the warm-up below calls back in
+                try:
+                    _warm_up()
+                except BaseException:
+                    _LIBROSA = None
+                    raise
+    return _LIBROSA
+
+
+def _warm_up() -> None:
+    rng = np.random.default_rng(0)
+    sr = AudioConfig().sample_rate
+    t = np.arange(4 * sr) / sr
+    w = 0.05 * rng.standard_normal(t.size) * (np.sin(2 * np.pi * 2.0 * t) > 0)   # 2 Hz bursts
+    w = (w + 0.2 * np.sin(2 * np.pi * 220.0 * t) * (np.sin(2 * np.pi * 1.0 * t) > 0)).astype(np.float32)
+    onset_analysis(w)
+    mfcc(w)
+
+
+@contextlib.contextmanager
+def _cache_lock(librosa):
+    """An exclusive lock on a file beside numba's cache (NUMBA_CACHE_DIR, else librosa's own
+    folder where its caches go, else the temporary folder); none where none can be made."""
+    where = os.environ.get("NUMBA_CACHE_DIR") or os.path.dirname(librosa.__file__)
+    if not os.access(where, os.W_OK):
+        where = tempfile.gettempdir()
+    try:
+        fd = os.open(os.path.join(where, f".angie-jit-{os.getuid() if hasattr(os, 'getuid') else 0}.lock"),
+                     os.O_RDWR | os.O_CREAT, 0o600)
+    except OSError:
+        yield
+        return
+    try:
+        if os.name == "nt":
+            import msvcrt
+            while True:
+                try:
+                    msvcrt.locking(fd, msvcrt.LK_LOCK, 1)   # retries for 10 s, then raises
+                    break
+                except OSError:
+                    continue
+        else:
+            import fcntl
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        if os.name == "nt":
+            try:
+                msvcrt.locking(fd, msvcrt.LK_UNLCK, 1)
+            except OSError:
+                pass
+        os.close(fd)                                  # on POSIX closing releases the lock
+
+
 def _source(wave) -> WaveSource:
     """A WaveSource as it is; an array, cleaned, as an ArrayWave."""
     return wave if isinstance(wave, WaveSource) else ArrayWave(_as_wave(wave))
@@ -473,7 +550,7 @@ def mfcc(wave, cfg: AudioConfig = AudioConfig()) -> np.ndarray:
     """MFCC frames (1 + len // hop, n_cepstra - 1) float32; frame i centred at i * step.
     `wave`: an array or a WaveSource.  cfg.mfcc picks the variant: "librosa" (c1..c12 of
     a Hann-windowed dB mel spectrum) or "psf" (python_speech_features, see psf_mfcc)."""
-    import librosa
+    librosa = jit_ready()
     import scipy.fft
     src = _source(wave)
     win, hop = _mfcc_params(cfg)
@@ -605,7 +682,7 @@ def _onset_envelope(src: WaveSource, cfg: AudioConfig) -> np.ndarray:
     over the spectrogram finds both, the second turns each block into its envelope
     frames (librosa's own onset_strength, fed the last frames of the previous block so
     that its lag and centring padding see what the whole spectrogram would show)."""
-    import librosa
+    librosa = jit_ready()
     sr, hop = cfg.sample_rate, cfg.onset_hop
     fb = librosa.filters.mel(sr=sr, n_fft=_ENV_N_FFT, n_mels=_ENV_N_MELS).astype(np.float32)
     n_total = 1 + src.n // hop
@@ -654,7 +731,7 @@ def _tempogram_block(padded: np.ndarray, n: int, j: int, cfg: AudioConfig) -> np
     """Columns j*B .. (j+1)*B-1 (B = _BLOCK_FRAMES, at most n) of
     librosa.feature.tempogram(onset_envelope=env, win_length=cfg.tempogram_win)
     (centred, per-frame max-normalised); `padded` = _padded_envelope(env)."""
-    import librosa
+    librosa = jit_ready()
     win = cfg.tempogram_win
     a, b = j * _BLOCK_FRAMES, min(n, (j + 1) * _BLOCK_FRAMES)
     # columns are independent; a block's FFT temporaries are about 80 KB per column
@@ -685,7 +762,7 @@ def _tempo_pass(env: np.ndarray, cfg: AudioConfig):
     tempo of librosa.feature.tempo(tg=tg, aggregate=np.mean) or None; valid (L,), the
     columns with a defined tempogram; bpm (L,) float64 = librosa.feature.tempo(tg=tg,
     aggregate=None), 0 where not valid)."""
-    import librosa
+    librosa = jit_ready()
     sr, hop = cfg.sample_rate, cfg.onset_hop
     n = env.shape[0]
     padded = _padded_envelope(env, cfg)
@@ -732,7 +809,7 @@ def _chroma(w, cfg: AudioConfig) -> np.ndarray:
     lowest bin) and the early downsampling's filters, so the kept frames agree with the
     whole-file computation within float error (tests/core/test_audio.py).  `w`: an
     array or a WaveSource."""
-    import librosa
+    librosa = jit_ready()
     sr, hop = cfg.sample_rate, cfg.onset_hop
     src = _source(w)
 
@@ -798,7 +875,7 @@ def onset_analysis(wave, cfg: AudioConfig = AudioConfig(), whole: bool = True) -
     ``rate`` (onset frames per second).  whole=False leaves out the two big ones,
     ``tempogram`` and ``tempo_onehot`` (230 MB per hour): `onset_codes` computes their
     rows block by block from ``tempo_valid`` and ``_bpm``."""
-    import librosa
+    librosa = jit_ready()
     src = _source(wave)
     sr, hop = cfg.sample_rate, cfg.onset_hop
     L = 1 + src.n // hop

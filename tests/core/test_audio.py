@@ -473,3 +473,34 @@ def test_psf_mfcc_on_the_block_reader_equals_the_array(tmp_path, monkeypatch):
     with A.open_audio(p, SR, whole_seconds=0) as r:
         streamed = A.mfcc(r, cfg)
     assert streamed.shape == whole.shape and np.allclose(streamed, whole, rtol=0, atol=1e-5)
+
+
+# ------------------------------------------------------------------ librosa's JIT cache
+_FEATURES_IN_A_FRESH_PROCESS = """
+import sys, numpy as np
+sys.path.insert(0, sys.argv[1])
+from core import audio
+rng = np.random.default_rng(int(sys.argv[2]))
+w = (0.3 * rng.standard_normal(16000 * 5) * (rng.random(16000 * 5) < 0.02)).astype(np.float32)
+f = audio.extract(w)
+print(float(np.abs(f.onset).sum()) + float(np.abs(f.mfcc).sum()))
+"""
+
+
+def test_processes_compiling_librosas_kernels_at_once_leave_a_sound_cache(tmp_path):
+    """Three fresh processes computing features at once on an empty numba cache (a new
+    install: `synth` workers, a prepare and a Generate job), then a fourth: every one
+    finishes with the same features.  Unguarded, the concurrent compiles left a cache
+    that crashed each later process with SIGSEGV (core.audio.jit_ready)."""
+    import subprocess
+    root = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", ".."))
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    run = lambda: subprocess.Popen([sys.executable, "-c", _FEATURES_IN_A_FRESH_PROCESS, root, "1"],  # noqa: E731
+                                   env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    first = [run() for _ in range(3)]
+    outs = [p.communicate(timeout=600) + (p.returncode,) for p in first]
+    p = run()
+    outs.append(p.communicate(timeout=600) + (p.returncode,))
+    assert [rc for _, _, rc in outs] == [0, 0, 0, 0], [err[-400:] for _, err, _ in outs]
+    assert len({out.strip() for out, _, _ in outs}) == 1
+    assert any(f.suffix == ".nbc" for f in (tmp_path / "numba").rglob("*"))   # the cache was used
