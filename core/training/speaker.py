@@ -17,9 +17,12 @@ from ..errors import AngieCancelled, AngieInputError
 from ..framerate import NATIVE_FPS
 
 STAGES = ("motion", "vq", "gpt")
-#: the sample models' recipes (tools/make_sample_model.py) for tiny and small; the part
-#: prior only with --part-prior (and --pose for real footage); paper: `train`'s defaults
+#: the sample models' recipes (tools/make_sample_model.py) for tiny and small; paper:
+#: `train`'s defaults.  `prior_fine_tune_motion`: stage-1 steps of a fine-tune that keeps
+#: the part prior (TP in docs/MODEL_HISTORY.md: 1000 steps beat 2500 without the prior on
+#: every frame-space row but one); without the prior the regions need the longer schedule
 RECIPE = {p: {"steps": {"motion": motion, "vq": 3000, "gpt": 1500},
+              "prior_fine_tune_motion": 1000,
               "batch": {"motion": 4, "vq": 32, "gpt": 32},
               "refine_batch": 8, "vq_traj_weight": 1.0}
           for p, motion in (("tiny", 1000), ("small", 2500))}
@@ -317,16 +320,26 @@ def trained_at() -> str:
     return t.replace(microsecond=0).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 
+def recipe_steps(rec: dict, stage: str, fine_tune: bool, prior: bool) -> int | None:
+    """A stage's default steps in a preset's recipe: a fine-tune with the part prior trains
+    stage 1 for `prior_fine_tune_motion` steps, everything else the recipe's `steps`."""
+    if stage == "motion" and fine_tune and prior and rec.get("prior_fine_tune_motion"):
+        return int(rec["prior_fine_tune_motion"])
+    return rec.get("steps", {}).get(stage)
+
+
 def _train_args(a, cfg_path: str, data: str, out: str, cfg, prior: float | None = None):
     """The `python -m core train --all` options of this run (one parser for both);
     `prior`: the part prior's weight (part_prior_of), else --part-prior's number."""
     from . import train as T
     rec = RECIPE.get(cfg.name, {})
+    if prior is None:
+        prior = 0.0 if a.part_prior == "auto" else a.part_prior
     argv = ["--all", "--no-fgd", "--config", cfg_path, "--data", data, "--out", out,
             "--seed", str(a.seed), "--device", a.device, "--ckpt-every", str(a.ckpt_every),
             "--log-every", "1e9"]
     for s in STAGES:
-        steps = getattr(a, f"steps_{s}") or rec.get("steps", {}).get(s)
+        steps = getattr(a, f"steps_{s}") or recipe_steps(rec, s, bool(a.init_from), prior > 0)
         batch = getattr(a, f"batch_{s}") or rec.get("batch", {}).get(s)
         if steps is not None:
             argv += [f"--steps-{s}", str(steps)]
@@ -339,8 +352,6 @@ def _train_args(a, cfg_path: str, data: str, out: str, cfg, prior: float | None 
         argv += ["--vq-traj-weight", str(rec["vq_traj_weight"])]
     if a.init_from:
         argv += ["--init-from", a.init_from]
-    if prior is None:
-        prior = 0.0 if a.part_prior == "auto" else a.part_prior
     if prior:
         argv += ["--part-prior", str(prior)]
     return T._parser().parse_args(argv)

@@ -118,6 +118,23 @@ def test_train_speaker_passes_the_part_prior_to_train(tmp_path):
         S._parser().parse_args(base + ["--part-prior", "strong"])
 
 
+def test_a_fine_tune_with_the_part_prior_trains_the_shorter_stage_1(tmp_path):
+    """Small's recipe: 2500 stage-1 steps, but 1000 in a fine-tune that keeps the part
+    prior (the measured TP recipe); from scratch or without the prior the full schedule;
+    --steps-motion wins over both; the other stages never change."""
+    from core.config import load_config
+    cfg = load_config("small")
+    base = ["--src", str(tmp_path), "--run", str(tmp_path / "r"), "--model-out", str(tmp_path / "m.safetensors")]
+    init = base + ["--init-from", "B.safetensors"]
+    steps = lambda argv, prior: (lambda t: (t.steps_motion, t.steps_vq, t.steps_gpt))(   # noqa: E731
+        S._train_args(S._parser().parse_args(argv), "c.json", "d", "o", cfg, prior))
+    assert steps(init, 30.0) == (1000, 3000, 1500)
+    assert steps(init, 0.0) == (2500, 3000, 1500)
+    assert steps(base, 30.0) == (2500, 3000, 1500)
+    assert steps(init + ["--steps-motion", "700"], 30.0) == (700, 3000, 1500)
+    assert steps(init + ["--part-prior", "30"], None) == (1000, 3000, 1500)
+
+
 def test_auto_part_prior_keeps_the_init_models_where_every_video_has_joints(tmp_path):
     """A fine-tune continues its model's objective: the init model's prior weight when
     every video has joints; off (with a note naming --pose) when one lacks them, from
