@@ -19,8 +19,8 @@ from ..framerate import NATIVE_FPS
 STAGES = ("motion", "vq", "gpt")
 #: the sample models' recipes (tools/make_sample_model.py) for tiny and small; paper:
 #: `train`'s defaults.  `prior_fine_tune_motion`: stage-1 steps of a fine-tune that keeps
-#: the part prior (TP in docs/MODEL_HISTORY.md: 1000 steps beat 2500 without the prior on
-#: every frame-space row but one); without the prior the regions need the longer schedule
+#: the part prior (TP in docs/MODEL_HISTORY.md: better than 2500 steps without the prior on
+#: every frame-space row but one); without the prior 1000 steps measured worse (S1000)
 RECIPE = {p: {"steps": {"motion": motion, "vq": 3000, "gpt": 1500},
               "prior_fine_tune_motion": 1000,
               "batch": {"motion": 4, "vq": 32, "gpt": 32},
