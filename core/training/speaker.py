@@ -78,8 +78,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--part-prior", type=_prior_choice, default="auto", metavar="WEIGHT|auto",
                    help="motion stage: weight of the part prior (train --part-prior; needs joints: "
                         "--pose for real footage); 0: off; default auto: the --init-from model's "
-                        "own weight where every video has joints (its regions stay body parts), "
-                        "else off")
+                        "own weight where every video has joints (its regions stay body parts; "
+                        "stage 1 then defaults to 1000 steps), else off")
     return p
 
 
