@@ -150,10 +150,8 @@ def check_tools() -> dict:
 def warm_up() -> None:
     """Load the resampler once (about 1.5 s on first use) and librosa's numba kernels
     (core.audio.jit_ready), so that forked workers share them instead of each compiling."""
-    import librosa
-
     from ..audio import jit_ready
-    jit_ready()
+    librosa = jit_ready()
     librosa.resample(np.zeros(441), orig_sr=22050, target_sr=16000, res_type="soxr_hq")
 
 

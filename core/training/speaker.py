@@ -570,12 +570,12 @@ def main(argv: list[str]) -> int:
         msg = (f"wrote {r['out']} ({r['name']}: {r['footage_files']} file(s), "
                f"{f'{fs / 60:.1f} min' if fs >= 120 else f'{fs:.1f} s'} of footage) in "
                f"{f'{el / 60:.1f} min' if el >= 120 else f'{el:.0f} s'}")
-        if r["prior_note"] and not r["part_prior"]:
+        dropped = {"prior_note": r["prior_note"]} if r["prior_note"] and not r["part_prior"] else {}
+        if dropped:
             msg += f"; {r['prior_note']}"         # a model worse at being directed: say so
         emit.event("done", f"train-speaker: {msg}", out=r["out"], message=msg, name=r["name"],
                    footage_seconds=round(r["footage_seconds"], 2), footage_files=r["footage_files"],
-                   part_prior=r["part_prior"],
-                   **({"prior_note": r["prior_note"]} if not r["part_prior"] and r["prior_note"] else {}))
+                   part_prior=r["part_prior"], **dropped)
         return 0
     finally:
         line.finished.set()
