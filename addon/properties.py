@@ -86,8 +86,9 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
         name="Body Parts (MediaPipe)",
         description="Find the speaker's joints in the footage with MediaPipe Pose (install it: "
                     "Preferences > Add-ons > ANGIE > MediaPipe Pose) so that a fine-tune keeps "
-                    "the model's part prior: regions stay on head, arms and hands and keep their "
-                    "names. Off: a fine-tune of such a model trains unsupervised regions",
+                    "the model's part prior and its other stage-1 terms: regions stay on head, arms "
+                    "and hands and keep their names. Off: a fine-tune of such a model trains "
+                    "unsupervised regions",
         default=False)
     models_dir: StringProperty(name="Models Folder",
                                description="Where the model goes (empty: the add-on's user folder)",

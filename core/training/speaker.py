@@ -78,8 +78,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--part-prior", type=_prior_choice, default="auto", metavar="WEIGHT|auto",
                    help="motion stage: weight of the part prior (train --part-prior; needs joints: "
                         "--pose for real footage); 0: off; default auto: the --init-from model's "
-                        "own weight where every video has joints (its regions stay body parts; "
-                        "stage 1 then defaults to 1000 steps), else off")
+                        "whole stage-1 objective (prior, heatmap, mask, occlusion target, colour "
+                        "jitter as its header records) where every video has joints (its "
+                        "regions stay body parts; stage 1 then defaults to 1000 steps), else off")
     return p
 
 
@@ -93,30 +94,49 @@ def _prior_choice(text: str):
                                          "0 for off)") from None
 
 
-def part_prior_of(choice, init_from: str | None, videos: list[dict]) -> tuple[float, str]:
-    """(weight, note) of this run's part prior.  A number is taken as given.  `auto`
-    continues the fine-tuned model's objective: its own prior weight (header `part_prior`)
-    when every prepared video has 2D joints, since a fine-tune without the prior lets the
-    regions drift off the body parts they are named after (the names are then dropped);
-    off from scratch or for a model trained without it.  The note says why, for the user."""
+def motion_objective_of(choice, init_from: str | None, videos: list[dict]) -> tuple[dict, str]:
+    """(stage-1 terms as train options, note) of this run: {"part_prior": weight, ...}.
+    A number is the part prior's weight alone.  `auto` continues the fine-tuned model's
+    whole stage-1 objective as its header records it (`part_prior`: weight, heatmap and
+    mask terms; `motion_terms`: occlusion target, colour jitter, ...) when every prepared
+    video has 2D joints, since a fine-tune without them lets the regions drift off the
+    body parts they are named after and, with the prior alone, off other looks (T2 and T4
+    in docs/MODEL_HISTORY.md); without joints MRAA's unsupervised objective (the names
+    are then dropped); from scratch, or for a model trained without a prior, nothing.
+    The note says why, for the user."""
     if choice != "auto":
-        return float(choice), ""
+        return ({"part_prior": float(choice)} if float(choice) > 0 else {}), ""
     if not init_from:
-        return 0.0, ""
+        return {}, ""
     from ..checkpoint import read_header
     try:
-        got = json.loads(read_header(init_from)[0].get("part_prior", "null")) or {}
+        head = read_header(init_from)[0]
     except (AngieInputError, ValueError, OSError):
-        got = {}
+        head = {}
+
+    def entry(key):          # an unreadable entry counts as absent (check_init_model vetted the file)
+        try:
+            got = json.loads(head.get(key, "null"))
+        except ValueError:
+            return {}
+        return got if isinstance(got, dict) else {}
+    got, terms = entry("part_prior"), entry("motion_terms")
     w = float(got.get("weight", 0.0) or 0.0)
     if w <= 0:
-        return 0.0, ""
+        return {}, ""
     missing = [v for v in videos if not v.get("joints")]
-    if not missing:
-        return w, f"part prior {w:g} as in {os.path.basename(init_from)}: the regions stay body parts"
-    return 0.0, (f"part prior off: {len(missing)} of {len(videos)} video(s) have no 2D joints (prepare "
-                 "them with --pose, MediaPipe), so the regions are unsupervised and lose their "
-                 "part names")
+    if missing:
+        return {}, (f"part prior off: {len(missing)} of {len(videos)} video(s) have no 2D joints "
+                    "(prepare them with --pose, MediaPipe), so the regions are unsupervised and "
+                    "lose their part names")
+    objective = {"part_prior": w}
+    for key, opt in (("heatmap", "part_heatmap"), ("mask", "part_mask")):
+        if float(got.get(key, 0.0) or 0.0) > 0:
+            objective[opt] = float(got[key])
+    from .train import MOTION_TERMS
+    objective.update({k: terms[k] for k in MOTION_TERMS if float(terms.get(k, 0) or 0) > 0})
+    shown = ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in objective.items())
+    return objective, f"{shown} as in {os.path.basename(init_from)}: the regions stay body parts"
 
 
 # ----------------------------------------------------------------------------- vetting
@@ -328,18 +348,20 @@ def recipe_steps(rec: dict, stage: str, fine_tune: bool, prior: bool) -> int | N
     return rec.get("steps", {}).get(stage)
 
 
-def _train_args(a, cfg_path: str, data: str, out: str, cfg, prior: float | None = None):
+def _train_args(a, cfg_path: str, data: str, out: str, cfg, objective: dict | None = None):
     """The `python -m core train --all` options of this run (one parser for both);
-    `prior`: the part prior's weight (part_prior_of), else --part-prior's number."""
+    `objective`: the stage-1 terms (motion_objective_of), else --part-prior's number."""
     from . import train as T
     rec = RECIPE.get(cfg.name, {})
-    if prior is None:
-        prior = 0.0 if a.part_prior == "auto" else a.part_prior
+    if objective is None:
+        w = 0.0 if a.part_prior == "auto" else a.part_prior
+        objective = {"part_prior": w} if w > 0 else {}
+    prior = objective.get("part_prior", 0.0) > 0
     argv = ["--all", "--no-fgd", "--config", cfg_path, "--data", data, "--out", out,
             "--seed", str(a.seed), "--device", a.device, "--ckpt-every", str(a.ckpt_every),
             "--log-every", "1e9"]
     for s in STAGES:
-        steps = getattr(a, f"steps_{s}") or recipe_steps(rec, s, bool(a.init_from), prior > 0)
+        steps = getattr(a, f"steps_{s}") or recipe_steps(rec, s, bool(a.init_from), prior)
         batch = getattr(a, f"batch_{s}") or rec.get("batch", {}).get(s)
         if steps is not None:
             argv += [f"--steps-{s}", str(steps)]
@@ -352,25 +374,34 @@ def _train_args(a, cfg_path: str, data: str, out: str, cfg, prior: float | None 
         argv += ["--vq-traj-weight", str(rec["vq_traj_weight"])]
     if a.init_from:
         argv += ["--init-from", a.init_from]
-    if prior:
-        argv += ["--part-prior", str(prior)]
+    for k, v in objective.items():
+        argv += [f"--{k.replace('_', '-')}", f"{v:g}"]
     return T._parser().parse_args(argv)
 
 
-def _same_prior(final: str, stage: str, weight: float) -> bool:
-    """Whether a finished stage file was trained with the part prior asked for now (only
-    the motion stage has one; its header names it).  Adding or dropping --part-prior on a
-    second run must not skip the motion stage as done: train then meets the stage's
+def _same_objective(final: str, stage: str, objective: dict) -> bool:
+    """Whether a finished stage file was trained with the stage-1 terms asked for now (only
+    the motion stage has them; its header records them).  Adding or dropping --part-prior on
+    a second run must not skip the motion stage as done: train then meets the stage's
     checkpoint of other options and refuses in one line (delete RUN/train/motion)."""
     if stage != "motion":
         return True
     from ..checkpoint import read_header
+    from .train import MOTION_TERMS
     try:
-        got = json.loads(read_header(final)[0].get("part_prior", "null"))
+        head = read_header(final)[0]
+        got = (json.loads(head.get("part_prior", "null")),
+               json.loads(head.get("motion_terms", "null")))
     except (AngieInputError, ValueError, OSError):
         return False
-    want = {"weight": float(weight), "steps": 0} if weight > 0 else None
-    return got == want
+    w = objective.get("part_prior", 0.0)
+    prior = None
+    if w > 0:
+        prior = {"weight": float(w), "steps": 0}
+        prior.update({k: objective[o] for k, o in (("heatmap", "part_heatmap"), ("mask", "part_mask"))
+                      if objective.get(o, 0) > 0})
+    terms = {k: objective[k] for k in MOTION_TERMS if objective.get(k, 0) > 0} or None
+    return got == (prior, terms)
 
 
 def _say(emit, text: str) -> None:
@@ -466,11 +497,12 @@ def run(a, emit, cancel: threading.Event) -> dict:
     _say(emit, f"train-speaker: prepare took {times['prepare']:.1f} s")
     videos = idx["videos"]
     footage_s = sum(v["n_frames"] for v in videos) / NATIVE_FPS
-    prior, prior_note = part_prior_of(a.part_prior, a.init_from, videos)
+    objective, prior_note = motion_objective_of(a.part_prior, a.init_from, videos)
+    prior = objective.get("part_prior", 0.0)
     if prior_note:
         emit.event("log", f"train-speaker: {prior_note}", message=prior_note)
     # ---- the stages
-    targs = _train_args(a, cfg_path, data_dir, train_dir, cfg, prior)
+    targs = _train_args(a, cfg_path, data_dir, train_dir, cfg, objective)
     dist = T.Dist(a.device)
     init = T.init_digest(a.init_from)
     os.makedirs(train_dir, exist_ok=True)
@@ -482,7 +514,7 @@ def run(a, emit, cancel: threading.Event) -> dict:
         name = f"train {st}"
         emit(name, None, None)
         final = os.path.join(train_dir, f"{st}.safetensors")
-        if T._stage_done(final, steps, st, train_dir, init) and _same_prior(final, st, prior):
+        if T._stage_done(final, steps, st, train_dir, init) and _same_objective(final, st, objective):
             _say(emit, f"train-speaker: {name}: already trained ({steps} steps); skipped")
             continue
         t0 = time.monotonic()

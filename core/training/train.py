@@ -1038,6 +1038,15 @@ class StageRun:
                 "parts": parts_history, "seconds": time.monotonic() - t0}
 
 
+#: stage-1 terms beside the part prior that a motion stage file's header records
+#: (`motion_terms`, the train option's name with _ for -), those of them not 0
+MOTION_TERMS = ("occlusion_target", "occlusion_tolerance", "warp_l1", "color_jitter")
+
+
+def motion_terms(run) -> dict:
+    return {k: getattr(run, k) for k in MOTION_TERMS if getattr(run, k) > 0}
+
+
 class MotionRun(StageRun):
     """Stage 1: MRAA self-reconstruction of frame pairs (docs/ARCHITECTURE.md, Training)."""
 
@@ -1109,16 +1118,21 @@ class MotionRun(StageRun):
         return 2e-4
 
     def header_extra(self) -> dict:
+        # the assembled model keeps these (assemble): the add-on names the regions, and a
+        # fine-tune (train-speaker --part-prior auto) continues the same stage-1 objective
+        out = {}
+        terms = motion_terms(self)
+        if terms:
+            out["motion_terms"] = json.dumps(terms)
         if self.part_prior <= 0:
-            return {}
+            return out
         from .parts import region_parts
-        # the assembled model keeps these (assemble), so the add-on can name the regions
         prior = {"weight": self.part_prior, "steps": self.part_prior_steps}
         if self.part_heatmap > 0:
             prior["heatmap"] = self.part_heatmap
         if self.part_mask > 0:
             prior["mask"] = self.part_mask
-        return {"part_prior": json.dumps(prior),
+        return {**out, "part_prior": json.dumps(prior),
                 "region_parts": json.dumps(region_parts(self.cfg.num_regions))}
 
     def _prior_on(self, step: int) -> bool:
@@ -1434,7 +1448,7 @@ def stage_run(stage: str, *args, **kw) -> StageRun:
 # ============================================================================ assembly
 
 #: header keys of the motion stage file that the assembled model keeps
-MOTION_HEADER_KEYS = ("part_prior", "region_parts")
+MOTION_HEADER_KEYS = ("part_prior", "motion_terms", "region_parts")
 
 
 def assemble(run: str, out_path: str, include_fgd: bool = True, extra: dict | None = None) -> list:

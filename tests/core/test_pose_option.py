@@ -113,7 +113,10 @@ def test_train_speaker_passes_the_part_prior_to_train(tmp_path):
     a = S._parser().parse_args(base)
     assert not a.pose and a.part_prior == "auto"
     assert S._train_args(a, "c.json", "d", "o", cfg).part_prior == 0.0
-    assert S._train_args(a, "c.json", "d", "o", cfg, prior=30.0).part_prior == 30.0
+    t = S._train_args(a, "c.json", "d", "o", cfg, {"part_prior": 30.0, "part_heatmap": 1.0,
+                                                   "occlusion_target": 1.0, "color_jitter": 0.1})
+    assert (t.part_prior, t.part_heatmap, t.part_mask, t.occlusion_target, t.color_jitter) == \
+        (30.0, 1.0, 0.0, 1.0, 0.1)
     with pytest.raises(SystemExit):
         S._parser().parse_args(base + ["--part-prior", "strong"])
 
@@ -126,8 +129,9 @@ def test_a_fine_tune_with_the_part_prior_trains_the_shorter_stage_1(tmp_path):
     cfg = load_config("small")
     base = ["--src", str(tmp_path), "--run", str(tmp_path / "r"), "--model-out", str(tmp_path / "m.safetensors")]
     init = base + ["--init-from", "B.safetensors"]
-    steps = lambda argv, prior: (lambda t: (t.steps_motion, t.steps_vq, t.steps_gpt))(   # noqa: E731
-        S._train_args(S._parser().parse_args(argv), "c.json", "d", "o", cfg, prior))
+    steps = lambda argv, w: (lambda t: (t.steps_motion, t.steps_vq, t.steps_gpt))(   # noqa: E731
+        S._train_args(S._parser().parse_args(argv), "c.json", "d", "o", cfg,
+                      None if w is None else ({"part_prior": w} if w else {})))
     assert steps(init, 30.0) == (1000, 3000, 1500)
     assert steps(init, 0.0) == (2500, 3000, 1500)
     assert steps(base, 30.0) == (2500, 3000, 1500)
@@ -135,41 +139,67 @@ def test_a_fine_tune_with_the_part_prior_trains_the_shorter_stage_1(tmp_path):
     assert steps(init + ["--part-prior", "30"], None) == (1000, 3000, 1500)
 
 
-def test_auto_part_prior_keeps_the_init_models_where_every_video_has_joints(tmp_path):
-    """A fine-tune continues its model's objective: the init model's prior weight when
-    every video has joints; off (with a note naming --pose) when one lacks them, from
-    scratch, or for a model trained without one; a number is taken as given."""
+def test_auto_part_prior_keeps_the_init_models_objective_where_every_video_has_joints(tmp_path):
+    """A fine-tune continues its model's stage-1 objective: the init model's prior weight,
+    heatmap and mask terms and its other stage-1 terms (header motion_terms) when every
+    video has joints; nothing (with a note naming --pose) when one lacks them, from scratch,
+    or for a model trained without a prior; a number is the prior's weight alone."""
     import json
 
     import torch
     from safetensors.torch import save_file
     t = {"w": torch.zeros(2)}
     with_prior, free = str(tmp_path / "p.safetensors"), str(tmp_path / "f.safetensors")
+    full, old = str(tmp_path / "full.safetensors"), str(tmp_path / "old.safetensors")
     save_file(t, with_prior, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0})})
-    save_file(t, free, metadata={"format": "angie"})
+    save_file(t, full, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0, "heatmap": 1.0,
+                                                            "mask": 1.0}),
+                                 "motion_terms": json.dumps({"occlusion_target": 1.0, "color_jitter": 0.1,
+                                                             "unknown_term": 3.0})})
+    save_file(t, old, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0}),
+                                "motion_terms": "not json"})
+    save_file(t, free, metadata={"format": "angie", "motion_terms": json.dumps({"occlusion_target": 1.0})})
     joints, plain = {"joints": 1}, {"name": "talk.mp4"}
-    w, note = S.part_prior_of("auto", with_prior, [joints, joints])
-    assert w == 30.0 and "stay body parts" in note
-    w, note = S.part_prior_of("auto", with_prior, [joints, plain])
-    assert w == 0.0 and "1 of 2" in note and "--pose" in note and "lose their part names" in note
-    assert S.part_prior_of("auto", free, [joints]) == (0.0, "")
-    assert S.part_prior_of("auto", None, [joints]) == (0.0, "")
-    assert S.part_prior_of(0.0, with_prior, [joints]) == (0.0, "")
-    assert S.part_prior_of(5.0, free, [plain]) == (5.0, "")
+    o, note = S.motion_objective_of("auto", with_prior, [joints, joints])
+    assert o == {"part_prior": 30.0} and "stay body parts" in note
+    o, note = S.motion_objective_of("auto", full, [joints])
+    assert o == {"part_prior": 30.0, "part_heatmap": 1.0, "part_mask": 1.0, "occlusion_target": 1.0,
+                 "color_jitter": 0.1}, o                   # a term train does not know is not passed
+    assert "occlusion target 1" in note and "full.safetensors" in note
+    o, note = S.motion_objective_of("auto", full, [joints, plain])
+    assert o == {} and "1 of 2" in note and "--pose" in note and "lose their part names" in note
+    assert S.motion_objective_of("auto", old, [joints])[0] == {"part_prior": 30.0}   # unreadable terms: none
+    assert S.motion_objective_of("auto", free, [joints]) == ({}, "")
+    assert S.motion_objective_of("auto", None, [joints]) == ({}, "")
+    assert S.motion_objective_of(0.0, full, [joints]) == ({}, "")
+    assert S.motion_objective_of(5.0, free, [plain]) == ({"part_prior": 5.0}, "")
+    shipped, _ = S.motion_objective_of("auto", os.path.join(ROOT, "samples", "models", "angie-small.safetensors"),
+                                       [joints])
+    assert shipped == {"part_prior": 30.0, "part_heatmap": 1.0, "part_mask": 1.0, "occlusion_target": 1.0,
+                       "color_jitter": 0.1}
 
 
 def test_a_motion_stage_of_another_part_prior_is_not_reused(tmp_path):
-    """A second train-speaker run that adds or drops --part-prior must not skip the motion
-    stage as done (same steps, same init), which would keep the other prior."""
+    """A second train-speaker run that adds or drops --part-prior, or meets an init model of
+    other stage-1 terms, must not skip the motion stage as done (same steps, same init),
+    which would keep the other objective."""
     import json
 
     import torch
     from safetensors.torch import save_file
     t = {"w": torch.zeros(2)}
     with_prior, free = str(tmp_path / "p.safetensors"), str(tmp_path / "f.safetensors")
+    full = str(tmp_path / "full.safetensors")
     save_file(t, with_prior, metadata={"part_prior": json.dumps({"weight": 10.0, "steps": 0})})
     save_file(t, free, metadata={"trained_steps": "2"})
-    assert S._same_prior(with_prior, "motion", 10.0) and not S._same_prior(with_prior, "motion", 0.0)
-    assert S._same_prior(free, "motion", 0.0) and not S._same_prior(free, "motion", 10.0)
-    assert not S._same_prior(with_prior, "motion", 5.0)
-    assert S._same_prior(free, "vq", 10.0)                 # only the motion stage has a prior
+    save_file(t, full, metadata={"part_prior": json.dumps({"weight": 10.0, "steps": 0, "heatmap": 1.0}),
+                                 "motion_terms": json.dumps({"occlusion_target": 1.0})})
+    w10, w0 = {"part_prior": 10.0}, {}
+    assert S._same_objective(with_prior, "motion", w10) and not S._same_objective(with_prior, "motion", w0)
+    assert S._same_objective(free, "motion", w0) and not S._same_objective(free, "motion", w10)
+    assert not S._same_objective(with_prior, "motion", {"part_prior": 5.0})
+    whole = {"part_prior": 10.0, "part_heatmap": 1.0, "occlusion_target": 1.0}
+    assert S._same_objective(full, "motion", whole) and not S._same_objective(full, "motion", w10)
+    assert not S._same_objective(with_prior, "motion", whole)
+    assert not S._same_objective(full, "motion", {**whole, "color_jitter": 0.1})
+    assert S._same_objective(free, "vq", w10)             # only the motion stage has a prior
