@@ -304,8 +304,10 @@ def model_info(path) -> dict:
     only; raises the one-line AngieInputError of peek):
     {"path", "name", "preset", "footage_seconds", "footage_files", "trained_at",
     "init_from", "trained_by", "stages", "num_regions", "image_size", "steps",
-    "region_parts", "lineage"}; `lineage` is a fine-tuned file's list of the runs that made
-    it, one line each (the header's JSON list of strings), else None.
+    "region_parts", "lineage", "objective"}; `lineage` is a fine-tuned file's list of the
+    runs that made it, one line each (the header's JSON list of strings), else None;
+    `objective` its stage-1 terms, {"part_prior": {...}, "motion_terms": {...}} as far as
+    the header records them (what `train-speaker --part-prior auto` continues).
     Files not written by `train-speaker` (the sample model, `train --all`) give the file
     name as name, the config's name as preset and None for what they do not record."""
     path = os.fspath(path)
@@ -327,6 +329,14 @@ def model_info(path) -> dict:
         lineage = None
     if not (isinstance(lineage, list) and all(isinstance(x, str) for x in lineage)):
         lineage = None
+    objective = {}
+    for key in ("part_prior", "motion_terms"):
+        try:
+            got = json.loads(meta.get(key, "null"))
+        except ValueError:
+            got = None
+        if isinstance(got, dict):
+            objective[key] = got
     return {"path": path, "lineage": lineage, "region_parts": region_parts(meta, cfg.num_regions),
             "name": meta.get("name") or os.path.splitext(os.path.basename(path))[0],
             "preset": meta.get("preset") or cfg.name,
@@ -336,7 +346,7 @@ def model_info(path) -> dict:
             "init_from": meta.get("init_from", ""),
             "trained_by": meta.get("trained_by", ""),
             "stages": stages, "num_regions": cfg.num_regions, "image_size": cfg.image_size,
-            "steps": steps if isinstance(steps, dict) else None}
+            "steps": steps if isinstance(steps, dict) else None, "objective": objective}
 
 
 def main(argv: list[str]) -> int:

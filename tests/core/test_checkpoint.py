@@ -14,6 +14,7 @@ from core.checkpoint import (FORMAT, FORMAT_VERSION, load_checkpoint, read_heade
                              save_checkpoint)
 from core.config import ModelConfig, paper, tiny
 from core.errors import AngieInputError
+from helpers import ROOT
 
 
 def tensors():
@@ -87,6 +88,21 @@ def test_model_info_reads_a_fine_tuned_files_lineage_from_the_header(tmp_path):
                         ({"lineage": "not json"}, None), ({"lineage": json.dumps({"a": 1})}, None)):
         p = save_checkpoint(tmp_path / "m.safetensors", tiny(), tensors(), ["region"], extra=extra)
         assert model_info(p)["lineage"] == want
+
+
+def test_model_info_names_the_stage_1_objective_a_fine_tune_continues(tmp_path):
+    """`objective`: the header's part_prior and motion_terms as dicts; a malformed or
+    absent entry is left out.  The shipped file records the terms it was trained with."""
+    from core.checkpoint import model_info
+    prior, terms = {"weight": 30.0, "steps": 0, "heatmap": 1.0}, {"occlusion_target": 1.0}
+    p = save_checkpoint(tmp_path / "m.safetensors", tiny(), tensors(), ["region"],
+                        extra={"part_prior": json.dumps(prior), "motion_terms": json.dumps(terms)})
+    assert model_info(p)["objective"] == {"part_prior": prior, "motion_terms": terms}
+    p = save_checkpoint(tmp_path / "m.safetensors", tiny(), tensors(), ["region"],
+                        extra={"part_prior": "[1, 2]", "motion_terms": "not json"})
+    assert model_info(p)["objective"] == {}
+    shipped = model_info(os.path.join(ROOT, "samples", "models", "angie-small.safetensors"))["objective"]
+    assert shipped["part_prior"]["weight"] == 30.0 and shipped["motion_terms"]["color_jitter"] == 0.1
 
 
 def test_the_same_checkpoint_gives_the_same_bytes(tmp_path):
