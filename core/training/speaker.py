@@ -120,21 +120,23 @@ def motion_objective_of(choice, init_from: str | None, videos: list[dict]) -> tu
         except ValueError:
             return {}
         return got if isinstance(got, dict) else {}
+
+    def positive(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
     got, terms = entry("part_prior"), entry("motion_terms")
-    w = float(got.get("weight", 0.0) or 0.0)
-    if w <= 0:
+    if not positive(got.get("weight")):
         return {}, ""
+    w = float(got["weight"])
     missing = [v for v in videos if not v.get("joints")]
     if missing:
         return {}, (f"part prior off: {len(missing)} of {len(videos)} video(s) have no 2D joints "
                     "(prepare them with --pose, MediaPipe), so the regions are unsupervised and "
                     "lose their part names")
-    objective = {"part_prior": w}
-    for key, opt in (("heatmap", "part_heatmap"), ("mask", "part_mask")):
-        if float(got.get(key, 0.0) or 0.0) > 0:
-            objective[opt] = float(got[key])
     from .train import MOTION_TERMS
-    objective.update({k: terms[k] for k in MOTION_TERMS if float(terms.get(k, 0) or 0) > 0})
+    objective = {"part_prior": w}
+    objective.update({opt: float(got[key]) for key, opt in (("heatmap", "part_heatmap"), ("mask", "part_mask"))
+                      if positive(got.get(key))})
+    objective.update({k: terms[k] for k in MOTION_TERMS if positive(terms.get(k))})
     shown = ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in objective.items())
     return objective, f"{shown} as in {os.path.basename(init_from)}: the regions stay body parts"
 

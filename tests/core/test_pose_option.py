@@ -155,7 +155,7 @@ def test_auto_part_prior_keeps_the_init_models_objective_where_every_video_has_j
     save_file(t, full, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0, "heatmap": 1.0,
                                                             "mask": 1.0}),
                                  "motion_terms": json.dumps({"occlusion_target": 1.0, "color_jitter": 0.1,
-                                                             "unknown_term": 3.0})})
+                                                             "unknown_term": 3.0, "warp_l1": "x"})})
     save_file(t, old, metadata={"part_prior": json.dumps({"weight": 30.0, "steps": 0}),
                                 "motion_terms": "not json"})
     save_file(t, free, metadata={"format": "angie", "motion_terms": json.dumps({"occlusion_target": 1.0})})
