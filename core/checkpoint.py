@@ -299,6 +299,24 @@ def model_region_parts(path):
     return region_parts(meta, cfg.num_regions)
 
 
+#: the header entries that record a motion stage's training terms (train.objective_header)
+OBJECTIVE_KEYS = ("part_prior", "motion_terms")
+
+
+def header_objective(meta: dict) -> dict:
+    """A header's stage-1 terms, {"part_prior": {...}, "motion_terms": {...}}; an absent
+    or malformed entry is left out."""
+    out = {}
+    for key in OBJECTIVE_KEYS:
+        try:
+            got = json.loads(meta.get(key, "null"))
+        except ValueError:
+            continue
+        if isinstance(got, dict):
+            out[key] = got
+    return out
+
+
 def model_info(path) -> dict:
     """What the add-on lists about a model file, from its header alone (standard library
     only; raises the one-line AngieInputError of peek):
@@ -329,14 +347,6 @@ def model_info(path) -> dict:
         lineage = None
     if not (isinstance(lineage, list) and all(isinstance(x, str) for x in lineage)):
         lineage = None
-    objective = {}
-    for key in ("part_prior", "motion_terms"):
-        try:
-            got = json.loads(meta.get(key, "null"))
-        except ValueError:
-            got = None
-        if isinstance(got, dict):
-            objective[key] = got
     return {"path": path, "lineage": lineage, "region_parts": region_parts(meta, cfg.num_regions),
             "name": meta.get("name") or os.path.splitext(os.path.basename(path))[0],
             "preset": meta.get("preset") or cfg.name,
@@ -346,7 +356,7 @@ def model_info(path) -> dict:
             "init_from": meta.get("init_from", ""),
             "trained_by": meta.get("trained_by", ""),
             "stages": stages, "num_regions": cfg.num_regions, "image_size": cfg.image_size,
-            "steps": steps if isinstance(steps, dict) else None, "objective": objective}
+            "steps": steps if isinstance(steps, dict) else None, "objective": header_objective(meta)}
 
 
 def main(argv: list[str]) -> int:

@@ -108,35 +108,20 @@ def motion_objective_of(choice, init_from: str | None, videos: list[dict]) -> tu
         return ({"part_prior": float(choice)} if float(choice) > 0 else {}), ""
     if not init_from:
         return {}, ""
-    from ..checkpoint import read_header
+    from ..checkpoint import header_objective, read_header
+    from .train import objective_of_header
     try:
         head = read_header(init_from)[0]
     except (AngieInputError, ValueError, OSError):
         head = {}
-
-    def entry(key):          # an unreadable entry counts as absent (check_init_model vetted the file)
-        try:
-            got = json.loads(head.get(key, "null"))
-        except ValueError:
-            return {}
-        return got if isinstance(got, dict) else {}
-
-    def positive(v):
-        return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
-    got, terms = entry("part_prior"), entry("motion_terms")
-    if not positive(got.get("weight")):
+    objective = objective_of_header(header_objective(head))
+    if not objective:
         return {}, ""
-    w = float(got["weight"])
     missing = [v for v in videos if not v.get("joints")]
     if missing:
         return {}, (f"part prior off: {len(missing)} of {len(videos)} video(s) have no 2D joints "
                     "(prepare them with --pose, MediaPipe), so the regions are unsupervised and "
                     "lose their part names")
-    from .train import MOTION_TERMS
-    objective = {"part_prior": w}
-    objective.update({opt: float(got[key]) for key, opt in (("heatmap", "part_heatmap"), ("mask", "part_mask"))
-                      if positive(got.get(key))})
-    objective.update({k: terms[k] for k in MOTION_TERMS if positive(terms.get(k))})
     shown = ", ".join(f"{k.replace('_', ' ')} {v:g}" for k, v in objective.items())
     return objective, f"{shown} as in {os.path.basename(init_from)}: the regions stay body parts"
 
@@ -388,22 +373,16 @@ def _same_objective(final: str, stage: str, objective: dict) -> bool:
     checkpoint of other options and refuses in one line (delete RUN/train/motion)."""
     if stage != "motion":
         return True
-    from ..checkpoint import read_header
-    from .train import MOTION_TERMS
+    from ..checkpoint import OBJECTIVE_KEYS, header_objective, read_header
+    from .train import objective_header
     try:
         head = read_header(final)[0]
-        got = (json.loads(head.get("part_prior", "null")),
-               json.loads(head.get("motion_terms", "null")))
     except (AngieInputError, ValueError, OSError):
         return False
-    w = objective.get("part_prior", 0.0)
-    prior = None
-    if w > 0:
-        prior = {"weight": float(w), "steps": 0}
-        prior.update({k: objective[o] for k, o in (("heatmap", "part_heatmap"), ("mask", "part_mask"))
-                      if objective.get(o, 0) > 0})
-    terms = {k: objective[k] for k in MOTION_TERMS if objective.get(k, 0) > 0} or None
-    return got == (prior, terms)
+    got = header_objective(head)
+    if any(k in head and k not in got for k in OBJECTIVE_KEYS):
+        return False                        # a malformed entry: not known to be the same
+    return got == objective_header(objective)
 
 
 def _say(emit, text: str) -> None:

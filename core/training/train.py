@@ -1041,10 +1041,38 @@ class StageRun:
 #: stage-1 terms beside the part prior that a motion stage file's header records
 #: (`motion_terms`, the train option's name with _ for -), those of them not 0
 MOTION_TERMS = ("occlusion_target", "occlusion_tolerance", "warp_l1", "color_jitter")
+#: the part prior's terms: key in the header's `part_prior`, train option
+PRIOR_TERMS = (("heatmap", "part_heatmap"), ("mask", "part_mask"))
 
 
-def motion_terms(run) -> dict:
-    return {k: getattr(run, k) for k in MOTION_TERMS if getattr(run, k) > 0}
+def objective_header(opts: dict) -> dict:
+    """The header entries (as dicts) of a motion stage trained with the stage-1 options
+    `opts` (train's option names with _ for -; absent is 0): `part_prior` when its weight
+    is above 0, `motion_terms` when one of MOTION_TERMS is.  objective_of_header inverts it."""
+    out = {}
+    terms = {k: opts[k] for k in MOTION_TERMS if opts.get(k, 0) > 0}
+    if terms:
+        out["motion_terms"] = terms
+    if opts.get("part_prior", 0) > 0:
+        prior = {"weight": float(opts["part_prior"]), "steps": int(opts.get("part_prior_steps", 0))}
+        prior.update({key: opts[opt] for key, opt in PRIOR_TERMS if opts.get(opt, 0) > 0})
+        out["part_prior"] = prior
+    return out
+
+
+def objective_of_header(entries: dict) -> dict:
+    """checkpoint.header_objective's entries -> the stage-1 train options that continue
+    them: {} without a part prior's weight; entries that are not positive numbers, and
+    terms train does not know, left out."""
+    def positive(v):
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0
+    prior, terms = entries.get("part_prior", {}), entries.get("motion_terms", {})
+    if not positive(prior.get("weight")):
+        return {}
+    opts = {"part_prior": float(prior["weight"])}
+    opts.update({opt: float(prior[key]) for key, opt in PRIOR_TERMS if positive(prior.get(key))})
+    opts.update({k: terms[k] for k in MOTION_TERMS if positive(terms.get(k))})
+    return opts
 
 
 class MotionRun(StageRun):
@@ -1120,20 +1148,12 @@ class MotionRun(StageRun):
     def header_extra(self) -> dict:
         # the assembled model keeps these (assemble): the add-on names the regions, and a
         # fine-tune (train-speaker --part-prior auto) continues the same stage-1 objective
-        out = {}
-        terms = motion_terms(self)
-        if terms:
-            out["motion_terms"] = json.dumps(terms)
-        if self.part_prior <= 0:
-            return out
-        from .parts import region_parts
-        prior = {"weight": self.part_prior, "steps": self.part_prior_steps}
-        if self.part_heatmap > 0:
-            prior["heatmap"] = self.part_heatmap
-        if self.part_mask > 0:
-            prior["mask"] = self.part_mask
-        return {**out, "part_prior": json.dumps(prior),
-                "region_parts": json.dumps(region_parts(self.cfg.num_regions))}
+        keys = ("part_prior", "part_prior_steps") + tuple(o for _, o in PRIOR_TERMS) + MOTION_TERMS
+        out = {k: json.dumps(v) for k, v in objective_header({k: getattr(self, k) for k in keys}).items()}
+        if self.part_prior > 0:
+            from .parts import region_parts
+            out["region_parts"] = json.dumps(region_parts(self.cfg.num_regions))
+        return out
 
     def _prior_on(self, step: int) -> bool:
         return self.part_prior > 0 and (self.part_prior_steps == 0 or step < self.part_prior_steps)
