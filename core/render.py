@@ -40,6 +40,22 @@ def cpu_has_bf16() -> bool:
         return False
 
 
+def fp32_channels_last(device: torch.device) -> bool:
+    """Whether the renderer's fp32 convolutions run channels-last on this device: on a GPU,
+    and on a CPU whose kernels are AVX-512 ones (measured on an AMD EPYC with AVX-512,
+    frame loop without writing: tiny 4.7 -> 3.9, small 23.2 -> 19.8, paper 288 -> 273
+    ms/frame; an Intel Xeon with AVX-512 measured its 3x3 convolution channels-last at
+    2.2x NCHW).  An AVX2-only CPU stays contiguous: there the decoder's blends with the
+    warped skips and the layout copies cost what the convolutions gain (equal within 2 %);
+    other CPUs were never measured and keep the plain layout."""
+    if device.type == "cuda":
+        return True
+    try:
+        return device.type == "cpu" and torch.backends.cpu.get_cpu_capability().startswith("AVX512")
+    except (AttributeError, RuntimeError):
+        return False
+
+
 def resolve_precision(device: torch.device, precision: str | None = "auto") -> str:
     """"auto" -> the precision this device runs best: bf16 on a GPU that supports it
     (else fp16), bf16 on a CPU with bf16 hardware (`cpu_has_bf16`), else fp32.  Other
@@ -80,7 +96,7 @@ class FrameRenderer:
     `render` runs only the per-frame part, with inference copies of the flow predictor
     and the generator (models.hourglass.inference_copy: folded BatchNorm, phase up
     blocks) whose convolutions run in the resolved precision: bf16/fp16 weights
-    converted once and channels-last activations (on a GPU channels-last also in fp32),
+    converted once and channels-last activations (in fp32 too where `fp32_channels_last`),
     while the geometry (sparse motions, grid_sample, the mask softmax, flow, occlusion,
     the final RGB blend) stays fp32."""
 
@@ -105,9 +121,7 @@ class FrameRenderer:
             # its usual contiguous output, in about 3/4 of the time (2 frames at 256 px:
             # 64 ch 44 -> 34 ms, 256 ch at 64 px 17 -> 10 ms)
             self.encoded = [f.contiguous(memory_format=torch.channels_last) for f in self.encoded]
-        # fp32 on a CPU stays contiguous: there the decoder's blends with the warped skips
-        # and the layout copies cost what channels-last convolutions gain
-        cl = self.device.type == "cuda"
+        cl = fp32_channels_last(self.device)      # bf16/fp16 copies are channels-last anyway
         self.flow = inference_copy(model.flow, self.dtype, channels_last=cl)
         self.generator = inference_copy(model.generator, self.dtype, channels_last=cl)
         from .regions import L_to_cov

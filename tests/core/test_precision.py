@@ -14,6 +14,7 @@ import torch
 
 from core import render
 from core.errors import AngieInputError
+from core.models.hourglass import InferConv
 from core.render import FrameRenderer, resolve_precision
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -47,6 +48,21 @@ def test_the_capability_check_answers_on_this_cpu():
     flags = open("/proc/cpuinfo").read() if os.path.exists("/proc/cpuinfo") else ""
     if " avx512_bf16" not in flags and " amx_bf16" not in flags and flags:
         assert not has                        # no bf16 hardware: auto stays fp32
+
+
+def test_fp32_layout_follows_the_cpu_and_renders_the_same_frames(monkeypatch):
+    cpu = torch.device("cpu")
+    for capability, cl in (("AVX512", True), ("AVX2", False), ("DEFAULT", False)):
+        monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda c=capability: c)
+        assert render.fp32_channels_last(cpu) is cl
+    assert render.fp32_channels_last(torch.device("cuda"))
+    frames, layouts = {}, {}
+    for cl in (False, True):
+        monkeypatch.setattr(render, "fp32_channels_last", lambda device, cl=cl: cl)
+        r, frames[cl] = _sample_frames("fp32")
+        layouts[cl] = {m.fmt for net in (r.flow, r.generator) for m in net.modules() if isinstance(m, InferConv)}
+    assert layouts == {False: {torch.contiguous_format}, True: {torch.channels_last}}
+    assert np.abs(frames[True] - frames[False]).max() < 1e-4    # the same maths in another layout
 
 
 def _sample_frames(precision, n=6):
