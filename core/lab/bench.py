@@ -31,7 +31,8 @@ a CPU.  What is measured (JSON keys):
   networks for the 10 s speech (reference regions and encoding, GPT, VQ decoder,
   refinement; the LSTM is not counted).
 * `precision`: the renderer's (`--precision`, default auto: render.resolve_precision, bf16
-  on a CPU with AMX-BF16/AVX512-BF16 and on GPUs, else fp32); `cpu_bf16_hardware`.
+  on a CPU with AMX-BF16/AVX512-BF16 and on GPUs, else fp32); `cpu_bf16_hardware`;
+  `fp32_channels_last`: the layout of fp32 convolutions here (render.fp32_channels_last).
 * `peak_gflops_fp32`, `peak_gflops_bf16`: the machine's peaks measured in this run, the
   best of a large matmul and a large 3x3 convolution (contiguous or channels-last) in
   that dtype with all threads (`peak_runs`: every kernel, before and after the timed runs).
@@ -687,6 +688,7 @@ def phase_memory(c) -> None:
 def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size=None, threads=None,
         rss_fps=25.0, log=print, precision="auto", writers=0) -> dict:
     import torch
+    from ..render import fp32_channels_last
     c = phase_setup(cfg_name, model_path, frames, device, batch_size, threads, precision, log, writers)
     c.rss_fps = rss_fps
     phase_peaks(c)
@@ -705,6 +707,7 @@ def run(cfg_name="tiny", model_path=None, frames=None, device="auto", batch_size
         "device": _device_name(c.dev),
         "precision": c.precision,
         "cpu_bf16_hardware": _cpu_bf16(),
+        "fp32_channels_last": fp32_channels_last(c.dev),
         "image_size": c.S,
         "num_regions": c.cfg.num_regions,
         "frames_timed": c.n_frames,

@@ -62,6 +62,8 @@ def test_bench_fp32_on_request(tmp_path):
     r = bench.run("tiny", frames=8, device="cpu", rss_fps=1, precision="fp32", log=lambda s: None)
     assert r["precision"] == "fp32" and r["peak_kernel"].startswith("fp32_")
     assert r["speedup_vs_fp32"] == 1.0 and r["naive_png_max_level_diff"] <= 1
+    from core.render import fp32_channels_last
+    assert r["fp32_channels_last"] is fp32_channels_last(torch.device("cpu"))
 
 
 def test_train_bench_reports_steps_per_second_per_stage_and_precision(tmp_path):
