@@ -79,8 +79,8 @@ class ANGIE_PG_train(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps per Stage",
                        description="Training steps of each stage; 0: the preset's schedule (Tiny: motion 1000, "
                                    "vq 3000, gpt 1500, about 40 min for 10 min of footage on a 2-core CPU; "
-                                   "Small: the sample model's, motion 2500, vq 3000, gpt 1500; a fine-tune: gpt 500, "
-                                   "and motion 1000 when it keeps the part prior, with Body Parts)",
+                                   "Small: the sample model's, motion 2500, vq 3000, gpt 1500; motion 1000 when a "
+                                   "fine-tune keeps the part prior, with Body Parts)",
                        default=0, min=0, max=1000000)
     body_parts: BoolProperty(
         name="Body Parts (MediaPipe)",

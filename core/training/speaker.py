@@ -20,12 +20,9 @@ STAGES = ("motion", "vq", "gpt")
 #: the sample models' recipes (tools/make_sample_model.py) for tiny and small; paper:
 #: `train`'s defaults.  `prior_fine_tune_motion`: stage-1 steps of a fine-tune that keeps
 #: the part prior (TP in docs/MODEL_HISTORY.md: better than 2500 steps without the prior on
-#: every frame-space row but one); without the prior 1000 steps measured worse (S1000).
-#: `fine_tune_gpt`: gpt steps of any fine-tune: from the init model's GPT, 1500 steps
-#: overfit a few hundred clips and lost the audio's timing (T3: BC_pose above mismatched
-#: audio +0.022, interval holding 0), 500 kept it (T5: +0.062) on the same footage
+#: every frame-space row but one); without the prior 1000 steps measured worse (S1000)
 RECIPE = {p: {"steps": {"motion": motion, "vq": 3000, "gpt": 1500},
-              "prior_fine_tune_motion": 1000, "fine_tune_gpt": 500,
+              "prior_fine_tune_motion": 1000,
               "batch": {"motion": 4, "vq": 32, "gpt": 32},
               "refine_batch": 8, "vq_traj_weight": 1.0}
           for p, motion in (("tiny", 1000), ("small", 2500))}
@@ -332,12 +329,9 @@ def trained_at() -> str:
 
 def recipe_steps(rec: dict, stage: str, fine_tune: bool, prior: bool) -> int | None:
     """A stage's default steps in a preset's recipe: a fine-tune with the part prior trains
-    stage 1 for `prior_fine_tune_motion` steps, any fine-tune the gpt stage for
-    `fine_tune_gpt`, everything else the recipe's `steps`."""
+    stage 1 for `prior_fine_tune_motion` steps, everything else the recipe's `steps`."""
     if stage == "motion" and fine_tune and prior and rec.get("prior_fine_tune_motion"):
         return int(rec["prior_fine_tune_motion"])
-    if stage == "gpt" and fine_tune and rec.get("fine_tune_gpt"):
-        return int(rec["fine_tune_gpt"])
     return rec.get("steps", {}).get(stage)
 
 

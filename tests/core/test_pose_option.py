@@ -124,8 +124,7 @@ def test_train_speaker_passes_the_part_prior_to_train(tmp_path):
 def test_a_fine_tune_with_the_part_prior_trains_the_shorter_stage_1(tmp_path):
     """Small's recipe: 2500 stage-1 steps, but 1000 in a fine-tune that keeps the part
     prior (the measured TP recipe); from scratch or without the prior the full schedule;
-    --steps-motion wins over both; gpt 1500 from scratch, 500 in any fine-tune (T5 against
-    T3), --steps-gpt wins; vq never changes."""
+    --steps-motion wins over both; the other stages never change."""
     from core.config import load_config
     cfg = load_config("small")
     base = ["--src", str(tmp_path), "--run", str(tmp_path / "r"), "--model-out", str(tmp_path / "m.safetensors")]
@@ -133,13 +132,11 @@ def test_a_fine_tune_with_the_part_prior_trains_the_shorter_stage_1(tmp_path):
     steps = lambda argv, w: (lambda t: (t.steps_motion, t.steps_vq, t.steps_gpt))(   # noqa: E731
         S._train_args(S._parser().parse_args(argv), "c.json", "d", "o", cfg,
                       None if w is None else ({"part_prior": w} if w else {})))
-    assert steps(init, 30.0) == (1000, 3000, 500)
-    assert steps(init, 0.0) == (2500, 3000, 500)
+    assert steps(init, 30.0) == (1000, 3000, 1500)
+    assert steps(init, 0.0) == (2500, 3000, 1500)
     assert steps(base, 30.0) == (2500, 3000, 1500)
-    assert steps(base, 0.0) == (2500, 3000, 1500)
-    assert steps(init + ["--steps-motion", "700"], 30.0) == (700, 3000, 500)
-    assert steps(init + ["--steps-gpt", "1500"], 30.0) == (1000, 3000, 1500)
-    assert steps(init + ["--part-prior", "30"], None) == (1000, 3000, 500)
+    assert steps(init + ["--steps-motion", "700"], 30.0) == (700, 3000, 1500)
+    assert steps(init + ["--part-prior", "30"], None) == (1000, 3000, 1500)
 
 
 def test_auto_part_prior_keeps_the_init_models_objective_where_every_video_has_joints(tmp_path):
