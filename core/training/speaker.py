@@ -20,7 +20,10 @@ STAGES = ("motion", "vq", "gpt")
 #: the sample models' recipes (tools/make_sample_model.py) for tiny and small; paper:
 #: `train`'s defaults.  `prior_fine_tune_motion`: stage-1 steps of a fine-tune that keeps
 #: the part prior (TP in docs/MODEL_HISTORY.md: better than 2500 steps without the prior on
-#: every frame-space row but one); without the prior 1000 steps measured worse (S1000)
+#: every frame-space row but one); without the prior 1000 steps measured worse (S1000).
+#: A fine-tune's gpt stage keeps 1500 steps: after its own stage 1 and vq, 500 lost BC_pose
+#: above mismatched audio that 1500 kept (T6 against T7), though 500 measured better on
+#: B's untouched stage 1 (T5 against T3)
 RECIPE = {p: {"steps": {"motion": motion, "vq": 3000, "gpt": 1500},
               "prior_fine_tune_motion": 1000,
               "batch": {"motion": 4, "vq": 32, "gpt": 32},
