@@ -245,6 +245,9 @@ def stage1_table(m: dict) -> str:
         f"{_fmt(m['region_distance'], 4)} |",
         f"| region-mean distance (pixels at {m['image_size']} px) | "
         f"{_fmt(m['region_distance_px'], 3)} |",
+        *([f"| error near the hands (source or driving frame) | {_fmt(m['hand_l1'], 4)} |",
+           f"| error where a hand left (the source unchanged there: {_fmt(m['vacated_l1_still'], 4)}) | "
+           f"{_fmt(m['vacated_l1'], 4)} |"] if m.get("hand_l1") is not None else []),
         f"| frame pairs | {m['frames']} |"])
 
 
@@ -678,11 +681,22 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
     # --- stage 1 ------------------------------------------------------------------------
     _log(f"stage-1 metrics on {pairs} frame pairs")
     rng = np.random.default_rng(seed + 3)
-    src, drv = ds.frame_pairs(rng, pairs)
+    hands = None
+    if all(ds.joints(vi) is not None for vi in range(len(ds.videos))):
+        from ..training.parts import hand_bones, hand_matrix
+        try:
+            hands = hand_matrix(ds.joint_names(0))
+        except AngieInputError:             # joints without hands: no hand measures
+            hands = None
+    got = ds.frame_pairs(rng, pairs, with_joints=hands is not None)   # the same frames either way
+    src, drv = got[0], got[1]
 
     def batches():
         for a in range(0, pairs, 16):
-            yield (frames_to_tensor(src[a:a + 16], dev), frames_to_tensor(drv[a:a + 16], dev))
+            b = (frames_to_tensor(src[a:a + 16], dev), frames_to_tensor(drv[a:a + 16], dev))
+            if hands is not None:
+                b += tuple(hand_bones(j[a:a + 16], hands, dev) for j in got[2:])
+            yield b
     stage1 = Mx.stage1_metrics(model, batches())
     stage1["image_size"] = cfg.image_size
 

@@ -295,14 +295,24 @@ def reconstruct(model, source: torch.Tensor, driving: torch.Tensor) -> dict:
 
 
 @torch.no_grad()
-def stage1_metrics(model, pairs: Iterable[tuple[torch.Tensor, torch.Tensor]]) -> dict:
+def stage1_metrics(model, pairs: Iterable[tuple]) -> dict:
     """Over batches of (source, driving) frames: "L1" = mean |recon - driving| (images in
     [0, 1]); "region_distance" = mean over frames and regions of |mu(driving) -
     mu(recon)| (grid units, the region predictor run on both); "region_distance_px" the
-    same in pixels of the model resolution; "frames" = how many driving frames."""
+    same in pixels of the model resolution; "frames" = how many driving frames.  Batches
+    of (source, driving, source hands, driving hands), the hands' bones (B, H, 2, 2) of
+    training.parts.hand_bones, add the error where the hands are drawn and where they
+    leave a ghost: "hand_l1" = mean |recon - driving| near a hand of either frame (the
+    hand term's measure), "vacated_l1" = near a source hand and not a driving one (where
+    a hand left), "vacated_l1_still" = the same pixels of the source shown unchanged (what
+    a warp that keeps the hand there scores)."""
+    from ..training.parts import near_bones
     l1_sum, d_sum, n_px, n_reg, n_frames = 0.0, 0.0, 0, 0, 0
+    hand = {"hand_l1": [0.0, 0.0], "vacated_l1": [0.0, 0.0], "vacated_l1_still": [0.0, 0.0]}
+    with_hands = None
     size = None
-    for source, driving in pairs:
+    for batch in pairs:
+        source, driving = batch[0], batch[1]
         r = reconstruct(model, source, driving)
         recon = r["recon"]
         size = driving.shape[-1]
@@ -313,11 +323,25 @@ def stage1_metrics(model, pairs: Iterable[tuple[torch.Tensor, torch.Tensor]]) ->
         d_sum += float(d.sum())
         n_reg += d.numel()
         n_frames += driving.shape[0]
+        with_hands = len(batch) == 4 if with_hands is None else with_hands and len(batch) == 4
+        if len(batch) == 4:
+            h, w = driving.shape[2:]
+            ns, nd = near_bones(batch[2], h, w), near_bones(batch[3], h, w)
+            err = (recon.float() - driving.float()).abs().mean(1, keepdim=True)
+            still = (source.float() - driving.float()).abs().mean(1, keepdim=True)
+            vac = ns * (1.0 - nd)
+            for key, e, m in (("hand_l1", err, torch.maximum(ns, nd)), ("vacated_l1", err, vac),
+                              ("vacated_l1_still", still, vac)):
+                hand[key][0] += float((e * m).sum())
+                hand[key][1] += float(m.sum())
     if n_frames == 0:
         raise ValueError("stage1_metrics got no frames")
     dist = d_sum / n_reg
-    return {"L1": l1_sum / n_px, "region_distance": dist,
-            "region_distance_px": dist * size / 2.0, "frames": n_frames}
+    out = {"L1": l1_sum / n_px, "region_distance": dist,
+           "region_distance_px": dist * size / 2.0, "frames": n_frames}
+    if with_hands:
+        out.update({k: (s / n if n > 0 else None) for k, (s, n) in hand.items()})
+    return out
 
 
 def reconstruction_l1(model, pairs) -> float:

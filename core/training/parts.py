@@ -149,3 +149,58 @@ def part_mask_loss(mask_logits: torch.Tensor, points: torch.Tensor,
     if not bool((label >= 0).any()):
         return mask_logits.float().sum() * 0.0
     return F.cross_entropy(mask_logits.float(), label, ignore_index=-100)
+
+
+# ------------------------------------------------------------------ the hand term
+
+#: the hands' bones, wrist to hand tip, whose pixels the hand term weighs
+HAND_BONES = (("r_wrist", "r_hand_tip"), ("l_wrist", "l_hand_tip"))
+#: pixels within this distance (grid units; 5 % of the side, about a hand's length at
+#: 128 px) of a hand's bone, in the source or the driving frame, are the hand term's
+HAND_RADIUS = 0.1
+
+
+def hand_matrix(joint_names) -> np.ndarray:
+    """(H, 2, J) float32: joints (J, 2) -> the two ends of each hand's bone.  Footage
+    whose joints lack a hand's names is refused."""
+    names = list(joint_names or [])
+    index = {n: i for i, n in enumerate(names)}
+    missing = [j for bone in HAND_BONES for j in bone if j not in index]
+    if missing:
+        raise AngieInputError(f"the hand term needs the joint(s) {', '.join(missing)}, which the "
+                              f"footage's joints ({', '.join(names) or 'none'}) lack; train "
+                              "without --hand-l1")
+    m = np.zeros((len(HAND_BONES), 2, len(names)), np.float32)
+    for h, (a, b) in enumerate(HAND_BONES):
+        m[h, 0, index[a]] = m[h, 1, index[b]] = 1.0
+    return m
+
+
+def hand_bones(joints: np.ndarray, matrix: np.ndarray, device=None) -> torch.Tensor:
+    """Joints (B, J, 2) as fractions of the side -> the hands' bones (B, H, 2, 2) in grid units."""
+    ends = np.einsum("hej,bjc->bhec", matrix, np.asarray(joints, np.float32))
+    return torch.from_numpy(2.0 * ends - 1.0).to(device)
+
+
+def near_bones(bones: torch.Tensor, h: int, w: int, radius: float = HAND_RADIUS) -> torch.Tensor:
+    """(B, 1, h, w) float: 1 at the pixels within `radius` of one of the bones (B, H, 2, 2)."""
+    from ..regions import make_grid
+    grid = make_grid(h, w, bones.device, torch.float32).view(1, 1, h * w, 2)
+    a, e = bones[:, :, 0:1].float(), bones[:, :, 1:2].float()            # (B, H, 1, 2)
+    ab = e - a
+    t = (((grid - a) * ab).sum(-1, keepdim=True)
+         / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)).clamp(0.0, 1.0)
+    d2 = ((grid - (a + t * ab)) ** 2).sum(-1).min(dim=1).values            # (B, h*w)
+    return (d2 <= radius ** 2).float().view(-1, 1, h, w)
+
+
+def hand_l1(pred: torch.Tensor, driving: torch.Tensor, source_bones: torch.Tensor,
+            driving_bones: torch.Tensor, radius: float = HAND_RADIUS) -> torch.Tensor:
+    """Mean |pred - driving| over the pixels near a hand in the driving frame (where the
+    hand is to be drawn) or in the source (where it was, and a warp leaves its ghost):
+    the whole-frame losses weigh a hand's few pixels as little as any others, and the
+    shipped model drew moving hands faint and doubled.  0 when no pixel is near a hand."""
+    h, w = driving.shape[2:]
+    mask = torch.maximum(near_bones(source_bones, h, w, radius), near_bones(driving_bones, h, w, radius))
+    err = (pred.float() - driving.float()).abs().mean(1, keepdim=True)
+    return (err * mask).sum() / mask.sum().clamp_min(1.0)

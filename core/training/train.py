@@ -225,9 +225,14 @@ class MotionStage(nn.Module):
 
     def __init__(self, model, vgg: VGG19Features | None = None, part_weight: float = 0.0,
                  heatmap_weight: float = 0.0, mask_weight: float = 0.0, occlusion_weight: float = 0.0,
-                 warp_weight: float = 0.0, occlusion_tolerance: int = 0):
+                 warp_weight: float = 0.0, occlusion_tolerance: int = 0, hand_weight: float = 0.0,
+                 freeze_regions: bool = False):
         super().__init__()
         from ..models.hourglass import AntiAliasInterpolation2d
+        self.hand_weight = float(hand_weight)
+        self.freeze_regions = bool(freeze_regions)
+        if self.freeze_regions:
+            model.region_predictor.requires_grad_(False)
         self.occlusion_weight = float(occlusion_weight)
         self.occlusion_tolerance = int(occlusion_tolerance)
         self.warp_weight = float(warp_weight)
@@ -243,12 +248,21 @@ class MotionStage(nn.Module):
         self.scales = scales
         self.pyramid = nn.ModuleList(AntiAliasInterpolation2d(3, s) for s in scales)
 
-    def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS, parts=None):
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.freeze_regions:         # its batch-norm statistics are the regions' too
+            self.region_predictor.eval()
+        return self
+
+    def forward(self, source: torch.Tensor, driving: torch.Tensor, tps: RandomTPS, parts=None,
+                hands=None):
         """`parts`: None, or the part centres (source, driving) (B, P, 2) of the part prior
         (parts.py), which adds part_weight x its L1 on the first P region means, and with
         heatmap_weight or mask_weight the parts' bone points (source, driving) (B, P, n, 2)
         after them: heatmap_weight x the KL of the heatmaps to the targets they make,
-        mask_weight x the cross-entropy of the flow's masks on the driving bones' pixels."""
+        mask_weight x the cross-entropy of the flow's masks on the driving bones' pixels.
+        `hands`: None, or the hands' bones (source, driving) (B, H, 2, 2) of parts.hand_l1,
+        which adds hand_weight x that L1."""
         from ..regions import inv2x2
         want_log = parts is not None and self.heatmap_weight > 0
         src = self.region_predictor(source, log_heatmap=want_log)
@@ -287,6 +301,11 @@ class MotionStage(nn.Module):
                                         tolerance=self.occlusion_tolerance)
             loss = loss + self.occlusion_weight * bce
             out["occlusion"] = bce.detach()
+        if hands is not None and self.hand_weight > 0:
+            from .parts import hand_l1
+            hl = hand_l1(pred, driving, hands[0], hands[1])
+            loss = loss + self.hand_weight * hl
+            out["hands"] = hl.detach()
         if parts is not None:
             from .parts import part_heatmap_loss, part_prior_loss
             prior = 0.5 * (part_prior_loss(src["mu"], parts[0]) + part_prior_loss(drv["mu"], parts[1]))
@@ -1040,7 +1059,7 @@ class StageRun:
 
 #: stage-1 terms beside the part prior that a motion stage file's header records
 #: (`motion_terms`, the train option's name with _ for -), those of them not 0
-MOTION_TERMS = ("occlusion_target", "occlusion_tolerance", "warp_l1", "color_jitter")
+MOTION_TERMS = ("occlusion_target", "occlusion_tolerance", "warp_l1", "color_jitter", "hand_l1")
 #: the part prior's terms: key in the header's `part_prior`, train option
 PRIOR_TERMS = (("heatmap", "part_heatmap"), ("mask", "part_mask"))
 
@@ -1082,12 +1101,13 @@ class MotionRun(StageRun):
     PREFETCH = True
     RESUME_KEYS = StageRun.RESUME_KEYS + ("part_prior", "part_prior_steps", "part_heatmap",
                                           "part_mask", "occlusion_target", "warp_l1",
-                                          "occlusion_tolerance", "color_jitter", "video_weights")
+                                          "occlusion_tolerance", "color_jitter", "video_weights",
+                                          "hand_l1", "freeze_regions")
 
     def __init__(self, *args, part_prior: float = 0.0, part_prior_steps: int = 0,
                  part_heatmap: float = 0.0, part_mask: float = 0.0, occlusion_target: float = 0.0,
                  warp_l1: float = 0.0, occlusion_tolerance: int = 0, color_jitter: float = 0.0,
-                 video_weights=(), **kw):
+                 video_weights=(), hand_l1: float = 0.0, freeze_regions: bool = False, **kw):
         """`part_prior`: weight of the part prior's L1 on region means (parts.py; 0:
         unsupervised regions, as MRAA); `part_heatmap`: weight of its heatmap term (needs
         `part_prior` > 0), `part_mask` that of its term on the flow's masks (likewise);
@@ -1097,13 +1117,16 @@ class MotionRun(StageRun):
         occlusion target's tolerance, in map pixels (0: the pixel itself); `color_jitter`:
         the strength of augment.jitter_colors on each frame pair (0: none; MRAA 0.1);
         `video_weights`: `--video-weight` strings PATTERN=W: clips of the matching
-        videos are drawn W times as often (ClipDataset.weigh_videos)."""
+        videos are drawn W times as often (ClipDataset.weigh_videos); `hand_l1`: weight of
+        parts.hand_l1 (needs 2D joints; 0: off); `freeze_regions`: the region predictor
+        is not trained, so the regions, and the codebook and GPT learned on them, stay
+        valid while the flow and the generator learn."""
         # the options are checked before the run opens its data
         if min(part_prior, part_prior_steps, part_heatmap, part_mask, occlusion_target, warp_l1,
-               occlusion_tolerance, color_jitter) < 0:
+               occlusion_tolerance, color_jitter, hand_l1) < 0:
             raise AngieInputError("--part-prior, --part-heatmap, --part-mask, --part-prior-steps, "
-                                  "--occlusion-target, --occlusion-tolerance, --warp-l1 and "
-                                  "--color-jitter must not be negative")
+                                  "--occlusion-target, --occlusion-tolerance, --warp-l1, "
+                                  "--color-jitter and --hand-l1 must not be negative")
         if color_jitter >= 1:
             raise AngieInputError(f"--color-jitter {color_jitter}: the strength is a fraction "
                                   "below 1 (MRAA trains with 0.1)")
@@ -1114,6 +1137,9 @@ class MotionRun(StageRun):
             if w > 0 and part_prior <= 0:
                 raise AngieInputError(f"{name} is a term of the part prior; give --part-prior "
                                       "a weight too (e.g. --part-prior 10)")
+        if freeze_regions and not kw.get("init_model"):
+            raise AngieInputError("--freeze-regions keeps the regions of a trained model; give it "
+                                  "--init-from MODEL (e.g. samples/models/angie-small.safetensors)")
         from .data import parse_video_weights
         self.video_weights = parse_video_weights(video_weights)
         super().__init__(*args, **kw)
@@ -1126,12 +1152,13 @@ class MotionRun(StageRun):
         self.occlusion_target, self.warp_l1 = float(occlusion_target), float(warp_l1)
         self.occlusion_tolerance = int(occlusion_tolerance)
         self.color_jitter = float(color_jitter)
+        self.hand_l1, self.freeze_regions = float(hand_l1), bool(freeze_regions)
         # absent at 0: older ckpts resume
         for k in ("part_heatmap", "part_mask", "occlusion_target", "warp_l1", "occlusion_tolerance",
-                  "color_jitter"):
+                  "color_jitter", "hand_l1", "freeze_regions"):
             if getattr(self, k) > 0:
                 self.opts[k] = getattr(self, k)
-        self.part_matrix = self.segments = None
+        self.part_matrix = self.segments = self.hands = None
 
     @classmethod
     def options_from_args(cls, a) -> dict:
@@ -1139,7 +1166,8 @@ class MotionRun(StageRun):
                 "part_heatmap": a.part_heatmap, "part_mask": a.part_mask,
                 "occlusion_target": a.occlusion_target, "warp_l1": a.warp_l1,
                 "occlusion_tolerance": a.occlusion_tolerance, "color_jitter": a.color_jitter,
-                "video_weights": a.video_weight or ()}
+                "video_weights": a.video_weight or (), "hand_l1": a.hand_l1,
+                "freeze_regions": a.freeze_regions}
 
     @staticmethod
     def default_lr(cfg: ModelConfig) -> float:
@@ -1172,33 +1200,39 @@ class MotionRun(StageRun):
 
     def setup(self, model):
         vgg = VGG19Features.from_file(self.vgg19).to(self.dist.device) if self.vgg19 else None
-        if self.part_prior > 0:
-            from .parts import part_matrix, segment_matrix
+        if self.part_prior > 0 or self.hand_l1 > 0:
+            from .parts import hand_matrix, part_matrix, segment_matrix
+            flag = "--part-prior" if self.part_prior > 0 else "--hand-l1"
             names = None
             for vi in range(len(self.ds.videos)):
                 if self.ds.joints(vi) is None:
                     raise AngieInputError(
-                        f"--part-prior needs the 2D joints of every training video; "
+                        f"{flag} needs the 2D joints of every training video; "
                         f"'{self.ds.video_dir(vi)}' has none (synthetic footage carries them; "
                         "`prepare --pose` adds them to real footage); "
-                        "train without --part-prior")
+                        f"train without {flag}")
                 vn = self.ds.joint_names(vi)
                 if names is not None and vn != names:
                     raise AngieInputError(f"the training videos name their joints differently "
                                           f"('{self.ds.video_dir(vi)}'); prepare them again")
                 names = vn
-            self.part_matrix = part_matrix(names, self.cfg.num_regions)
-            self.segments = segment_matrix(names, self.cfg.num_regions)
+            if self.part_prior > 0:
+                self.part_matrix = part_matrix(names, self.cfg.num_regions)
+                self.segments = segment_matrix(names, self.cfg.num_regions)
+            if self.hand_l1 > 0:
+                self.hands = hand_matrix(names)
         module = MotionStage(model, vgg, self.part_prior, self.part_heatmap, self.part_mask,
-                             self.occlusion_target, self.warp_l1, self.occlusion_tolerance)
-        params = [p for n, p in module.named_parameters() if not n.startswith("vgg.")]
+                             self.occlusion_target, self.warp_l1, self.occlusion_tolerance,
+                             self.hand_l1, self.freeze_regions)
+        params = [p for n, p in module.named_parameters()
+                  if not n.startswith("vgg.") and p.requires_grad]
         return module, torch.optim.Adam(params, lr=self.lr, betas=(0.5, 0.999))
 
     def make_batch(self, step, rng, gen):
         from .data import frames_to_tensor
         dev = self.dist.device
         prior = self._prior_on(step)
-        got = self.ds.frame_pairs(rng, self.batch, with_joints=prior)
+        got = self.ds.frame_pairs(rng, self.batch, with_joints=prior or self.hand_l1 > 0)
         tps = RandomTPS(self.batch, dev, gen, **TPS)
         from .augment import jitter_colors
         pair = jitter_colors((frames_to_tensor(got[0], dev), frames_to_tensor(got[1], dev)),
@@ -1210,6 +1244,10 @@ class MotionRun(StageRun):
             if self.part_heatmap > 0 or self.part_mask > 0:
                 parts += tuple(part_points(j, self.segments, dev) for j in got[2:])
             batch += (parts,)
+        if self.hand_l1 > 0:
+            from .parts import hand_bones
+            batch = batch + (() if prior else (None,)) + (tuple(hand_bones(j, self.hands, dev)
+                                                                for j in got[2:]),)
         return batch
 
 
@@ -1579,6 +1617,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--warp-l1", type=float, default=0.0, metavar="WEIGHT",
                    help="motion stage: weight of an L1 between the source warped by the flow and the "
                         "driving frame (the flow learns where the occlusion map hides it; default 0)")
+    p.add_argument("--hand-l1", type=float, default=0.0, metavar="WEIGHT",
+                   help="motion stage: weight of an L1 on the pixels near the hands in the source and "
+                        "the driving frame (needs 2D joints; default 0: off)")
+    p.add_argument("--freeze-regions", action="store_true",
+                   help="motion stage: keep the region predictor of --init-from as it is and train the "
+                        "flow and the generator only (the regions, and a codebook and GPT learned on "
+                        "them, stay valid)")
     p.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                    help="motion stage: bf16 = bf16 autocast, weights stay fp32; auto = bf16 on a GPU "
                         "and on a CPU with bf16 arithmetic (AMX, AVX512-BF16), else fp32")

@@ -123,6 +123,8 @@ def test_eval_end_to_end(tiny_model, dataset, tmp_path, capsys):
     # where the amplitude goes: the ground truth rendered; no hand regions without a part prior
     assert m["gt_rendered_amplitude_ratio"] == res["pose"]["GT rendered"]["amplitude_pose"]
     assert m["hand_speed_ratio"] is None and "where the amplitude goes" in printed
+    # the dataset's joints name the hands: the error near them and where they left
+    assert m["hand_l1"] is not None and m["hand_l1"] >= 0 and "error near the hands" in printed
     sb = m["speed_budget"]
     assert list(sb["rows"]) == ["VQ of GT codes", "GT codes + refinement", "ANGIE w/o refinement", "ANGIE"]
     assert all(v is not None and v >= 0 for v in sb["rows"].values()), sb

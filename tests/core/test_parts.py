@@ -298,3 +298,98 @@ def test_hand_speed_ratio_measures_how_far_the_hand_regions_follow_the_hands(joi
     assert abs(hand_speed_ratio(ds, full, names) - 1.0) < 1e-6
     assert abs(hand_speed_ratio(ds, half, names) - 0.5) < 1e-6
     assert hand_speed_ratio(ds, full, None) is None and hand_speed_ratio(ds, full, [""] * 10) is None
+
+
+def test_the_hand_term_weighs_the_pixels_near_either_frames_hands():
+    """hand_l1: an error on the pixels near a hand of the driving frame, or near where the
+    hand was in the source (a ghost's place), counts in full; the same error far from both
+    hands does not count; a hand outside the frame counts nothing."""
+    S = 32
+    drv = torch.zeros(1, 3, S, S)
+    src_bones = torch.tensor([[[[-0.5, 0.0], [-0.3, 0.0]], [[5.0, 5.0], [5.0, 5.0]]]])
+    drv_bones = torch.tensor([[[[0.4, 0.0], [0.6, 0.0]], [[5.0, 5.0], [5.0, 5.0]]]])
+    near_d = P.near_bones(drv_bones, S, S)[0, 0].bool()
+    near_s = P.near_bones(src_bones, S, S)[0, 0].bool()
+    assert near_d.any() and near_s.any() and not (near_d & near_s).any()
+    for where in (near_d, near_s):
+        pred = drv.clone()
+        pred[:, :, where] = 0.5
+        expect = 0.5 * float(where.sum()) / float((near_d | near_s).sum())
+        assert abs(float(P.hand_l1(pred, drv, src_bones, drv_bones)) - expect) < 1e-5
+    far = drv.clone()
+    far[:, :, ~(near_d | near_s)] = 1.0
+    assert float(P.hand_l1(far, drv, src_bones, drv_bones)) == 0.0
+    out = torch.full_like(src_bones, 5.0)
+    assert float(P.hand_l1(far, drv, out, out)) == 0.0
+
+
+def test_the_hand_term_trains_with_the_regions_frozen_and_is_recorded(joint_data, tmp_path):
+    """--hand-l1 with --freeze-regions, from a model: the loss part 'hands' is logged and
+    falls over the steps; the region predictor comes out byte for byte the init model's
+    (its batch-norm statistics too) while the generator changes; the header's
+    motion_terms records the hand term (a fine-tune continues it) and the checkpoint the
+    options (resuming without the freeze is refused).  --freeze-regions without a model,
+    and --hand-l1 on footage without joints, are refused in one line before any work."""
+    from core.models.angie import Angie, save_model
+    from safetensors.torch import load_file
+    data, cfg_path, cfg = joint_data
+    torch.manual_seed(0)
+    init = str(tmp_path / "init.safetensors")
+    save_model(Angie(cfg), init)
+    run = tmp_path / "run"
+    r = T.stage_run("motion", cfg, data, str(run), 24, 4, 1e-3, 0, T.Dist("cpu"), ckpt_every=1000,
+                    log_every=1e9, init_model=init, hand_l1=10.0, freeze_regions=True).execute()
+    hands = [p["hands"] for p in r["parts"]]
+    assert np.mean(hands[-4:]) < np.mean(hands[:4]), hands
+    a, b = load_file(init), load_file(str(run / "motion.safetensors"))
+    rp = [k for k in b if k.startswith("region_predictor.")]
+    assert rp and all(torch.equal(a[k], b[k]) for k in rp)
+    assert any(not torch.equal(a[k], b[k]) for k in b if k.startswith("generator."))
+    meta = read_header(str(run / "motion.safetensors"))[0]
+    assert json.loads(meta["motion_terms"]) == {"hand_l1": 10.0}
+    with pytest.raises(AngieInputError, match="freeze_regions"):
+        T.stage_run("motion", cfg, data, str(run), 30, 4, 1e-3, 0, T.Dist("cpu"), ckpt_every=1000,
+                    log_every=1e9, init_model=init, hand_l1=10.0).execute()
+    r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
+                  "--out", tmp_path / "nofrom", "--steps", "2", "--freeze-regions"])
+    assert r.returncode == 2 and "--freeze-regions" in r.stderr.strip().splitlines()[-1] and "--init-from" in r.stderr
+    assert not os.path.exists(tmp_path / "nofrom" / "motion.safetensors")
+
+
+def test_the_hand_term_without_joints_is_refused_in_one_line(synth_data, tmp_path):
+    _, data, cfg_path = synth_data                   # the mini dataset has no joints
+    r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
+                  "--out", tmp_path / "run", "--steps", "2", "--hand-l1", "1"])
+    assert r.returncode == 2, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert "--hand-l1 needs the 2D joints" in last and "without --hand-l1" in last
+    assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
+
+
+def test_stage1_metrics_measure_the_error_near_the_hands_and_where_they_left(joint_data):
+    """stage1_metrics with the hands' bones: `vacated_l1_still` is the mean |source -
+    driving| over the pixels near a source hand and not a driving one (checked against a
+    direct computation), `hand_l1` and `vacated_l1` the reconstruction's error there; the
+    same pairs without bones give the same L1 and no hand keys; bones that do not move
+    leave no vacated pixels (None)."""
+    from core.lab.metrics import stage1_metrics
+    from core.models.angie import Angie
+    data, _, cfg = joint_data
+    torch.manual_seed(0)
+    model = Angie(cfg).eval()
+    ds = ClipDataset(data, "all", cfg)
+    src, drv, js, jd = ds.frame_pairs(np.random.default_rng(2), 4, with_joints=True)
+    m = P.hand_matrix(ds.joint_names(0))
+    s, d = frames_to_tensor(src), frames_to_tensor(drv)
+    bs, bd = P.hand_bones(js, m), P.hand_bones(jd, m)
+    got = stage1_metrics(model, [(s, d, bs, bd)])
+    plain = stage1_metrics(model, [(s, d)])
+    assert got["L1"] == plain["L1"] and "hand_l1" not in plain
+    h, w = d.shape[2:]
+    vac = P.near_bones(bs, h, w) * (1 - P.near_bones(bd, h, w))
+    assert vac.sum() > 0
+    direct = float(((s - d).abs().mean(1, keepdim=True) * vac).sum() / vac.sum())
+    assert abs(got["vacated_l1_still"] - direct) < 1e-6 and direct > 0
+    assert 0 <= got["hand_l1"] and 0 <= got["vacated_l1"]
+    same = stage1_metrics(model, [(s, d, bd, bd)])
+    assert same["vacated_l1"] is None and same["vacated_l1_still"] is None and same["hand_l1"] >= 0
