@@ -229,13 +229,14 @@ def test_a_term_of_the_prior_without_the_prior_is_refused(joint_data, tmp_path, 
     assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
 
 
-def test_the_part_prior_without_joints_is_refused_in_one_line(synth_data, tmp_path):
+@pytest.mark.parametrize("flag", ["--part-prior", "--hand-l1"])
+def test_a_term_that_needs_joints_is_refused_in_one_line_without_them(synth_data, tmp_path, flag):
     _, data, cfg_path = synth_data                   # the mini dataset has no joints
     r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
-                  "--out", tmp_path / "run", "--steps", "2", "--part-prior", "1"])
+                  "--out", tmp_path / "run", "--steps", "2", flag, "1"])
     assert r.returncode == 2, r.stderr
     last = r.stderr.strip().splitlines()[-1]
-    assert "--part-prior needs the 2D joints" in last and "without --part-prior" in last
+    assert f"{flag} needs the 2D joints" in last and f"without {flag}" in last
     assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
 
 
@@ -354,16 +355,6 @@ def test_the_hand_term_trains_with_the_regions_frozen_and_is_recorded(joint_data
                   "--out", tmp_path / "nofrom", "--steps", "2", "--freeze-regions"])
     assert r.returncode == 2 and "--freeze-regions" in r.stderr.strip().splitlines()[-1] and "--init-from" in r.stderr
     assert not os.path.exists(tmp_path / "nofrom" / "motion.safetensors")
-
-
-def test_the_hand_term_without_joints_is_refused_in_one_line(synth_data, tmp_path):
-    _, data, cfg_path = synth_data                   # the mini dataset has no joints
-    r = run_core(["train", "--stage", "motion", "--config", cfg_path, "--data", data,
-                  "--out", tmp_path / "run", "--steps", "2", "--hand-l1", "1"])
-    assert r.returncode == 2, r.stderr
-    last = r.stderr.strip().splitlines()[-1]
-    assert "--hand-l1 needs the 2D joints" in last and "without --hand-l1" in last
-    assert not os.path.exists(tmp_path / "run" / "motion.safetensors")
 
 
 def test_stage1_metrics_measure_the_error_near_the_hands_and_where_they_left(joint_data):
