@@ -176,7 +176,7 @@ def test_auto_part_prior_keeps_the_init_models_objective_where_every_video_has_j
     shipped, _ = S.motion_objective_of("auto", os.path.join(ROOT, "samples", "models", "angie-small.safetensors"),
                                        [joints])
     assert shipped == {"part_prior": 30.0, "part_heatmap": 1.0, "part_mask": 1.0, "occlusion_target": 1.0,
-                       "color_jitter": 0.1}
+                       "color_jitter": 0.1, "hand_l1": 30.0}
 
 
 def test_a_motion_stage_of_another_part_prior_is_not_reused(tmp_path):
