@@ -193,14 +193,15 @@ def test_a_speaker_fine_tune_keeps_the_init_models_stage_1_objective(joint_data,
     """train-speaker's default (--part-prior auto) on footage with joints trains the motion
     stage with the init model's whole stage-1 objective as its header records it (the part
     prior with its heatmap and mask terms, the occlusion target, the colour jitter: the T4
-    recipe that kept the driving-video transfer the prior alone lost), and the fine-tuned
-    model records the same, so a fine-tune of it continues it again."""
+    recipe that kept the driving-video transfer the prior alone lost; the hand term, with
+    the regions trained), and the fine-tuned model records the same, so a fine-tune of it
+    continues it again."""
     from core.models.angie import Angie, save_model
     data, cfg_path, cfg = joint_data
     torch.manual_seed(0)
     init = str(tmp_path / "init.safetensors")
     prior = {"weight": 10.0, "steps": 0, "heatmap": 1.0, "mask": 0.5}
-    terms = {"occlusion_target": 1.0, "color_jitter": 0.1}
+    terms = {"occlusion_target": 1.0, "color_jitter": 0.1, "hand_l1": 30.0}
     save_model(Angie(cfg), init, extra={"part_prior": json.dumps(prior), "motion_terms": json.dumps(terms),
                                         "region_parts": json.dumps([p for p, _ in P.PARTS])})
     out = tmp_path / "speaker.safetensors"
@@ -210,8 +211,8 @@ def test_a_speaker_fine_tune_keeps_the_init_models_stage_1_objective(joint_data,
                   "--batch-motion", "2", "--batch-vq", "4", "--batch-gpt", "4", "--threads", "1"],
                  env={"OMP_NUM_THREADS": "1"}, timeout=600)
     assert r.returncode == 0, r.stderr
-    assert ("part prior 10, part heatmap 1, part mask 0.5, occlusion target 1, color jitter 0.1 "
-            "as in init.safetensors") in r.stderr
+    assert ("part prior 10, part heatmap 1, part mask 0.5, occlusion target 1, color jitter 0.1, "
+            "hand l1 30 as in init.safetensors") in r.stderr
     meta = read_header(str(out))[0]
     assert json.loads(meta["part_prior"]) == prior
     assert json.loads(meta["motion_terms"]) == terms
