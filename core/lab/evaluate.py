@@ -687,7 +687,7 @@ def evaluate(model_path: str, data: str, split: str = "test", seed: int = 0,
         try:
             hands = hand_matrix(ds.joint_names(0))
         except AngieInputError:             # joints without hands: no hand measures
-            hands = None
+            pass
     got = ds.frame_pairs(rng, pairs, with_joints=hands is not None)   # the same frames either way
     src, drv = got[0], got[1]
 

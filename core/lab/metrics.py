@@ -309,7 +309,7 @@ def stage1_metrics(model, pairs: Iterable[tuple]) -> dict:
     from ..training.parts import near_bones
     l1_sum, d_sum, n_px, n_reg, n_frames = 0.0, 0.0, 0, 0, 0
     hand = {"hand_l1": [0.0, 0.0], "vacated_l1": [0.0, 0.0], "vacated_l1_still": [0.0, 0.0]}
-    with_hands = None
+    with_hands = True                       # every batch brought the hands' bones
     size = None
     for batch in pairs:
         source, driving = batch[0], batch[1]
@@ -323,7 +323,7 @@ def stage1_metrics(model, pairs: Iterable[tuple]) -> dict:
         d_sum += float(d.sum())
         n_reg += d.numel()
         n_frames += driving.shape[0]
-        with_hands = len(batch) == 4 if with_hands is None else with_hands and len(batch) == 4
+        with_hands = with_hands and len(batch) == 4
         if len(batch) == 4:
             h, w = driving.shape[2:]
             ns, nd = near_bones(batch[2], h, w), near_bones(batch[3], h, w)

@@ -121,6 +121,18 @@ def part_heatmap_loss(log_heatmap: torch.Tensor, points: torch.Tensor,
     return (log_t.exp() * (log_t - logq)).sum(-1).mean()
 
 
+def segment_d2(a: torch.Tensor, e: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Squared distance (grid units) of every pixel centre of an h x w map to each of the
+    segments from a to e (B, S, 2): (B, S, h*w)."""
+    from ..regions import make_grid
+    grid = make_grid(h, w, a.device, torch.float32).view(1, 1, h * w, 2)
+    a, e = a.float()[:, :, None], e.float()[:, :, None]                 # (B, S, 1, 2)
+    ab = e - a
+    t = (((grid - a) * ab).sum(-1, keepdim=True)
+         / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)).clamp(0.0, 1.0)
+    return ((grid - (a + t * ab)) ** 2).sum(-1)
+
+
 #: pixels within this distance (grid units; 3 % of the side) of a part's bone are that
 #: part's for the mask term; the rest of the frame is left to the losses
 MASK_RADIUS = 0.06
@@ -136,14 +148,8 @@ def part_mask_loss(mask_logits: torch.Tensor, points: torch.Tensor,
     stage 1 gave every pixel to the torso and background regions, so the hands' regions
     moved and the frames did not (docs/MODEL_HISTORY.md, "What limits the arms' travel").  0 when no
     pixel is near a bone."""
-    from ..regions import make_grid
     b, _, h, w = mask_logits.shape
-    grid = make_grid(h, w, mask_logits.device, torch.float32).view(1, 1, 1, h * w, 2)
-    a, e = points.float()[:, :, :1], points.float()[:, :, -1:]          # the bone's ends (B, P, 1, 2)
-    ab = e - a
-    t = (((grid[:, :, 0] - a) * ab).sum(-1, keepdim=True)
-         / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)).clamp(0.0, 1.0)
-    d = ((grid[:, :, 0] - (a + t * ab)) ** 2).sum(-1)                       # (B, P, h*w) to the segment
+    d = segment_d2(points[:, :, 0], points[:, :, -1], h, w)        # (B, P, h*w) to the bone
     dmin, part = d.min(dim=1)
     label = torch.where(dmin <= radius ** 2, part + 1, torch.full_like(part, -100)).view(b, h, w)
     if not bool((label >= 0).any()):
@@ -184,13 +190,7 @@ def hand_bones(joints: np.ndarray, matrix: np.ndarray, device=None) -> torch.Ten
 
 def near_bones(bones: torch.Tensor, h: int, w: int, radius: float = HAND_RADIUS) -> torch.Tensor:
     """(B, 1, h, w) float: 1 at the pixels within `radius` of one of the bones (B, H, 2, 2)."""
-    from ..regions import make_grid
-    grid = make_grid(h, w, bones.device, torch.float32).view(1, 1, h * w, 2)
-    a, e = bones[:, :, 0:1].float(), bones[:, :, 1:2].float()            # (B, H, 1, 2)
-    ab = e - a
-    t = (((grid - a) * ab).sum(-1, keepdim=True)
-         / (ab * ab).sum(-1, keepdim=True).clamp_min(1e-12)).clamp(0.0, 1.0)
-    d2 = ((grid - (a + t * ab)) ** 2).sum(-1).min(dim=1).values            # (B, h*w)
+    d2 = segment_d2(bones[:, :, 0], bones[:, :, 1], h, w).min(dim=1).values    # (B, h*w)
     return (d2 <= radius ** 2).float().view(-1, 1, h, w)
 
 
